@@ -1,0 +1,1 @@
+"""Package data of the runtime: the built-in sample avatar and motion."""

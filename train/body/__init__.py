@@ -1,0 +1,1 @@
+"""Body layer: our own SMPL-X forward pass in torch, and the model loader."""

@@ -1,0 +1,1 @@
+"""Score distillation guidance: SD 1.5 + ControlNet openpose, and offline stand-ins."""

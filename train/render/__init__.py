@@ -1,0 +1,1 @@
+"""Differentiable Gaussian rasterisation in torch (twin of dwg.runtime.splat)."""
