@@ -1,0 +1,145 @@
+"""Stage I NeRF pieces: the hash grid against its formula, trunc_exp, slab transmittance, ONNX export."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from dwg.train.nerf.encoding import HashGridEncoding, level_resolutions
+from dwg.train.nerf.field import NGPField, trunc_exp
+from dwg.train.nerf.renderer import OccupancyGrid, render_rays
+
+
+def _reference_encoding(enc: HashGridEncoding, x: np.ndarray) -> np.ndarray:
+    """Direct per-point, per-level evaluation of the Instant-NGP formula with Python integers."""
+    table = enc.embeddings.detach().double().numpy()
+    L, F, T = enc.num_levels, enc.features_per_level, 2**enc.log2_table_size
+    s = 2.0 ** (math.log2(enc.finest_resolution / enc.base_resolution) / (L - 1))
+    out = np.zeros((len(x), L * F))
+    offset = 0
+    for level in range(L):
+        res = math.ceil(enc.base_resolution * s**level - 1e-9)
+        size = min(T, (res + 1) ** 3)
+        for n, p in enumerate(x):
+            u = np.clip((p + enc.bound) / (2 * enc.bound), 0.0, 1.0) * res
+            lo = [min(int(math.floor(c)), res - 1) for c in u]
+            acc = np.zeros(F)
+            for dx in (0, 1):
+                for dy in (0, 1):
+                    for dz in (0, 1):
+                        i, j, k = lo[0] + dx, lo[1] + dy, lo[2] + dz
+                        if (res + 1) ** 3 <= T:
+                            idx = i + j * (res + 1) + k * (res + 1) ** 2
+                        else:
+                            idx = ((i * 1) ^ (j * 2654435761) ^ (k * 805459861)) % T
+                        wx = u[0] - lo[0] if dx else 1 - (u[0] - lo[0])
+                        wy = u[1] - lo[1] if dy else 1 - (u[1] - lo[1])
+                        wz = u[2] - lo[2] if dz else 1 - (u[2] - lo[2])
+                        acc += wx * wy * wz * table[offset + idx]
+            out[n, level * F:(level + 1) * F] = acc
+        offset += size
+    return out
+
+
+def test_hash_grid_matches_direct_formula():
+    torch.manual_seed(0)
+    enc = HashGridEncoding(num_levels=6, features_per_level=2, log2_table_size=10, base_resolution=4,
+                           finest_resolution=96, bound=1.5, init_scale=1.0)
+    # Both kinds of level are exercised: dense while (R+1)^3 <= 1024, hashed above.
+    assert not bool(enc.hashed[0]) and bool(enc.hashed[-1])
+    rng = np.random.default_rng(1)
+    x = rng.uniform(-1.6, 1.6, size=(40, 3))  # some points outside the cube (clamped)
+    x = np.concatenate([x, [[1.5, 1.5, 1.5], [-1.5, -1.5, -1.5], [0.0, 0.0, 0.0]]])
+    got = enc(torch.tensor(x, dtype=torch.float32)).detach().double().numpy()
+    # Reference in float64 from float32-rounded inputs.
+    want = _reference_encoding(enc, x.astype(np.float32).astype(np.float64))
+    np.testing.assert_allclose(got, want, atol=2e-5, rtol=1e-4)
+
+
+def test_level_resolutions_follow_reference_numbers():
+    res = level_resolutions(16, 16, 2048 * 2.0)
+    assert res[0] == 16 and res[-1] == 4096
+    s = 2 ** (math.log2(4096 / 16) / 15)
+    assert res == [math.ceil(16 * s**l - 1e-9) for l in range(16)]
+
+
+def test_hash_grid_gradient_is_the_interpolation_weights():
+    torch.manual_seed(0)
+    enc = HashGridEncoding(num_levels=3, features_per_level=2, log2_table_size=8, base_resolution=4,
+                           finest_resolution=32, bound=1.0)
+    x = torch.tensor([[0.1, -0.3, 0.7]])
+    out = enc(x)
+    out[0, 2].backward()  # level 1, feature 0: the gradient rows sum to one (partition of unity)
+    g = enc.embeddings.grad
+    assert torch.allclose(g[:, 0].sum(), torch.tensor(1.0), atol=1e-6)
+    assert torch.count_nonzero(g[:, 0]) <= 8 and torch.count_nonzero(g[:, 1]) == 0
+
+
+def test_trunc_exp_forward_and_clamped_gradient():
+    x = torch.tensor([-20.0, 0.0, 3.0, 20.0], requires_grad=True)
+    y = trunc_exp(x)
+    assert torch.allclose(y, torch.exp(x.detach()))
+    y.sum().backward()
+    want = torch.exp(torch.tensor([-15.0, 0.0, 3.0, 15.0]))
+    assert torch.allclose(x.grad, want)
+
+
+def _slab_field(sigma, half, colour):
+    def fn(p):
+        inside = (p[:, 2].abs() < half).float()
+        return sigma * inside, torch.tensor(colour).expand(p.shape[0], 3) * 1.0
+    return fn
+
+
+@pytest.mark.parametrize("use_grid", [False, True])
+def test_constant_density_slab_matches_analytic_transmittance(use_grid):
+    sigma, half, z0 = 2.0, 0.5, -1.8
+    colour, bg = (0.2, 0.6, 0.9), torch.tensor([1.0, 0.5, 0.0])
+    fn = _slab_field(sigma, half, colour)
+    occ = None
+    if use_grid:
+        occ = OccupancyGrid(resolution=16, bound=2.0)  # cells of 0.25: slab faces on cell faces
+        occ.update(lambda p: fn(p)[0], decay=0.95, threshold=10.0)
+        assert 0.2 < occ.occupancy_fraction() < 0.3
+    xy = torch.tensor([[0.0, 0.0], [0.3, -0.2], [-0.7, 0.9]])
+    o = torch.cat([xy, torch.full((3, 1), z0)], dim=1)
+    d = torch.tensor([[0.0, 0.0, 1.0]]).expand(3, 3)
+    out = render_rays(fn, o, d, bound=2.0, near=0.1, max_steps=4096, occupancy=occ, background=bg)
+    L = 2 * half
+    op = 1 - math.exp(-sigma * L)
+    ta = -half - z0
+    depth = ta * op + (1 / sigma - math.exp(-sigma * L) * (L + 1 / sigma))
+    assert torch.allclose(out["opacity"], torch.full((3,), op), atol=3e-3)
+    assert torch.allclose(out["depth"], torch.full((3,), depth), atol=3e-3)
+    rgb = torch.tensor(colour) * op + (1 - op) * bg
+    assert torch.allclose(out["rgb"], rgb.expand(3, 3), atol=3e-3)
+
+
+def test_rays_missing_the_cube_render_background():
+    fn = _slab_field(5.0, 0.5, (1.0, 1.0, 1.0))
+    o = torch.tensor([[3.0, 3.0, -3.0]])
+    d = torch.tensor([[0.0, 0.0, 1.0]])
+    out = render_rays(fn, o, d, max_steps=64, background=torch.tensor([0.0, 1.0, 0.0]))
+    assert out["samples"] == 0 and float(out["opacity"]) == 0.0
+    assert torch.equal(out["rgb"][0], torch.tensor([0.0, 1.0, 0.0]))
+
+
+def test_field_exports_to_onnx_and_matches(tmp_path):
+    onnx = pytest.importorskip("onnx")  # noqa: F841 (export extra; installed in dev)
+    import onnxruntime as ort
+
+    torch.manual_seed(0)
+    field = NGPField(num_levels=4, log2_table_size=10, base_resolution=4, finest_resolution=64,
+                     bound=2.0, init_scale=0.5, hidden_dim=16).eval()
+    x = torch.rand(256, 3) * 4 - 2
+    path = tmp_path / "field.onnx"
+    torch.onnx.export(field, (x,), str(path), dynamo=True, opset_version=18, external_data=False,
+                      input_names=["points"], output_names=["raw_density", "raw_colour"],
+                      dynamic_shapes={"x": {0: torch.export.Dim("n")}})
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    x2 = torch.rand(100, 3) * 4 - 2
+    dens, col = sess.run(None, {sess.get_inputs()[0].name: x2.numpy()})
+    with torch.no_grad():
+        rd, rc = field(x2)
+    np.testing.assert_allclose(dens, rd.numpy(), atol=1e-5)
+    np.testing.assert_allclose(col, rc.numpy(), atol=1e-5)

@@ -1,0 +1,156 @@
+"""Multiresolution hash grid encoding (Instant-NGP), vectorised over levels in pure torch.
+
+Conventions (REFERENCE 1):
+- Input points live in the scene cube [-bound, bound]^3; they are mapped to u = (x + bound) / (2 bound)
+  in [0, 1]^3 (points outside are clamped to the cube's faces).
+- Level l has resolution R_l = ceil(base * s^l) with s = 2^(log2(finest / base) / (L - 1)); its
+  lattice has R_l + 1 vertices per axis and a point sits at p = u * R_l in lattice units.
+- A level whose lattice fits the table, (R_l + 1)^3 <= T, is indexed densely
+  (i + j (R_l + 1) + k (R_l + 1)^2); otherwise it is hashed,
+  (i * 1 xor j * 2654435761 xor k * 805459861) mod T. The products are exact in int64, and for a
+  power-of-two T the low bits equal those of tiny-cuda-nn's uint32 wrap-around hash.
+- Features are trilinearly interpolated from the 8 surrounding vertices and the levels concatenated,
+  level 0 first: output (N, L * F).
+
+Only ops with ONNX equivalents at opset 18 are used (floor, mul, BitwiseXor, Mod, Where, Gather), so the
+module exports with torch.onnx.export(dynamo=True).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+HASH_PRIMES = (1, 2654435761, 805459861)
+
+
+def level_resolutions(num_levels: int, base_resolution: int, finest_resolution: float) -> list[int]:
+    """Per-level lattice resolution ceil(base * s^l), s the per-level growth factor."""
+    if num_levels == 1:
+        return [int(base_resolution)]
+    s = 2.0 ** (math.log2(finest_resolution / base_resolution) / (num_levels - 1))
+    # Rounding guard: base * s^l can land a hair above an integer through float error.
+    return [int(math.ceil(base_resolution * s**l - 1e-9)) for l in range(num_levels)]
+
+
+class HashGridEncoding(nn.Module):
+    """Instant-NGP hash grid: points (N, 3) in [-bound, bound]^3 -> features (N, num_levels * features).
+
+    All levels' tables are stored in one parameter ``embeddings`` (sum of table sizes, F); ``offsets[l]``
+    is where level l's rows start. Level table size is min(T, (R_l + 1)^3).
+    """
+
+    def __init__(
+        self,
+        num_levels: int = 16,
+        features_per_level: int = 2,
+        log2_table_size: int = 19,
+        base_resolution: int = 16,
+        finest_resolution: float = 4096.0,
+        bound: float = 2.0,
+        init_scale: float = 1e-4,
+    ):
+        super().__init__()
+        self.num_levels = int(num_levels)
+        self.features_per_level = int(features_per_level)
+        self.log2_table_size = int(log2_table_size)
+        self.base_resolution = int(base_resolution)
+        self.finest_resolution = float(finest_resolution)
+        self.bound = float(bound)
+        table = 2**self.log2_table_size
+        res = level_resolutions(self.num_levels, self.base_resolution, self.finest_resolution)
+        sizes = [min(table, (r + 1) ** 3) for r in res]
+        hashed = [(r + 1) ** 3 > table for r in res]
+        offsets = [0]
+        for size in sizes[:-1]:
+            offsets.append(offsets[-1] + size)
+        self.register_buffer("resolutions", torch.tensor(res, dtype=torch.int64), persistent=False)
+        self.register_buffer("table_sizes", torch.tensor(sizes, dtype=torch.int64), persistent=False)
+        self.register_buffer("hashed", torch.tensor(hashed, dtype=torch.bool), persistent=False)
+        self.register_buffer("offsets", torch.tensor(offsets, dtype=torch.int64), persistent=False)
+        self.register_buffer("primes", torch.tensor(HASH_PRIMES, dtype=torch.int64), persistent=False)
+        # The 8 cube corners as (8, 3) 0/1 offsets, corner c = bits (x, y, z) of c.
+        corners = torch.tensor([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtype=torch.int64)
+        self.register_buffer("corners", corners, persistent=False)
+        self.embeddings = nn.Parameter(
+            torch.empty(sum(sizes), self.features_per_level).uniform_(-init_scale, init_scale))
+
+    @property
+    def output_dim(self) -> int:
+        return self.num_levels * self.features_per_level
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (N, 3) world points -> (N, L * F) features, in the embeddings' dtype."""
+        n = x.shape[0]
+        u = ((x.float() + self.bound) / (2.0 * self.bound)).clamp(0.0, 1.0)
+        res = self.resolutions.to(u.dtype)  # (L,)
+        pos = u[:, None, :] * res[None, :, None]  # (N, L, 3)
+        # Clamp the lower corner so u = 1 uses the last cell with weight 1 on its far vertices.
+        base = torch.minimum(torch.floor(pos), (res - 1.0)[None, :, None])
+        frac = pos - base  # (N, L, 3)
+        base = base.to(torch.int64)
+        vert = base[:, :, None, :] + self.corners[None, None, :, :]  # (N, L, 8, 3)
+
+        stride = (self.resolutions + 1)[None, :, None]  # (1, L, 1)
+        dense = vert[..., 0] + vert[..., 1] * stride + vert[..., 2] * stride * stride
+        pv = vert * self.primes
+        hashed = torch.bitwise_xor(torch.bitwise_xor(pv[..., 0], pv[..., 1]), pv[..., 2])
+        index = torch.where(self.hashed[None, :, None], hashed, dense)
+        index = torch.remainder(index, self.table_sizes[None, :, None]) + self.offsets[None, :, None]
+
+        # Trilinear weights: product over axes of frac (corner bit 1) or 1 - frac (bit 0).
+        cf = self.corners.to(frac.dtype)  # (8, 3)
+        w = frac[:, :, None, :] * cf + (1.0 - frac[:, :, None, :]) * (1.0 - cf)  # (N, L, 8, 3)
+        w = w[..., 0] * w[..., 1] * w[..., 2]  # (N, L, 8)
+
+        feats = self.embeddings[index.reshape(-1)].reshape(n, self.num_levels, 8, self.features_per_level)
+        out = (feats * w[..., None].to(feats.dtype)).sum(dim=2)  # (N, L, F)
+        return out.reshape(n, self.output_dim)
+
+
+class TcnnHashGridEncoding(nn.Module):
+    """The same encoding through tiny-cuda-nn (CUDA only): same constructor, same input and output.
+
+    tiny-cuda-nn places a level's lattice with a half-cell offset and its own resolution rule, so a
+    checkpoint is not interchangeable with the torch backend; the maths and the sizes are the same.
+    """
+
+    def __init__(self, num_levels=16, features_per_level=2, log2_table_size=19, base_resolution=16,
+                 finest_resolution=4096.0, bound=2.0, init_scale=1e-4):
+        super().__init__()
+        import tinycudann as tcnn  # noqa: PLC0415 (optional dependency)
+
+        self.num_levels = int(num_levels)
+        self.features_per_level = int(features_per_level)
+        self.bound = float(bound)
+        s = 2.0 ** (math.log2(finest_resolution / base_resolution) / max(num_levels - 1, 1))
+        self.encoding = tcnn.Encoding(3, {
+            "otype": "HashGrid", "n_levels": num_levels, "n_features_per_level": features_per_level,
+            "log2_hashmap_size": log2_table_size, "base_resolution": base_resolution,
+            "per_level_scale": s,
+        }, dtype=torch.float32)
+
+    @property
+    def output_dim(self) -> int:
+        return self.num_levels * self.features_per_level
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        u = ((x.float() + self.bound) / (2.0 * self.bound)).clamp(0.0, 1.0)
+        return self.encoding(u).float()
+
+
+def make_hash_grid(backend: str = "torch", **kwargs) -> nn.Module:
+    """backend: "torch" (default, everywhere), "tcnn" (tiny-cuda-nn, CUDA) or "auto" (tcnn when importable
+    and CUDA is available, else torch)."""
+    if backend not in ("torch", "tcnn", "auto"):
+        raise ValueError(f"grid backend {backend!r}: use 'torch', 'tcnn' or 'auto'")
+    if backend in ("tcnn", "auto") and torch.cuda.is_available():
+        try:
+            return TcnnHashGridEncoding(**kwargs)
+        except ImportError:
+            if backend == "tcnn":
+                raise
+    elif backend == "tcnn":
+        raise ValueError("grid backend 'tcnn' needs CUDA; set nerf.grid_backend=torch")
+    return HashGridEncoding(**kwargs)

@@ -1,0 +1,187 @@
+"""Occupancy grid, ray marching and volume rendering (Instant-NGP style, pure torch, CPU and CUDA).
+
+Conventions:
+- Rays: origins (N, 3) and unit directions (N, 3) in world metres, so t and depth are distances.
+- Marching: fixed step dt = 2 sqrt(3) bound / max_steps (the cube's diagonal in max_steps steps); a
+  ray is sampled at t_k = t_enter + (k + o) dt inside its slab intersection with [-bound, bound]^3
+  and beyond ``near``, with o = 0.5 (deterministic) or o ~ U[0, 1) per ray (jittered training rays).
+  Samples in cells the occupancy grid marks empty are dropped before the field is evaluated.
+- Volume rendering: tau_i = sigma_i dt, alpha_i = 1 - exp(-tau_i), T_i = exp(-sum_{j<i} tau_j),
+  w_i = alpha_i T_i; colour = sum w_i c_i + (1 - opacity) background, opacity = sum w_i,
+  depth = sum w_i t_i (expected distance, zero where the ray is empty: not normalised).
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import torch
+from torch import nn
+
+FieldFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+
+
+class OccupancyGrid(nn.Module):
+    """Density cache on a res^3 lattice over [-bound, bound]^3 that marks cells worth sampling.
+
+    Cell (i, j, k) along (x, y, z) has flat index (i * res + j) * res + k. All cells count as
+    occupied until the first ``update``.
+    """
+
+    def __init__(self, resolution: int = 128, bound: float = 2.0):
+        super().__init__()
+        self.resolution = int(resolution)
+        self.bound = float(bound)
+        n = self.resolution**3
+        self.register_buffer("density", torch.zeros(n))
+        self.register_buffer("occupied", torch.ones(n, dtype=torch.bool))
+        self.register_buffer("updates", torch.zeros((), dtype=torch.int64))
+
+    def cell_index(self, points: torch.Tensor) -> torch.Tensor:
+        """(M, 3) world points -> (M,) flat cell index (points outside clamp to the border cells)."""
+        r = self.resolution
+        ijk = torch.floor((points + self.bound) / (2.0 * self.bound) * r).long().clamp(0, r - 1)
+        return (ijk[:, 0] * r + ijk[:, 1]) * r + ijk[:, 2]
+
+    def lookup(self, points: torch.Tensor) -> torch.Tensor:
+        return self.occupied[self.cell_index(points)]
+
+    @torch.no_grad()
+    def update(self, density_fn: Callable[[torch.Tensor], torch.Tensor], decay: float = 0.95,
+               threshold: float = 10.0, generator: torch.Generator | None = None, chunk: int = 2**18):
+        """Decay the cache, refresh it with the density at one jittered point per cell, re-threshold.
+
+        A cell is occupied when its cached density exceeds min(mean cached density, threshold), as in
+        Instant-NGP: the mean keeps a freshly initialised (low-density) field from marking all empty.
+        """
+        r = self.resolution
+        dev = self.density.device
+        cell = 2.0 * self.bound / r
+        fresh = torch.empty_like(self.density)
+        for start in range(0, r**3, chunk):
+            idx = torch.arange(start, min(start + chunk, r**3), device=dev)
+            ijk = torch.stack([idx // (r * r), (idx // r) % r, idx % r], dim=-1).float()
+            jit = torch.rand(ijk.shape, generator=generator, device=dev)
+            pts = -self.bound + (ijk + jit) * cell
+            fresh[start:start + idx.numel()] = density_fn(pts).float().reshape(-1)
+        self.density.copy_(torch.maximum(self.density * decay, fresh))
+        thresh = min(float(self.density.mean()), float(threshold))
+        self.occupied.copy_(self.density > thresh)
+        self.updates += 1
+
+    def occupancy_fraction(self) -> float:
+        return float(self.occupied.float().mean())
+
+
+def ray_aabb(rays_o: torch.Tensor, rays_d: torch.Tensor, bound: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Slab test against [-bound, bound]^3: (N,) entry and exit distances (exit < entry: a miss)."""
+    safe_d = torch.where(rays_d.abs() < 1e-9, torch.full_like(rays_d, 1e-9), rays_d)
+    inv = 1.0 / safe_d
+    t0 = (-bound - rays_o) * inv
+    t1 = (bound - rays_o) * inv
+    t_near = torch.minimum(t0, t1).amax(dim=-1)
+    t_far = torch.maximum(t0, t1).amin(dim=-1)
+    return t_near, t_far
+
+
+def march_rays(rays_o, rays_d, bound: float = 2.0, near: float = 0.1, max_steps: int = 1024,
+               occupancy: OccupancyGrid | None = None, jitter: bool = False,
+               generator: torch.Generator | None = None) -> dict:
+    """Sample rays (N, 3)/(N, 3): returns ray (M,) ray index, step (M,) step index, t (M,), points (M, 3),
+    dt (float) and num_steps (int, the width of the per-ray step axis)."""
+    n = rays_o.shape[0]
+    dev = rays_o.device
+    dt = 2.0 * math.sqrt(3.0) * bound / max_steps
+    t_in, t_out = ray_aabb(rays_o, rays_d, bound)
+    t_in = t_in.clamp_min(near)
+    hit = t_out > t_in
+    span = torch.where(hit, t_out - t_in, torch.zeros_like(t_in))
+    num_steps = int(min(max_steps, math.ceil(float(span.max()) / dt) + 1)) if n else 0
+    num_steps = max(num_steps, 1)
+    if jitter:
+        offset = torch.rand(n, generator=generator, device=dev)
+    else:
+        offset = torch.full((n,), 0.5, device=dev)
+    k = torch.arange(num_steps, device=dev, dtype=rays_o.dtype)
+    t = t_in[:, None] + (k[None, :] + offset[:, None]) * dt  # (N, S)
+    valid = hit[:, None] & (t < t_out[:, None])
+    ray, step = torch.nonzero(valid, as_tuple=True)
+    t = t[ray, step]
+    points = rays_o[ray] + t[:, None] * rays_d[ray]
+    if occupancy is not None and ray.numel():
+        keep = occupancy.lookup(points)
+        ray, step, t, points = ray[keep], step[keep], t[keep], points[keep]
+    return {"ray": ray, "step": step, "t": t, "points": points, "dt": dt, "num_steps": num_steps}
+
+
+def composite(density, colour, samples: dict, num_rays: int, background=None) -> dict:
+    """Volume-render marched samples: density (M,), colour (M, 3) -> rgb (N, 3), opacity (N,), depth (N,).
+
+    ``background`` is (3,) or (N, 3) in [0, 1], or None for black.
+    """
+    ray, step, t, dt = samples["ray"], samples["step"], samples["t"], samples["dt"]
+    s = samples["num_steps"]
+    tau = density * dt
+    # Dense (N, S) layout so the exclusive cumulative sum runs per ray; empty slots hold zero optical depth.
+    dense = torch.zeros(num_rays, s, device=tau.device, dtype=tau.dtype).index_put((ray, step), tau)
+    excl = torch.cumsum(dense, dim=1) - dense
+    trans = torch.exp(-excl[ray, step])
+    w = (1.0 - torch.exp(-tau)) * trans  # (M,)
+    opacity = torch.zeros(num_rays, device=tau.device, dtype=tau.dtype).index_add(0, ray, w)
+    depth = torch.zeros(num_rays, device=tau.device, dtype=tau.dtype).index_add(0, ray, w * t)
+    rgb = torch.zeros(num_rays, 3, device=tau.device, dtype=colour.dtype).index_add(0, ray, w[:, None] * colour)
+    if background is not None:
+        bg = torch.as_tensor(background, device=rgb.device, dtype=rgb.dtype)
+        rgb = rgb + (1.0 - opacity)[:, None] * bg.expand(num_rays, 3)
+    return {"rgb": rgb, "opacity": opacity, "depth": depth, "weights": w}
+
+
+def render_rays(field_fn: FieldFn, rays_o, rays_d, bound: float = 2.0, near: float = 0.1,
+                max_steps: int = 1024, occupancy: OccupancyGrid | None = None, jitter: bool = False,
+                generator: torch.Generator | None = None, background=None,
+                max_samples_per_chunk: int = 2**22) -> dict:
+    """March and composite rays (N, 3)/(N, 3) through ``field_fn(points (M, 3)) -> (density (M,), colour (M, 3))``.
+
+    Rays are processed in chunks so a chunk's dense (rays, steps) layout stays under
+    ``max_samples_per_chunk`` entries. Returns rgb (N, 3), opacity (N,), depth (N,), samples (int).
+    """
+    n = rays_o.shape[0]
+    chunk = max(1, max_samples_per_chunk // max_steps)
+    outs = []
+    total = 0
+    for start in range(0, n, chunk):
+        o, d = rays_o[start:start + chunk], rays_d[start:start + chunk]
+        bg = background
+        if bg is not None and torch.as_tensor(bg).dim() == 2:
+            bg = bg[start:start + chunk]
+        smp = march_rays(o, d, bound, near, max_steps, occupancy, jitter, generator)
+        total += int(smp["ray"].numel())
+        if smp["ray"].numel():
+            dens, col = field_fn(smp["points"])
+        else:
+            dens = torch.zeros(0, device=o.device)
+            col = torch.zeros(0, 3, device=o.device)
+        outs.append(composite(dens, col, smp, o.shape[0], bg))
+    if len(outs) == 1:
+        out = {k: outs[0][k] for k in ("rgb", "opacity", "depth")}
+    else:
+        out = {k: torch.cat([x[k] for x in outs]) for k in ("rgb", "opacity", "depth")}
+    out["samples"] = total
+    return out
+
+
+def camera_rays(camera, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """dwg.runtime.cameras.Camera -> float32 origins and unit directions, each (H * W, 3), row-major pixels."""
+    o, d = camera.rays()
+    o = torch.as_tensor(o.reshape(-1, 3), dtype=torch.float32, device=device)
+    d = torch.as_tensor(d.reshape(-1, 3), dtype=torch.float32, device=device)
+    return o, d
+
+
+def render_camera(field_fn: FieldFn, camera, device=None, **kwargs) -> dict:
+    """Render a whole image: rgb (H, W, 3), opacity (H, W), depth (H, W) (kwargs go to render_rays)."""
+    o, d = camera_rays(camera, device)
+    out = render_rays(field_fn, o, d, **kwargs)
+    h, w = camera.height, camera.width
+    return {"rgb": out["rgb"].reshape(h, w, 3), "opacity": out["opacity"].reshape(h, w),
+            "depth": out["depth"].reshape(h, w), "samples": out["samples"]}
