@@ -1,0 +1,194 @@
+"""The .usdz avatar format: exact round trip, clean under usd-core's validators, refuses bad files."""
+import dataclasses
+import os
+import zipfile
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from dwg.runtime.skeleton import SMPLX_JOINT_NAMES, SMPLX_PARENTS
+from dwg.usd import AssetError, AvatarAsset, PartMesh, read_avatar, validate_package, write_avatar
+
+
+def _quats(rng, n):
+    q = rng.normal(size=(n, 4)).astype(np.float32)
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def _weights(rng, n, k):
+    idx = np.stack([rng.choice(55, k, replace=False) for _ in range(n)]).astype(np.int32)
+    w = rng.random((n, k)).astype(np.float32)
+    return idx, (w / w.sum(1, keepdims=True)).astype(np.float32)
+
+
+def make_asset(seed=0, n=50, sh_degree=1):
+    """A small random but well-formed avatar (no torch: the graphs are opaque bytes here)."""
+    rng = np.random.default_rng(seed)
+    J, E, C = 55, 3, (sh_degree + 1) ** 2
+    rest = rng.normal(size=(J, 3)).astype(np.float32)
+    bind = np.tile(np.eye(4), (J, 1, 1))
+    bind[:, :3, 3] = rest
+    parts = []
+    for name, nv in (("LeftHand", 6), ("Face", 5)):
+        pts = rng.normal(size=(nv, 3)).astype(np.float32)
+        faces = np.array([[0, 1, 2], [1, 2, 3], [2, 3, 4]], np.int32)
+        pi, pw = _weights(rng, nv, 4)
+        off = np.zeros((E, nv, 3), np.float32)
+        if name == "Face":
+            off[0, 1:3] = rng.normal(size=(2, 3))
+            off[2] = rng.normal(size=(nv, 3))
+        parts.append(PartMesh(name, pts, faces, pi, pw, off))
+    m = 12
+    tri = rng.integers(0, 6, m).astype(np.int32)
+    bary = rng.dirichlet([1, 1, 1], m).astype(np.float32)
+    a = AvatarAsset(
+        joint_names=SMPLX_JOINT_NAMES, parents=SMPLX_PARENTS.astype(np.int32), rest_joints=rest,
+        bind_transforms=bind, keypoints=rng.normal(size=(7, 3)).astype(np.float32),
+        keypoint_joint_indices=_weights(rng, 7, 8)[0], keypoint_joint_weights=_weights(rng, 7, 8)[1],
+        free_positions=rng.normal(size=(n, 3)).astype(np.float32), free_orientations=_quats(rng, n),
+        free_scales=rng.random((n, 3)).astype(np.float32), free_opacities=rng.random(n).astype(np.float32),
+        free_sh=rng.normal(size=(n, C, 3)).astype(np.float32),
+        free_joint_indices=_weights(rng, n, 8)[0], free_joint_weights=_weights(rng, n, 8)[1],
+        bound_positions=np.zeros((m, 3), np.float32), bound_orientations=_quats(rng, m),
+        bound_scales=rng.random((m, 3)).astype(np.float32), bound_opacities=np.ones(m, np.float32),
+        bound_sh=rng.normal(size=(m, C, 3)).astype(np.float32), bound_triangles=tri, bound_barycentrics=bary,
+        parts=tuple(parts), expression_names=("expr000", "expr001", "expr002"),
+        graphs={"skinning": b"\x08\x09graph-a", "nrdeform": b"graph-b"}, sh_degree=sh_degree,
+        prompt="a knight in armour", body_model="freebody", body_model_is_free=True,
+        body_source="free body, from Anny/MakeHuman CC0", betas=rng.normal(size=10).astype(np.float32),
+    )
+    pts, faces = a.part_triangles()
+    a.bound_positions = np.einsum("mk,mkc->mc", bary, pts[faces[tri]]).astype(np.float32)
+    return a
+
+
+def assert_same(a, b):
+    for f in dataclasses.fields(AvatarAsset):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if f.name == "parts":
+            assert len(x) == len(y)
+            for p, q in zip(x, y):
+                for g in dataclasses.fields(PartMesh):
+                    u, v = getattr(p, g.name), getattr(q, g.name)
+                    assert np.array_equal(u, v) if isinstance(u, np.ndarray) else u == v, g.name
+        elif isinstance(x, np.ndarray):
+            assert x.shape == y.shape and np.array_equal(x, y), f.name
+        elif isinstance(x, dict):
+            assert {k: bytes(v) for k, v in x.items()} == y, f.name
+        else:
+            assert tuple(x) == tuple(y) if isinstance(x, tuple) else x == y, f.name
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    path = tmp_path_factory.mktemp("asset") / "a.usdz"
+    asset = make_asset()
+    write_avatar(asset, path)
+    return asset, path
+
+
+def test_round_trip_is_exact(written):
+    asset, path = written
+    assert_same(asset, read_avatar(path))
+
+
+def test_usd_validators_report_only_the_onnx_extension_note(written):
+    _, path = written
+    errors = validate_package(path)
+    assert len(errors) == 2  # one per packed graph
+    for name, msg in errors:
+        assert name == "UnsupportedFileExtensionInPackage" and ".onnx" in msg and "'onnx'" in msg
+
+
+def test_package_layout_and_stage_metadata(written):
+    from pxr import Usd, UsdGeom, UsdSkel, UsdVol
+    _, path = written
+    names = zipfile.ZipFile(path).namelist()
+    assert names == ["avatar.usdc", "graphs/skinning.onnx", "graphs/nrdeform.onnx"]
+    stage = Usd.Stage.Open(str(path))
+    assert UsdGeom.GetStageUpAxis(stage) == "Y" and UsdGeom.GetStageMetersPerUnit(stage) == 1.0
+    assert stage.GetDefaultPrim().IsA(UsdSkel.Root)
+    assert stage.GetPrimAtPath("/Avatar/FreeGaussians").IsA(UsdVol.ParticleField3DGaussianSplat)
+    assert stage.GetPrimAtPath("/Avatar/FreeGaussians").HasAPI(UsdSkel.BindingAPI)
+    assert stage.GetPrimAtPath("/Avatar/Skeleton").IsA(UsdSkel.Skeleton)
+    # Sparse blend shapes: only the two expressions that move the face are authored.
+    face = UsdSkel.BindingAPI(stage.GetPrimAtPath("/Avatar/Parts/Face"))
+    assert list(face.GetBlendShapesAttr().Get()) == ["expr000", "expr002"]
+    # UsdSkel itself computes the same skinning transforms we store (rest = bind here).
+    query = UsdSkel.Cache().GetSkelQuery(UsdSkel.Skeleton(stage.GetPrimAtPath("/Avatar/Skeleton")))
+    xf = np.array(query.ComputeJointWorldTransforms(UsdGeom.XformCache(), atRest=True))  # row-vector matrices
+    assert np.allclose(xf[:, 3, :3], read_avatar(path).rest_joints, atol=1e-5)
+
+
+def test_write_is_atomic_and_refuses_unwritable_paths(tmp_path):
+    asset = make_asset()
+    with pytest.raises(AssetError, match="not writable"):
+        write_avatar(asset, tmp_path / "missing" / "a.usdz")
+    bad = make_asset()
+    bad.free_positions = bad.free_positions.copy()
+    bad.free_positions[3, 1] = np.nan
+    with pytest.raises(AssetError, match="free_positions"):
+        write_avatar(bad, tmp_path / "a.usdz")
+    assert os.listdir(tmp_path) == []
+
+
+def test_version_and_outside_paths_are_refused(tmp_path, written):
+    _, path = written
+    from pxr import Sdf, Usd
+    for edit, match in ((lambda rp: rp.GetAttribute("dwg:formatVersion").Set(99), "formatVersion"),
+                        (lambda rp: rp.GetAttribute("dwg:graphs:skinning").Set(Sdf.AssetPath("../evil.onnx")),
+                         "outside the package"),
+                        (lambda rp: rp.GetAttribute("dwg:graphs:skinning").Set(Sdf.AssetPath("/etc/passwd")),
+                         "outside the package")):
+        d = tmp_path / f"case{len(os.listdir(tmp_path))}"
+        d.mkdir()
+        with zipfile.ZipFile(path) as zf:
+            zf.extractall(d)
+        stage = Usd.Stage.Open(str(d / "avatar.usdc"))
+        edit(stage.GetPrimAtPath("/Avatar"))
+        stage.GetRootLayer().Save()
+        out = d / "edited.usdz"
+        w = Sdf.ZipFileWriter.CreateNew(str(out))
+        for n in ("avatar.usdc", "graphs/skinning.onnx", "graphs/nrdeform.onnx"):
+            w.AddFile(str(d / n), n)
+        w.Save()
+        with pytest.raises(AssetError, match=match):
+            read_avatar(out)
+
+
+def test_truncated_and_foreign_files_are_refused(tmp_path, written):
+    _, path = written
+    data = path.read_bytes()
+    cases = {"trunc.usdz": data[: len(data) // 2], "empty.usdz": b"", "text.usdz": b"hello world\n" * 10}
+    for name, blob in cases.items():
+        (tmp_path / name).write_bytes(blob)
+        with pytest.raises(AssetError, match=name):
+            read_avatar(tmp_path / name)
+    with pytest.raises(AssetError, match="does not exist"):
+        read_avatar(tmp_path / "nope.usdz")
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.data())
+def test_fuzz_reader_never_crashes(tmp_path, written, data):
+    """Byte flips, truncations and splices give either a valid asset or an AssetError."""
+    _, path = written
+    blob = bytearray(path.read_bytes())
+    kind = data.draw(st.sampled_from(["flip", "truncate", "splice"]))
+    if kind == "flip":
+        for _ in range(data.draw(st.integers(1, 8))):
+            i = data.draw(st.integers(0, len(blob) - 1))
+            blob[i] ^= data.draw(st.integers(1, 255))
+    elif kind == "truncate":
+        blob = blob[: data.draw(st.integers(0, len(blob) - 1))]
+    else:
+        i = data.draw(st.integers(0, len(blob) - 1))
+        blob[i:i] = data.draw(st.binary(min_size=1, max_size=64))
+    p = tmp_path / "fuzz.usdz"
+    p.write_bytes(bytes(blob))
+    try:
+        read_avatar(p)
+    except AssetError as e:
+        assert "fuzz.usdz" in str(e) and "\n" not in str(e)
