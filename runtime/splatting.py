@@ -1,0 +1,458 @@
+"""3D Gaussian splatting on the CPU (numpy + numba): the runtime twin of ``dwg.train.render.rasterize``.
+
+Conventions and constants (REFERENCE 6; the Inria rasterizer the paper's authors trained with):
+
+- ``means`` (N, 3) world positions; ``quats`` (N, 4) wxyz, normalised here; ``scales`` (N, 3)
+  linear standard deviations; ``opacities`` (N,) in [0, 1]; ``colors`` (N, 3) RGB, or (N, K, 3)
+  spherical-harmonic coefficients (DC first, K = (d + 1)^2, Inria's basis order) evaluated along
+  the unit direction from the camera centre to the mean, colour = max(0, 0.5 + SH).
+- ``viewmat`` (4, 4) world -> camera, OpenCV axes (x right, y down, z forward); ``K`` (3, 3).
+  Pixel (row i, column j) is evaluated at its centre (j + 0.5, i + 0.5); the mean projects to
+  (fx x / z + cx, fy y / z + cy).
+- 3D covariance R S S^T R^T; 2D covariance J W Sigma W^T J^T + 0.3 I, with the EWA Jacobian
+  evaluated at x/z, y/z clamped to +-1.3 tan(fov/2) (tan(fovx/2) = W / (2 fx)). Gaussians with
+  camera z <= 0.2 or a singular 2D covariance are culled (radius 0).
+- Screen radius ceil(3 sqrt(lambda_max)) with lambda_max = mid + sqrt(max(0.1, mid^2 - det))
+  (Inria's guard); a Gaussian is binned into every 16x16 tile that Inria's ``getRect`` gives for
+  that radius, and inside a tile it is evaluated at every pixel (so binning is part of the image).
+- alpha = min(0.99, o exp(-0.5 d^T Sigma'^-1 d)); splats with alpha < 1/255 are skipped; front to
+  back in camera-z order (stable: ties keep input order); a pixel stops before the splat that would
+  take its transmittance T below 1e-4.
+- RGB = sum c_i a_i T_i + T_final * background; A = 1 - T_final; depth = sum z_i a_i T_i (the
+  alpha-weighted camera z, not normalised: divide by A for the expected depth).
+
+``splat_reference`` is the readable vectorised-numpy oracle; ``splat`` is the fast path: projection
+vectorised in numpy, one stable depth sort per frame, tile binning and per-tile compositing in
+numba (parallel over tiles, per-pixel early stop, JIT cached on disk).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+TILE = 16
+BLUR = 0.3
+NEAR = 0.2
+ALPHA_MAX = 0.99
+ALPHA_MIN = 1.0 / 255.0
+T_MIN = 1e-4
+FOV_CLAMP = 1.3
+
+SH_C0 = 0.28209479177387814
+SH_C1 = 0.4886025119029199
+SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
+         0.5462742152960396)
+SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
+         -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
+
+
+class SplatInputError(ValueError):
+    """A splatting argument is malformed (the message names the argument and the fix)."""
+
+
+@dataclass
+class Projected:
+    """Per-Gaussian screen-space quantities (float64), culled ones have ``radii == 0``.
+
+    means2d (N, 2) pixel coordinates (u, v); conics (N, 3) upper triangle (a, b, c) of the inverse
+    2D covariance; cov2d (N, 3) the 2D covariance (xx, xy, yy) including the blur; depths (N,)
+    camera z; radii (N,) int32 screen radius in pixels; colors (N, 3) RGB after SH evaluation.
+    """
+
+    means2d: np.ndarray
+    conics: np.ndarray
+    cov2d: np.ndarray
+    depths: np.ndarray
+    radii: np.ndarray
+    colors: np.ndarray
+
+
+def _as_finite(name: str, x, shape_desc: str, ndim: int | tuple[int, ...]) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    ndims = (ndim,) if isinstance(ndim, int) else ndim
+    if a.ndim not in ndims:
+        raise SplatInputError(f"splat: {name} must have shape {shape_desc}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise SplatInputError(f"splat: {name} contains NaN or inf; remove or fix those Gaussians")
+    return a
+
+
+def check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, height,
+                 background=None, sh_degree=None):
+    """Validate and convert the splatting arguments to float64 arrays.
+
+    Returns (means, quats, scales, opacities, colors, viewmat, K, width, height, background,
+    sh_degree) with sh_degree None for RGB colours. Raises SplatInputError naming the argument.
+    """
+    means = _as_finite("means", means, "(N, 3)", 2)
+    n = means.shape[0]
+    if means.shape[1] != 3:
+        raise SplatInputError(f"splat: means must have shape (N, 3), got {means.shape}")
+    quats = _as_finite("quats", quats, "(N, 4) wxyz", 2)
+    if quats.shape != (n, 4):
+        raise SplatInputError(f"splat: quats must have shape ({n}, 4) wxyz, got {quats.shape}")
+    scales = _as_finite("scales", scales, "(N, 3) linear", 2)
+    if scales.shape != (n, 3):
+        raise SplatInputError(f"splat: scales must have shape ({n}, 3) (linear, not log), got {scales.shape}")
+    opacities = _as_finite("opacities", opacities, "(N,)", 1)
+    if opacities.shape != (n,):
+        raise SplatInputError(f"splat: opacities must have shape ({n},), got {opacities.shape}")
+    colors = _as_finite("colors", colors, "(N, 3) RGB or (N, K, 3) SH", (2, 3))
+    if colors.shape[0] != n or colors.shape[-1] != 3:
+        raise SplatInputError(f"splat: colors must have shape ({n}, 3) or ({n}, K, 3), got {colors.shape}")
+    if colors.ndim == 3:
+        k = colors.shape[1]
+        if sh_degree is None:
+            sh_degree = int(round(np.sqrt(k))) - 1
+            if (sh_degree + 1) ** 2 != k:
+                raise SplatInputError(f"splat: colors has K={k} SH coefficients, not a square; pass sh_degree")
+        sh_degree = int(sh_degree)
+        if not 0 <= sh_degree <= 3 or (sh_degree + 1) ** 2 > k:
+            raise SplatInputError(f"splat: sh_degree={sh_degree} needs 0..3 and (d+1)^2 <= K={k}")
+    elif sh_degree is not None:
+        raise SplatInputError("splat: sh_degree given but colors is (N, 3) RGB; pass (N, K, 3) SH coefficients")
+    viewmat = _as_finite("viewmat", viewmat, "(4, 4)", 2)
+    if viewmat.shape != (4, 4):
+        raise SplatInputError(f"splat: viewmat must have shape (4, 4) world->camera, got {viewmat.shape}")
+    K = _as_finite("K", K, "(3, 3)", 2)
+    if K.shape != (3, 3):
+        raise SplatInputError(f"splat: K must have shape (3, 3), got {K.shape}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise SplatInputError(f"splat: K focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
+    width, height = int(width), int(height)
+    if width <= 0 or height <= 0:
+        raise SplatInputError(f"splat: width/height must be positive, got {width}x{height}")
+    if background is None:
+        background = np.zeros(3)
+    else:
+        background = _as_finite("background", background, "(3,)", 1)
+        if background.shape != (3,):
+            raise SplatInputError(f"splat: background must have shape (3,), got {background.shape}")
+    return means, quats, scales, opacities, colors, viewmat, K, width, height, background, sh_degree
+
+
+def eval_sh(coeffs: np.ndarray, dirs: np.ndarray, degree: int) -> np.ndarray:
+    """Real SH of ``degree`` (0..3) at unit ``dirs`` (N, 3): sum_k coeffs[:, k] Y_k, (N, 3).
+
+    Basis order and signs are Inria's (and gsplat's); ``coeffs`` (N, K, 3) with K >= (degree+1)^2.
+    """
+    out = SH_C0 * coeffs[:, 0]
+    if degree < 1:
+        return out
+    x, y, z = (dirs[:, i:i + 1] for i in range(3))
+    out = out - SH_C1 * y * coeffs[:, 1] + SH_C1 * z * coeffs[:, 2] - SH_C1 * x * coeffs[:, 3]
+    if degree < 2:
+        return out
+    xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
+    out = (out + SH_C2[0] * xy * coeffs[:, 4] + SH_C2[1] * yz * coeffs[:, 5]
+           + SH_C2[2] * (2 * zz - xx - yy) * coeffs[:, 6] + SH_C2[3] * xz * coeffs[:, 7]
+           + SH_C2[4] * (xx - yy) * coeffs[:, 8])
+    if degree < 3:
+        return out
+    return (out + SH_C3[0] * y * (3 * xx - yy) * coeffs[:, 9] + SH_C3[1] * xy * z * coeffs[:, 10]
+            + SH_C3[2] * y * (4 * zz - xx - yy) * coeffs[:, 11]
+            + SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy) * coeffs[:, 12]
+            + SH_C3[4] * x * (4 * zz - xx - yy) * coeffs[:, 13] + SH_C3[5] * z * (xx - yy) * coeffs[:, 14]
+            + SH_C3[6] * x * (xx - 3 * yy) * coeffs[:, 15])
+
+
+def quat_to_rotmat(quats: np.ndarray) -> np.ndarray:
+    """(N, 4) wxyz, any norm -> (N, 3, 3) rotation matrices (a zero quaternion gives identity)."""
+    norm = np.linalg.norm(quats, axis=1, keepdims=True)
+    q = np.where(norm > 0, quats / np.where(norm > 0, norm, 1.0), np.array([1.0, 0.0, 0.0, 0.0]))
+    w, x, y, z = q.T
+    return np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], axis=1).reshape(-1, 3, 3)
+
+
+def project_gaussians(means, quats, scales, opacities, colors, viewmat, K, width, height,
+                      sh_degree=None) -> Projected:
+    """EWA projection of checked float64 inputs (see the module docstring for the formulas)."""
+    Rw, tw = viewmat[:3, :3], viewmat[:3, 3]
+    p = means @ Rw.T + tw
+    z = p[:, 2]
+    in_front = z > NEAR
+    zs = np.where(in_front, z, 1.0)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    u = fx * p[:, 0] / zs + cx
+    v = fy * p[:, 1] / zs + cy
+    limx, limy = FOV_CLAMP * width / (2 * fx), FOV_CLAMP * height / (2 * fy)
+    tx = np.clip(p[:, 0] / zs, -limx, limx)
+    ty = np.clip(p[:, 1] / zs, -limy, limy)
+    # Rows of J W: J = [[fx/z, 0, -fx tx/z], [0, fy/z, -fy ty/z]] (tx = clamped x/z).
+    j0 = (fx / zs)[:, None] * (Rw[0][None] - tx[:, None] * Rw[2][None])
+    j1 = (fy / zs)[:, None] * (Rw[1][None] - ty[:, None] * Rw[2][None])
+    M = quat_to_rotmat(quats) * scales[:, None, :]  # R S: covariance = M M^T
+    a0 = np.einsum("ni,nij->nj", j0, M)
+    a1 = np.einsum("ni,nij->nj", j1, M)
+    cxx = np.einsum("ni,ni->n", a0, a0) + BLUR
+    cxy = np.einsum("ni,ni->n", a0, a1)
+    cyy = np.einsum("ni,ni->n", a1, a1) + BLUR
+    det = cxx * cyy - cxy * cxy
+    ok = in_front & (det > 0)
+    dets = np.where(ok, det, 1.0)
+    conics = np.stack([cyy / dets, -cxy / dets, cxx / dets], axis=1)
+    mid = 0.5 * (cxx + cyy)
+    lam = mid + np.sqrt(np.maximum(0.1, mid * mid - det))
+    radii = np.where(ok, np.ceil(3.0 * np.sqrt(lam)), 0).astype(np.int32)
+    means2d = np.stack([u, v], axis=1)
+    x0, x1, y0, y1 = tile_rects(means2d, radii, width, height)
+    radii = np.where((x1 > x0) & (y1 > y0), radii, 0).astype(np.int32)
+    if colors.ndim == 3:
+        centre = -Rw.T @ tw
+        d = means - centre
+        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        rgb = np.maximum(eval_sh(colors, d, sh_degree) + 0.5, 0.0)
+    else:
+        rgb = colors
+    return Projected(means2d, conics, np.stack([cxx, cxy, cyy], axis=1), z, radii, rgb)
+
+
+def tile_rects(means2d: np.ndarray, radii: np.ndarray, width: int, height: int):
+    """Tile ranges [x0, x1) x [y0, y1) per Gaussian, as Inria's getRect (its pixel grid is ours - 0.5)."""
+    gx, gy = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
+    r = radii.astype(np.float64)
+    px, py = means2d[:, 0] - 0.5, means2d[:, 1] - 0.5
+    x0 = np.clip(np.floor((px - r) / TILE), 0, gx).astype(np.int64)
+    x1 = np.clip(np.floor((px + r + TILE - 1) / TILE), 0, gx).astype(np.int64)
+    y0 = np.clip(np.floor((py - r) / TILE), 0, gy).astype(np.int64)
+    y1 = np.clip(np.floor((py + r + TILE - 1) / TILE), 0, gy).astype(np.int64)
+    return x0, x1, y0, y1
+
+
+def depth_order(depths: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """Indices of visible Gaussians front to back (stable: equal depths keep input order)."""
+    vis = np.flatnonzero(radii > 0)
+    return vis[np.argsort(depths[vis], kind="stable")]
+
+
+def splat_reference(means, quats, scales, opacities, colors, viewmat, K, width, height,
+                    background=None, sh_degree=None, return_depth=False):
+    """Readable vectorised-numpy splatting (the oracle for ``splat`` and the torch rasteriser).
+
+    Same arguments and result as ``splat``: float32 RGBA (H, W, 4), and depth (H, W) when asked.
+    """
+    (means, quats, scales, opacities, colors, viewmat, K, width, height, background,
+     sh_degree) = check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, height,
+                               background, sh_degree)
+    f32 = np.float32
+    proj = project_gaussians(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree)
+    order = depth_order(proj.depths, proj.radii)
+    x0, x1, y0, y1 = (r[order] for r in tile_rects(proj.means2d, proj.radii, width, height))
+    mean2d = proj.means2d[order].astype(f32)
+    conic = proj.conics[order].astype(f32)
+    opac = opacities[order].astype(f32)
+    rgb = proj.colors[order].astype(f32)
+    z = proj.depths[order].astype(f32)
+    bg = background.astype(f32)
+
+    image = np.zeros((height, width, 4), f32)
+    depth = np.zeros((height, width), f32)
+    for ty in range((height + TILE - 1) // TILE):
+        for tx in range((width + TILE - 1) // TILE):
+            i0, j0 = ty * TILE, tx * TILE
+            i1, j1 = min(i0 + TILE, height), min(j0 + TILE, width)
+            ii, jj = np.meshgrid(np.arange(i0, i1), np.arange(j0, j1), indexing="ij")
+            pix = np.stack([jj.ravel() + f32(0.5), ii.ravel() + f32(0.5)], axis=1).astype(f32)
+            ids = np.flatnonzero((x0 <= tx) & (tx < x1) & (y0 <= ty) & (ty < y1))  # keeps depth order
+            if ids.size == 0:
+                image[i0:i1, j0:j1, :3] = bg
+                continue
+            d = mean2d[ids][None] - pix[:, None]  # (P, L, 2)
+            a, b, c = conic[ids, 0], conic[ids, 1], conic[ids, 2]
+            power = f32(-0.5) * (a * d[..., 0] ** 2 + c * d[..., 1] ** 2) - b * d[..., 0] * d[..., 1]
+            alpha = np.minimum(f32(ALPHA_MAX), opac[ids] * np.exp(power))
+            alpha[(power > 0) | (alpha < f32(ALPHA_MIN))] = 0  # skipped splats leave T unchanged
+            t_after = np.cumprod(f32(1) - alpha, axis=1)
+            # T is non-increasing, so "stop before the splat that takes T below 1e-4" keeps a prefix.
+            keep = t_after >= f32(T_MIN)
+            t_before = np.concatenate([np.ones_like(t_after[:, :1]), t_after[:, :-1]], axis=1)
+            w = np.where(keep, alpha * t_before, f32(0))
+            t_final = np.where(keep, t_after, f32(1)).min(axis=1)
+            out = w @ rgb[ids] + t_final[:, None] * bg
+            shape = (i1 - i0, j1 - j0)
+            image[i0:i1, j0:j1, :3] = out.reshape(*shape, 3)
+            image[i0:i1, j0:j1, 3] = (f32(1) - t_final).reshape(shape)
+            depth[i0:i1, j0:j1] = (w @ z[ids]).reshape(shape)
+    return (image, depth) if return_depth else image
+
+
+# ---------------------------------------------------------------------------------------------
+# Fast path: numpy projection, one depth sort, numba binning and per-tile compositing.
+# ---------------------------------------------------------------------------------------------
+import numba  # noqa: E402  (kept next to the kernels it serves)
+
+_F0_5 = np.float32(0.5)
+_F1 = np.float32(1.0)
+_FM0_5 = np.float32(-0.5)
+_ALPHA_MAX = np.float32(ALPHA_MAX)
+_ALPHA_MIN = np.float32(ALPHA_MIN)
+_T_MIN = np.float32(T_MIN)
+# Columns of the per-splat parameter rows handed to the kernel (front-to-back order).
+_U, _V, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _EX, _EY = range(12)
+
+
+@dataclass
+class Prepared:
+    """Projected splats in front-to-back order, ready for binning.
+
+    params (M, 12) float32 rows (u, v, conic a b c, opacity, r g b, z, x/y half-extent of the
+    alpha >= 1/255 ellipse); rects (4, M) int64 tile ranges x0 x1 y0 y1; radii (N,) int32 for all
+    input Gaussians; background (3,) float32.
+    """
+
+    params: np.ndarray
+    rects: np.ndarray
+    radii: np.ndarray
+    background: np.ndarray
+    width: int
+    height: int
+
+
+def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, height,
+                   background=None, sh_degree=None) -> Prepared:
+    """Stage 1 of ``splat``: check, project (vectorised numpy) and depth-sort once per frame."""
+    (means, quats, scales, opacities, colors, viewmat, K, width, height, background,
+     sh_degree) = check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, height,
+                               background, sh_degree)
+    proj = project_gaussians(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree)
+    op32 = opacities.astype(np.float32)
+    # A splat whose peak alpha (its opacity) is under 1/255 is skipped at every pixel: drop it here.
+    live = np.where(op32 >= _ALPHA_MIN, proj.radii, 0)
+    order = depth_order(proj.depths, live)
+    rects = np.stack(tile_rects(proj.means2d[order], proj.radii[order], width, height))
+    # Outside this ellipse o exp(power) < 1/255; the margin keeps rounding from dropping a pixel.
+    reach = 2.0 * (np.log(255.0 * np.maximum(opacities[order], ALPHA_MIN)) + 1e-3)
+    params = np.empty((order.size, 12), np.float32)
+    params[:, _U:_V + 1] = proj.means2d[order]
+    params[:, _CA:_CC + 1] = proj.conics[order]
+    params[:, _OP] = op32[order]
+    params[:, _R:_B + 1] = proj.colors[order]
+    params[:, _Z] = proj.depths[order]
+    params[:, _EX] = np.sqrt(reach * proj.cov2d[order, 0]) * (1 + 1e-4) + 1e-3
+    params[:, _EY] = np.sqrt(reach * proj.cov2d[order, 2]) * (1 + 1e-4) + 1e-3
+    return Prepared(params, rects, proj.radii, background.astype(np.float32), width, height)
+
+
+@numba.njit(cache=True)
+def _bin_tiles(rects, grid_x, n_tiles):
+    """Per-tile lists of splat rows, concatenated; each list keeps the input (depth) order."""
+    x0, x1, y0, y1 = rects[0], rects[1], rects[2], rects[3]
+    n = x0.size
+    offsets = np.zeros(n_tiles + 1, np.int64)
+    for k in range(n):
+        for ty in range(y0[k], y1[k]):
+            for tx in range(x0[k], x1[k]):
+                offsets[ty * grid_x + tx + 1] += 1
+    for t in range(n_tiles):
+        offsets[t + 1] += offsets[t]
+    cursor = offsets[:-1].copy()
+    ids = np.empty(offsets[n_tiles], np.int32)
+    for k in range(n):
+        for ty in range(y0[k], y1[k]):
+            for tx in range(x0[k], x1[k]):
+                t = ty * grid_x + tx
+                ids[cursor[t]] = k
+                cursor[t] += 1
+    return offsets, ids
+
+
+def bin_splats(prep: Prepared):
+    """Stage 2 of ``splat``: (offsets (T+1,), ids (P,)) tile lists in front-to-back order."""
+    gx = (prep.width + TILE - 1) // TILE
+    gy = (prep.height + TILE - 1) // TILE
+    return _bin_tiles(prep.rects, gx, gx * gy)
+
+
+@numba.njit(parallel=True, cache=True)
+def _composite_tiles(offsets, ids, params, tiles, grid_x, width, height, background, image, depth):
+    for q in numba.prange(tiles.size):
+        t = tiles[q]
+        i0 = (t // grid_x) * TILE
+        j0 = (t % grid_x) * TILE
+        i1 = min(i0 + TILE, height)
+        j1 = min(j0 + TILE, width)
+        trans = np.ones(TILE * TILE, np.float32)
+        acc = np.zeros((TILE * TILE, 4), np.float32)  # r, g, b, depth
+        done = np.zeros(TILE * TILE, np.bool_)
+        active = (i1 - i0) * (j1 - j0)
+        for s in range(offsets[t], offsets[t + 1]):
+            g = params[ids[s]]
+            u, v = g[_U], g[_V]
+            # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, within the tile.
+            ra = max(i0, int(np.ceil(v - g[_EY] - 0.5)))
+            rb = min(i1 - 1, int(np.floor(v + g[_EY] - 0.5)))
+            ca = max(j0, int(np.ceil(u - g[_EX] - 0.5)))
+            cb = min(j1 - 1, int(np.floor(u + g[_EX] - 0.5)))
+            for i in range(ra, rb + 1):
+                dy = v - (np.float32(i) + _F0_5)
+                row = (i - i0) * TILE - j0
+                for j in range(ca, cb + 1):
+                    p = row + j
+                    if done[p]:
+                        continue
+                    dx = u - (np.float32(j) + _F0_5)
+                    power = _FM0_5 * (g[_CA] * dx * dx + g[_CC] * dy * dy) - g[_CB] * dx * dy
+                    if power > 0:
+                        continue
+                    alpha = min(_ALPHA_MAX, g[_OP] * np.exp(power))
+                    if alpha < _ALPHA_MIN:
+                        continue
+                    t_next = trans[p] * (_F1 - alpha)
+                    if t_next < _T_MIN:
+                        done[p] = True
+                        active -= 1
+                        continue
+                    w = alpha * trans[p]
+                    acc[p, 0] += g[_R] * w
+                    acc[p, 1] += g[_G] * w
+                    acc[p, 2] += g[_B] * w
+                    acc[p, 3] += g[_Z] * w
+                    trans[p] = t_next
+            if active == 0:
+                break
+        for i in range(i0, i1):
+            for j in range(j0, j1):
+                p = (i - i0) * TILE + (j - j0)
+                for c in range(3):
+                    image[i, j, c] = acc[p, c] + trans[p] * background[c]
+                image[i, j, 3] = _F1 - trans[p]
+                depth[i, j] = acc[p, 3]
+
+
+def composite_splats(prep: Prepared, offsets, ids, chunk: int = 2):
+    """Stage 3 of ``splat``: (rgba (H, W, 4), depth (H, W)) float32."""
+    gx = (prep.width + TILE - 1) // TILE
+    image = np.zeros((prep.height, prep.width, 4), np.float32)
+    image[..., :3] = prep.background
+    depth = np.zeros((prep.height, prep.width), np.float32)
+    counts = np.diff(offsets)
+    # Heaviest tiles first, handed out in small chunks, so both cores stay busy on a body.
+    tiles = np.flatnonzero(counts)[np.argsort(-counts[counts > 0], kind="stable")].astype(np.int64)
+    old = numba.set_parallel_chunksize(chunk)
+    try:
+        _composite_tiles(offsets, ids, prep.params, tiles, gx, prep.width, prep.height,
+                         prep.background, image, depth)
+    finally:
+        numba.set_parallel_chunksize(old)
+    return image, depth
+
+
+def splat(means, quats, scales, opacities, colors, viewmat, K, width, height,
+          background=None, sh_degree=None, return_depth=False):
+    """Render 3D Gaussians on the CPU (conventions and constants in the module docstring).
+
+    means (N, 3), quats (N, 4) wxyz, scales (N, 3) linear, opacities (N,), colors (N, 3) RGB or
+    (N, K, 3) SH with ``sh_degree`` (default: from K), viewmat (4, 4) world->camera OpenCV,
+    K (3, 3), background (3,) (default black). Returns float32 RGBA (H, W, 4), plus the
+    alpha-weighted depth (H, W) when ``return_depth``. Raises SplatInputError on bad input.
+    """
+    prep = prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, height,
+                          background, sh_degree)
+    offsets, ids = bin_splats(prep)
+    image, depth = composite_splats(prep, offsets, ids)
+    return (image, depth) if return_depth else image
