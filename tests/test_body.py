@@ -1,0 +1,279 @@
+"""Our SMPL-X layer against the smplx package (dev-only oracle), its kinematics, parts and loader."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from bodyfixture import FLAME_RANGE, PART_RANGES, write_part_files, write_synthetic_body
+from dwg.runtime import skeleton
+from dwg.train.body import BodyModelError, load_body_model, skin_points
+from dwg.train.body.loader import DATA_DIR
+from dwg.train.body.model import batch_rodrigues, dynamic_contour_bins, neck_chain
+
+smplx = pytest.importorskip("smplx")  # dev extra; `make test` installs it
+
+FREEBODY = DATA_DIR / "freebody.npz"
+needs_freebody = pytest.mark.skipif(not FREEBODY.is_file(), reason=f"{FREEBODY} not built yet")
+
+POSE_SIZES = dict(global_orient=3, body_pose=63, jaw_pose=3, leye_pose=3, reye_pose=3,
+                  left_hand_pose=45, right_hand_pose=45, transl=3)
+
+
+def random_params(B, num_betas, num_expression, dtype, seed=0, scale=0.5):
+    g = torch.Generator().manual_seed(seed)
+    p = {k: scale * torch.randn(B, n, generator=g, dtype=dtype) for k, n in POSE_SIZES.items()}
+    p["betas"] = torch.randn(B, num_betas, generator=g, dtype=dtype)
+    p["expression"] = torch.randn(B, num_expression, generator=g, dtype=dtype)
+    return p
+
+
+def oracle(path, num_betas, num_expression, dtype):
+    return smplx.SMPLX(str(path), use_pca=False, flat_hand_mean=True, use_face_contour=True,
+                       num_betas=num_betas, num_expression_coeffs=num_expression, dtype=dtype)
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    return write_synthetic_body(tmp_path_factory.mktemp("synthetic") / "SMPLX_NEUTRAL.npz", seed=1)
+
+
+def check_parity(path, num_betas, num_expression, dtype, atol, B=3):
+    ours = load_body_model(path, num_betas=num_betas, num_expression=num_expression, dtype=dtype)
+    ref = oracle(path, num_betas, num_expression, dtype)
+    assert (ours.num_betas, ours.num_expression) == (ref.num_betas, ref.num_expression_coeffs)
+    params = random_params(B, ours.num_betas, ours.num_expression, dtype)
+    out = ours(**params)
+    with torch.no_grad():
+        want = ref(**params)
+    assert out.vertices.shape == (B, ours.num_vertices, 3) and out.joints.shape == (B, 144, 3)
+    torch.testing.assert_close(out.vertices, want.vertices, atol=atol, rtol=0)
+    torch.testing.assert_close(out.joints, want.joints, atol=atol, rtol=0)
+    return ours, params
+
+
+def test_parity_with_smplx_synthetic_400_columns(synthetic):
+    for dtype, atol in ((torch.float32, 1e-5), (torch.float64, 1e-6)):
+        model, params = check_parity(synthetic, 300, 100, dtype, atol)
+    # The random poses must reach several rows of the dynamic contour table, or the contour
+    # parity above would prove little.
+    rot = batch_rodrigues(torch.cat([params[k].reshape(3, -1, 3) for k in
+                                     ("global_orient", "body_pose")], 1))
+    assert len(set(dynamic_contour_bins(rot, neck_chain(skeleton.SMPLX_PARENTS)).tolist())) > 1
+
+
+def test_parity_with_smplx_20_column_layout(tmp_path):
+    path = write_synthetic_body(tmp_path / "SMPLX_NEUTRAL.npz", seed=2, shape_columns=20, num_vertices=9930)
+    model, _ = check_parity(path, 10, 10, torch.float32, 1e-5)
+    assert (model.num_betas, model.num_expression) == (10, 10)
+    # Asking for more than the 20-column layout holds gives what it has.
+    assert load_body_model(path, num_betas=300, num_expression=100).num_betas == 10
+
+
+def test_dynamic_contour_follows_head_turn_like_smplx(synthetic):
+    ours = load_body_model(synthetic, dtype=torch.float64)
+    ref = oracle(synthetic, 10, 10, torch.float64)
+    yaw = torch.linspace(-1.2, 1.2, 13, dtype=torch.float64)  # beyond the +-39 degree table ends
+    body_pose = torch.zeros(13, 63, dtype=torch.float64)
+    body_pose[:, 3 * 11 + 1] = yaw  # neck (joint 12 = body_pose slot 11) about y
+    params = {k: torch.zeros(13, n, dtype=torch.float64) for k, n in POSE_SIZES.items()}
+    params.update(body_pose=body_pose, betas=torch.zeros(13, 10, dtype=torch.float64),
+                  expression=torch.zeros(13, 10, dtype=torch.float64))
+    out = ours(**params)
+    with torch.no_grad():
+        want = ref(**params)
+    torch.testing.assert_close(out.joints[:, 127:], want.joints[:, 127:], atol=1e-9, rtol=0)
+    rows = dynamic_contour_bins(batch_rodrigues(torch.cat([torch.zeros(13, 1, 3, dtype=torch.float64),
+                                                           body_pose.reshape(13, 21, 3)], 1)),
+                                neck_chain(skeleton.SMPLX_PARENTS))
+    # Turning one way fills rows 1..39, the other way 40..78; both ends saturate.
+    assert rows[0] == 39 and rows[-1] == 78 and rows[6] == 0 and len(set(rows.tolist())) == 9
+
+
+@needs_freebody
+def test_parity_with_smplx_free_body():
+    check_parity(FREEBODY, 10, 10, torch.float32, 1e-5)
+
+
+def test_rodrigues_matches_matrix_exponential():
+    v = torch.randn(20, 3, dtype=torch.float64)
+    v[0] = 0
+    hat = torch.zeros(20, 3, 3, dtype=torch.float64)
+    hat[:, 0, 1], hat[:, 0, 2], hat[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    hat = hat - hat.transpose(1, 2)
+    torch.testing.assert_close(batch_rodrigues(v), torch.linalg.matrix_exp(hat), atol=1e-12, rtol=0)
+
+
+def test_gradients_batched_and_finite_difference(synthetic):
+    model = load_body_model(synthetic, dtype=torch.float64)
+    params = random_params(4, 10, 10, torch.float64, seed=3)
+    params["body_pose"][1] = 0.0  # the zero pose must have a gradient too (no NaN at |v| = 0)
+    for p in params.values():
+        p.requires_grad_(True)
+    out = model(**params)
+    (out.vertices.sum() + out.joints.sum()).backward()
+    for k, p in params.items():
+        assert torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0, k
+    # One vertex coordinate against central differences of a few pose parameters.
+    vertex, coord = 5120, 1
+    base = {k: v.detach()[1:2].clone() for k, v in params.items()}
+    eps = 1e-6
+    for name, index in (("body_pose", 3 * 15 + 2), ("body_pose", 0), ("global_orient", 1),
+                        ("left_hand_pose", 7), ("jaw_pose", 0), ("betas", 2)):
+        x = base[name].clone().requires_grad_(True)
+        grad, = torch.autograd.grad(model(**{**base, name: x}).vertices[0, vertex, coord], x)
+        plus, minus = x.detach().clone(), x.detach().clone()
+        plus[0, index] += eps
+        minus[0, index] -= eps
+        with torch.no_grad():
+            fd = (model(**{**base, name: plus}).vertices[0, vertex, coord]
+                  - model(**{**base, name: minus}).vertices[0, vertex, coord]) / (2 * eps)
+        assert abs(grad[0, index].item() - fd.item()) < 1e-7, (name, index)
+
+
+def test_transforms_map_rest_joints_and_skin_points_rotation(synthetic):
+    model = load_body_model(synthetic, dtype=torch.float64)
+    out = model(**random_params(2, 10, 10, torch.float64, seed=4))
+    rest_h = torch.cat([out.joints_rest, torch.ones_like(out.joints_rest[..., :1])], -1)
+    posed = (out.transforms @ rest_h[..., None])[..., :3, 0]
+    torch.testing.assert_close(posed, out.joints[:, :55], atol=1e-12, rtol=0)
+    assert torch.equal(out.transforms[:, :, 3], torch.tensor([0.0, 0, 0, 1], dtype=torch.float64).expand(2, 55, 4))
+    # Points bound to one joint move rigidly with it: skin_points' 3x3 rotates offsets.
+    j = 19
+    w = torch.zeros(2, 55, dtype=torch.float64)
+    w[:, j] = 1
+    d = torch.tensor([0.01, -0.02, 0.03], dtype=torch.float64)
+    pts = torch.stack([out.joints_rest[0, j], out.joints_rest[0, j] + d])
+    moved, rot = skin_points(pts, w, out.transforms)
+    torch.testing.assert_close(moved[0, 0], out.joints[0, j], atol=1e-12, rtol=0)
+    torch.testing.assert_close(moved[0, 1] - moved[0, 0], rot[0, 1] @ d, atol=1e-12, rtol=0)
+    torch.testing.assert_close(rot[0, 0] @ rot[0, 0].T, torch.eye(3, dtype=torch.float64), atol=1e-12, rtol=0)
+    # Skinning v_shaped with zero correctives is what the forward does when posedirs are zero.
+    model.posedirs.zero_()
+    out = model(**random_params(2, 10, 10, torch.float64, seed=4))
+    torch.testing.assert_close(skin_points(out.v_shaped, model.lbs_weights, out.transforms)[0],
+                               out.vertices, atol=1e-12, rtol=0)
+
+
+def test_keypoints_and_unbatched_inputs(synthetic):
+    model = load_body_model(synthetic)
+    out = model(body_pose=0.3 * torch.ones(63), betas=torch.ones(1, 4))
+    assert out.vertices.shape[0] == 1
+    for name, idx in (("body", skeleton.OPENPOSE_BODY18), ("left_hand", skeleton.OPENPOSE_LEFT_HAND21),
+                      ("right_hand", skeleton.OPENPOSE_RIGHT_HAND21), ("face", skeleton.OPENPOSE_FACE68)):
+        assert torch.equal(out.keypoints[name], out.joints[:, idx])
+    assert [v.shape[1] for v in out.keypoints.values()] == [18, 21, 21, 68]
+    with pytest.raises(ValueError, match="body_pose"):
+        model(body_pose=torch.zeros(2, 62))
+
+
+def test_parts_from_segmentation_and_flame_ids(synthetic):
+    model = load_body_model(synthetic)
+    faces = model.faces.numpy()
+    want = {"left_hand": set(range(*PART_RANGES["leftHand"])) | set(range(*PART_RANGES["leftHandIndex1"])),
+            "right_hand": set(range(*PART_RANGES["rightHand"])) | set(range(*PART_RANGES["rightHandIndex1"])),
+            "face": set(range(*FLAME_RANGE))}
+    for name, ids in want.items():
+        assert set(model.parts.vertex_ids[name].tolist()) == ids
+        inside = np.array([all(int(v) in ids for v in tri) for tri in faces])
+        assert np.array_equal(model.parts.face_ids[name], np.flatnonzero(inside))
+        assert len(model.parts.face_ids[name]) > 50
+
+
+# --- loader -----------------------------------------------------------------------------------
+
+def test_folder_layouts_env_var_and_meta(tmp_path, monkeypatch, synthetic):
+    for layout in ("models/smplx", "smplx", "."):
+        root = tmp_path / layout.replace("/", "_").replace(".", "flat")
+        (root / layout).mkdir(parents=True)
+        (root / layout / "SMPLX_NEUTRAL.npz").symlink_to(synthetic)
+        write_part_files(root)  # part files at the top of the download folder
+        model = load_body_model(root)
+        assert model.meta["name"] == "synthetic" and model.meta["is_smplx"] is False
+        assert len(model.parts.face_ids["face"]) > 0
+        monkeypatch.setenv("DWG_SMPLX_DIR", str(root))
+        assert load_body_model().meta["path"] == str(root / layout / "SMPLX_NEUTRAL.npz").replace("/./", "/")
+    # Without dwg_meta the file is what the SMPL-X site ships and reads as SMPL-X.
+    plain = write_synthetic_body(tmp_path / "plain" / "SMPLX_NEUTRAL.npz", meta=None, parts=False,
+                                 num_vertices=9930, shape_columns=20)
+    model = load_body_model(plain)
+    assert model.meta["name"] == "SMPL-X" and model.meta["is_smplx"] is True
+    assert not model.has_parts
+    with pytest.raises(BodyModelError, match="vert_segmentation.json"):
+        model.parts
+    monkeypatch.setenv("DWG_SMPLX_DIR", str(tmp_path / "nowhere"))
+    with pytest.raises(BodyModelError, match="nowhere"):
+        load_body_model()
+
+
+def test_missing_folder_lists_expected_files(tmp_path):
+    (tmp_path / "SMPLX_MALE.npz").write_bytes(b"")
+    with pytest.raises(BodyModelError) as e:
+        load_body_model(tmp_path)
+    msg = str(e.value)
+    assert "\n" not in msg
+    for needle in ("SMPLX_NEUTRAL.npz", "smplx_vert_segmentation.json", "SMPL-X__FLAME_vertex_ids.npy",
+                   "https://smpl-x.is.tue.mpg.de", "SMPLX_MALE.npz"):
+        assert needle in msg
+    with pytest.raises(BodyModelError, match="no such file"):
+        load_body_model(tmp_path / "missing.npz")
+
+
+@pytest.mark.parametrize("override, drop, match", [
+    ({"weights": np.full((9930, 54), 1 / 54, np.float32)}, (),
+     r"key 'weights' has shape \(9930, 54\), expected \(9930, 55\)"),
+    ({"posedirs": np.zeros((9930, 3, 10), np.float32)}, (), r"key 'posedirs' has shape \(9930, 3, 10\)"),
+    ({}, ("lmk_bary_coords",), "missing key.*lmk_bary_coords"),
+    ({"kintree_table": np.zeros((2, 55), np.int64)}, (), "kintree_table"),
+    ({"f": np.full((100, 3), 99999, np.int64)}, (), "key 'f' has vertex ids"),
+])
+def test_malformed_model_names_key_and_shape(tmp_path, override, drop, match):
+    path = write_synthetic_body(tmp_path / "bad.npz", parts=False, num_vertices=9930, shape_columns=20,
+                                num_faces=100, overrides=override, drop=drop)
+    with pytest.raises(BodyModelError, match=match):
+        load_body_model(path)
+
+
+def test_malformed_part_file(tmp_path, synthetic):
+    (tmp_path / "SMPLX_NEUTRAL.npz").symlink_to(synthetic)
+    write_part_files(tmp_path)
+    (tmp_path / "smplx_vert_segmentation.json").write_text(json.dumps({"leftHand": [1, 2]}))
+    with pytest.raises(BodyModelError, match="leftHandIndex1"):
+        load_body_model(tmp_path)
+
+
+# --- the free body ------------------------------------------------------------------------------
+
+@needs_freebody
+def test_free_body_rest_geometry():
+    model = load_body_model()
+    assert model.meta["is_smplx"] is False and "free body" in model.meta.get("source", "") + model.meta["name"]
+    out = model()
+    J = out.joints_rest[0]
+    name = skeleton.SMPLX_JOINT_NAMES.index
+    assert J[name("left_wrist"), 0] > 0.3 > -0.3 > J[name("right_wrist"), 0]  # body's left on +x
+    assert J[name("head"), 1] > J[name("neck"), 1] > J[name("pelvis"), 1] > J[name("left_knee"), 1]
+    kp = out.keypoints
+    assert kp["body"][0, 0, 2] > J[name("head"), 2]  # nose in front of the head joint (faces +z)
+    assert kp["left_hand"][0, :, 0].min() > 0.3 and kp["right_hand"][0, :, 0].max() < -0.3
+    face = kp["face"][0]
+    assert (face[:, 1] > J[name("neck"), 1]).all() and (face[:, 2] > J[name("head"), 2] - 0.02).all()
+    assert set(model.parts.vertex_ids) == {"left_hand", "right_hand", "face"}
+
+
+@needs_freebody
+def test_free_body_shoulder_moves_only_its_arm():
+    model = load_body_model()
+    pose = torch.zeros(1, 63)
+    pose[0, 3 * skeleton.BODY_POSE_RIGHT_SHOULDER + 2] = 0.8
+    rest, posed = model().joints[0], model(body_pose=pose).joints[0]
+    moved = (posed - rest).norm(dim=-1)
+    name = skeleton.SMPLX_JOINT_NAMES.index
+    assert moved[name("right_elbow")] > 0.05 and moved[name("right_wrist")] > 0.1
+    left_arm = [name(n) for n in ("left_shoulder", "left_elbow", "left_wrist")] + list(range(25, 40))
+    assert moved[left_arm].max() < 1e-6
+    out = model(body_pose=pose, transl=torch.tensor([[0.1, 0.2, 0.3]]))
+    rest_h = torch.cat([out.joints_rest, torch.ones_like(out.joints_rest[..., :1])], -1)
+    torch.testing.assert_close((out.transforms @ rest_h[..., None])[..., :3, 0], out.joints[:, :55],
+                               atol=1e-5, rtol=0)
