@@ -150,21 +150,49 @@ def _synthetic():
     return kp, np.asarray(mesh.vertices), np.asarray(mesh.faces)
 
 
-def test_culler_uses_embree_and_exact_distances():
+def test_embree_engine_and_exact_distances():
     _, V, F = _synthetic()
-    culler = OcclusionCuller(V, F)
-    assert culler.engine == "embree"
+    # trimesh itself picks Embree here (embreex installed), the engine our "embree" wraps directly.
+    assert isinstance(trimesh.Trimesh(V, F, process=False).ray, trimesh.ray.ray_pyembree.RayMeshIntersector)
+    culler = OcclusionCuller(V, F, engine="embree")
     # From 2 m in front, the head's front is 2 - r away (icosphere vertices lie on the sphere).
     d = culler.first_hit_distance(np.array([0.0, 1.6, 2.0]), np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]))
     assert d[0] == pytest.approx(2.0 - HEAD_R, abs=1e-5)
     assert d[1] == np.inf
     with pytest.raises(SkeletonError, match="faces"):
         OcclusionCuller(V, F + len(V))
+    with pytest.raises(SkeletonError, match="engine"):
+        OcclusionCuller(V, F, engine="optix")
 
 
-def test_front_keeps_face_back_culls_it_and_hand_behind_torso():
+def test_numba_engine_agrees_with_embree():
     kp, V, F = _synthetic()
-    culler = OcclusionCuller(V, F)
+    rng = np.random.default_rng(5)
+    numba_c, embree_c = OcclusionCuller(V, F), OcclusionCuller(V, F, engine="embree")
+    lo, hi = V.min(0) - 0.1, V.max(0) + 0.1
+    pts = np.concatenate([rng.uniform(lo, hi, (300, 3))] + list(kp.values()))
+    thr = rng.choice([0.02, 0.2], len(pts))
+    thr[:10] = np.inf
+    checked = hidden = 0
+    for _ in range(30):
+        d = rng.normal(size=3)
+        centre = np.array([0.0, 1.3, 0.0]) + rng.uniform(0.4, 2.5) * d / np.linalg.norm(d)
+        a, b = numba_c.visible(centre, pts, thr), embree_c.visible(centre, pts, thr)
+        # Exclude the knife edge (hit within 1e-4 m of the threshold), where float32 Embree may round either way.
+        dist = np.linalg.norm(pts - centre, axis=1)
+        hit = embree_c.first_hit_distance(centre, (pts - centre) / dist[:, None])
+        clear = np.abs(dist - hit - thr) > 1e-4
+        np.testing.assert_array_equal(a[clear], b[clear])
+        assert a[:10].all()
+        checked += clear.sum()
+        hidden += (~b[clear]).sum()
+    assert hidden > 0.2 * checked  # the comparison covers plenty of hidden points too
+
+
+@pytest.mark.parametrize("engine", ["numba", "embree"])
+def test_front_keeps_face_back_culls_it_and_hand_behind_torso(engine):
+    kp, V, F = _synthetic()
+    culler = OcclusionCuller(V, F, engine=engine)
     target = (0.0, 1.3, 0.0)
     front = project_keypoints(kp, spherical_camera(2.0, 0.0, 90.0, 50.0, target, 256, 256), culler)
     back = project_keypoints(kp, spherical_camera(2.0, 180.0, 90.0, 50.0, target, 256, 256), culler)
