@@ -228,10 +228,10 @@ class BodyModel(nn.Module):
         self.meta = dict(meta or {})
         self._parts = parts
         self._parts_error = parts_error
-        self._keypoint_maps = {
-            "body": skeleton.OPENPOSE_BODY18, "left_hand": skeleton.OPENPOSE_LEFT_HAND21,
-            "right_hand": skeleton.OPENPOSE_RIGHT_HAND21, "face": skeleton.OPENPOSE_FACE68,
-        }
+        self._keypoint_names = ("body", "left_hand", "right_hand", "face")
+        for name, index in zip(self._keypoint_names, (skeleton.OPENPOSE_BODY18, skeleton.OPENPOSE_LEFT_HAND21,
+                                                      skeleton.OPENPOSE_RIGHT_HAND21, skeleton.OPENPOSE_FACE68)):
+            self.register_buffer(f"openpose_{name}", torch.as_tensor(index), persistent=False)
 
     @property
     def num_vertices(self) -> int:
@@ -306,6 +306,6 @@ class BodyModel(nn.Module):
         bary = torch.cat([self.lmk_bary_coords.expand(B, -1, -1), self.dynamic_lmk_bary_coords[contour_row]], 1)
         landmarks = vertices_to_landmarks(vertices, self.faces, face_idx, bary)
         joints = torch.cat([posed_joints, vertices[:, self.extra_vertex_ids], landmarks], dim=1)
-        keypoints = {k: joints[:, torch.as_tensor(v, device=joints.device)] for k, v in self._keypoint_maps.items()}
+        keypoints = {k: joints[:, getattr(self, f"openpose_{k}")] for k in self._keypoint_names}
         return BodyOutput(vertices=vertices, joints=joints, transforms=transforms, v_shaped=v_shaped,
                           joints_rest=joints_rest, keypoints=keypoints)
