@@ -248,7 +248,7 @@ def test_malformed_part_file(tmp_path, synthetic):
 @needs_freebody
 def test_free_body_rest_geometry():
     model = load_body_model()
-    assert model.meta["is_smplx"] is False and "free body" in model.meta.get("source", "") + model.meta["name"]
+    assert model.meta["is_smplx"] is False and "free body" in (model.meta["source"] + model.meta["name"]).lower()
     out = model()
     J = out.joints_rest[0]
     name = skeleton.SMPLX_JOINT_NAMES.index
