@@ -17,14 +17,6 @@ from dwg.runtime.cameras import orbit_cameras
 from dwg.train.skeleton import OcclusionCuller, draw_openpose, project_keypoints
 
 
-def a_pose_body_pose() -> np.ndarray:
-    """(63,) A-pose (REFERENCE 5): shoulders z -/+ pi/4, hips z +/- pi/30 (left, right)."""
-    pose = np.zeros((21, 3))
-    pose[15, 2], pose[16, 2] = -np.pi / 4, np.pi / 4   # left / right shoulder
-    pose[0, 2], pose[1, 2] = np.pi / 30, -np.pi / 30   # left / right hip
-    return pose.reshape(63)
-
-
 def body_scene(body_pose: np.ndarray | None = None):
     """(keypoints {part: (n, 3)}, vertices (V, 3), faces (F, 3), label) of the free body or a stand-in."""
     try:
@@ -35,7 +27,8 @@ def body_scene(body_pose: np.ndarray | None = None):
     except Exception as err:  # the free body data not built yet: same-size synthetic stand-in
         print(f"(free body unavailable: {err.__class__.__name__}: {str(err).splitlines()[0][:100]}; synthetic mesh)")
         return synthetic_scene()
-    pose = a_pose_body_pose() if body_pose is None else body_pose
+    from dwg.train.poses import a_pose
+    pose = a_pose() if body_pose is None else body_pose
     with torch.no_grad():
         out = model(body_pose=torch.as_tensor(pose, dtype=torch.float32)[None])
     kp = {k: v[0].double().numpy() for k, v in out.keypoints.items()}
