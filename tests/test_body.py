@@ -207,6 +207,16 @@ def test_folder_layouts_env_var_and_meta(tmp_path, monkeypatch, synthetic):
         load_body_model()
 
 
+def test_meta_as_one_element_array_and_bad_meta(tmp_path):
+    meta = {"name": "x", "source": "free body, test", "is_smplx": False}
+    small = dict(parts=False, num_vertices=9930, shape_columns=20, num_faces=100, meta=None)
+    path = write_synthetic_body(tmp_path / "a.npz", overrides={"dwg_meta": np.array([json.dumps(meta)])}, **small)
+    assert load_body_model(path).meta["source"] == "free body, test"
+    path = write_synthetic_body(tmp_path / "b.npz", overrides={"dwg_meta": np.array("{not json")}, **small)
+    with pytest.raises(BodyModelError, match="dwg_meta"):
+        load_body_model(path)
+
+
 def test_missing_folder_lists_expected_files(tmp_path):
     (tmp_path / "SMPLX_MALE.npz").write_bytes(b"")
     with pytest.raises(BodyModelError) as e:

@@ -187,7 +187,9 @@ def _read_meta(model_path: Path, raw) -> dict:
     if raw is None:
         return dict(SMPLX_META, path=str(model_path))
     try:
-        meta = json.loads(str(raw.item() if raw.ndim == 0 else raw[()]))
+        if raw.size != 1:
+            raise ValueError(f"expected one string, found shape {raw.shape}")
+        meta = json.loads(str(raw.reshape(-1)[0]))  # 0-d or (1,) string array
         if not isinstance(meta, dict):
             raise ValueError("not a JSON object")
     except (ValueError, TypeError) as e:
