@@ -292,17 +292,18 @@ _FM0_5 = np.float32(-0.5)
 _ALPHA_MAX = np.float32(ALPHA_MAX)
 _ALPHA_MIN = np.float32(ALPHA_MIN)
 _T_MIN = np.float32(T_MIN)
-# Columns of the per-splat parameter rows handed to the kernel (front-to-back order).
-_U, _V, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _EX, _EY = range(12)
+# Columns of the per-splat parameter rows handed to the compositor (front-to-back order).
+_U, _V, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _EX, _EY, _PC = range(13)
+_NPARAM = 13
 
 
 @dataclass
 class Prepared:
     """Projected splats in front-to-back order, ready for binning.
 
-    params (M, 12) float32 rows (u, v, conic a b c, opacity, r g b, z, x/y half-extent of the
-    alpha >= 1/255 ellipse); rects (4, M) int64 tile ranges x0 x1 y0 y1; radii (N,) int32 for all
-    input Gaussians; background (3,) float32.
+    params (M, 13) float32 rows (u, v, conic a b c, opacity, r g b, z, x/y half-extent of the
+    alpha >= 1/255 ellipse, power cutoff log(1/(255 o))); rects (4, M) int64 tile ranges
+    x0 x1 y0 y1; radii (N,) int32 for all input Gaussians; background (3,) float32.
     """
 
     params: np.ndarray
@@ -313,29 +314,114 @@ class Prepared:
     height: int
 
 
+@numba.njit(parallel=True, cache=True)
+def _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, height,
+                    params, rects, radii, depth):
+    """Per-Gaussian EWA projection, the scalar twin of ``project_gaussians`` (float64 maths)."""
+    gx = (width + TILE - 1) // TILE
+    gy = (height + TILE - 1) // TILE
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    limx = FOV_CLAMP * width / (2 * fx)
+    limy = FOV_CLAMP * height / (2 * fy)
+    V = viewmat
+    for g in numba.prange(means.shape[0]):
+        radii[g] = 0
+        mx, my, mz = means[g, 0], means[g, 1], means[g, 2]
+        px = V[0, 0] * mx + V[0, 1] * my + V[0, 2] * mz + V[0, 3]
+        py = V[1, 0] * mx + V[1, 1] * my + V[1, 2] * mz + V[1, 3]
+        pz = V[2, 0] * mx + V[2, 1] * my + V[2, 2] * mz + V[2, 3]
+        depth[g] = pz
+        if not pz > NEAR:
+            continue
+        u = fx * px / pz + cx
+        v = fy * py / pz + cy
+        tx = min(limx, max(-limx, px / pz))
+        ty = min(limy, max(-limy, py / pz))
+        qw, qx, qy, qz = quats[g, 0], quats[g, 1], quats[g, 2], quats[g, 3]
+        qn = np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        if qn > 0:
+            qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
+        else:
+            qw, qx, qy, qz = 1.0, 0.0, 0.0, 0.0
+        rot = np.empty((3, 3))
+        rot[0, 0] = 1 - 2 * (qy * qy + qz * qz)
+        rot[0, 1] = 2 * (qx * qy - qw * qz)
+        rot[0, 2] = 2 * (qx * qz + qw * qy)
+        rot[1, 0] = 2 * (qx * qy + qw * qz)
+        rot[1, 1] = 1 - 2 * (qx * qx + qz * qz)
+        rot[1, 2] = 2 * (qy * qz - qw * qx)
+        rot[2, 0] = 2 * (qx * qz - qw * qy)
+        rot[2, 1] = 2 * (qy * qz + qw * qx)
+        rot[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+        cxx = BLUR
+        cxy = 0.0
+        cyy = BLUR
+        for c in range(3):  # columns of R S: covariance = sum_c m_c m_c^T
+            a0 = 0.0
+            a1 = 0.0
+            for r in range(3):
+                m = rot[r, c] * scales[g, c]
+                a0 += fx / pz * (V[0, r] - tx * V[2, r]) * m
+                a1 += fy / pz * (V[1, r] - ty * V[2, r]) * m
+            cxx += a0 * a0
+            cxy += a0 * a1
+            cyy += a1 * a1
+        det = cxx * cyy - cxy * cxy
+        if not det > 0:
+            continue
+        mid = 0.5 * (cxx + cyy)
+        lam = mid + np.sqrt(max(0.1, mid * mid - det))
+        rad = np.ceil(3.0 * np.sqrt(lam))
+        x0 = min(gx, max(0, int(np.floor((u - 0.5 - rad) / TILE))))
+        x1 = min(gx, max(0, int(np.floor((u - 0.5 + rad + TILE - 1) / TILE))))
+        y0 = min(gy, max(0, int(np.floor((v - 0.5 - rad) / TILE))))
+        y1 = min(gy, max(0, int(np.floor((v - 0.5 + rad + TILE - 1) / TILE))))
+        if x1 <= x0 or y1 <= y0:
+            continue
+        radii[g] = int(rad)
+        rects[0, g], rects[1, g], rects[2, g], rects[3, g] = x0, x1, y0, y1
+        o = opacities[g]
+        # Outside this ellipse o exp(power) < 1/255; the margins keep rounding from dropping a pixel.
+        reach = 2.0 * (np.log(255.0 * max(o, ALPHA_MIN)) + 1e-3)
+        params[g, _U] = u
+        params[g, _V] = v
+        params[g, _CA] = cyy / det
+        params[g, _CB] = -cxy / det
+        params[g, _CC] = cxx / det
+        params[g, _OP] = o
+        params[g, _R] = rgb[g, 0]
+        params[g, _G] = rgb[g, 1]
+        params[g, _B] = rgb[g, 2]
+        params[g, _Z] = pz
+        params[g, _EX] = np.sqrt(reach * cxx) * (1 + 1e-4) + 1e-3
+        params[g, _EY] = np.sqrt(reach * cyy) * (1 + 1e-4) + 1e-3
+        params[g, _PC] = np.log(ALPHA_MIN / max(o, 1e-30)) - 1e-3
+
+
 def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, height,
                    background=None, sh_degree=None) -> Prepared:
-    """Stage 1 of ``splat``: check, project (vectorised numpy) and depth-sort once per frame."""
+    """Stage 1 of ``splat``: check, project (numba, per Gaussian) and depth-sort once per frame."""
     (means, quats, scales, opacities, colors, viewmat, K, width, height, background,
      sh_degree) = check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, height,
                                background, sh_degree)
-    proj = project_gaussians(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree)
-    op32 = opacities.astype(np.float32)
+    if colors.ndim == 3:
+        centre = -viewmat[:3, :3].T @ viewmat[:3, 3]
+        d = means - centre
+        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        rgb = np.maximum(eval_sh(colors, d, sh_degree) + 0.5, 0.0)
+    else:
+        rgb = colors
+    n = means.shape[0]
+    params = np.empty((n, _NPARAM), np.float32)
+    rects = np.empty((4, n), np.int64)
+    radii = np.empty(n, np.int32)
+    depth = np.empty(n, np.float64)
+    _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, height,
+                    params, rects, radii, depth)
     # A splat whose peak alpha (its opacity) is under 1/255 is skipped at every pixel: drop it here.
-    live = np.where(op32 >= _ALPHA_MIN, proj.radii, 0)
-    order = depth_order(proj.depths, live)
-    rects = np.stack(tile_rects(proj.means2d[order], proj.radii[order], width, height))
-    # Outside this ellipse o exp(power) < 1/255; the margin keeps rounding from dropping a pixel.
-    reach = 2.0 * (np.log(255.0 * np.maximum(opacities[order], ALPHA_MIN)) + 1e-3)
-    params = np.empty((order.size, 12), np.float32)
-    params[:, _U:_V + 1] = proj.means2d[order]
-    params[:, _CA:_CC + 1] = proj.conics[order]
-    params[:, _OP] = op32[order]
-    params[:, _R:_B + 1] = proj.colors[order]
-    params[:, _Z] = proj.depths[order]
-    params[:, _EX] = np.sqrt(reach * proj.cov2d[order, 0]) * (1 + 1e-4) + 1e-3
-    params[:, _EY] = np.sqrt(reach * proj.cov2d[order, 2]) * (1 + 1e-4) + 1e-3
-    return Prepared(params, rects, proj.radii, background.astype(np.float32), width, height)
+    live = np.where(opacities.astype(np.float32) >= _ALPHA_MIN, radii, 0)
+    order = depth_order(depth, live)
+    return Prepared(params[order], rects[:, order], radii, background.astype(np.float32), width, height)
 
 
 @numba.njit(cache=True)
@@ -368,8 +454,14 @@ def bin_splats(prep: Prepared):
     return _bin_tiles(prep.rects, gx, gx * gy)
 
 
+# Index of the lowest set bit of a 16-bit row mask (entry 0 unused).
+_LOWBIT = np.array([(m & -m).bit_length() - 1 for m in range(1 << TILE)], np.int8)
+
+
 @numba.njit(parallel=True, cache=True)
-def _composite_tiles(offsets, ids, params, tiles, grid_x, width, height, background, image, depth):
+def _composite_tiles(offsets, ids, params, tiles, grid_x, width, height, background, lowbit,
+                     image, depth):
+    full = (1 << TILE) - 1
     for q in numba.prange(tiles.size):
         t = tiles[q]
         i0 = (t // grid_x) * TILE
@@ -378,33 +470,42 @@ def _composite_tiles(offsets, ids, params, tiles, grid_x, width, height, backgro
         j1 = min(j0 + TILE, width)
         trans = np.ones(TILE * TILE, np.float32)
         acc = np.zeros((TILE * TILE, 4), np.float32)  # r, g, b, depth
-        done = np.zeros(TILE * TILE, np.bool_)
+        # One bit per pixel still compositing, per tile row: finished pixels cost nothing later.
+        rows = np.zeros(TILE, np.int64)
+        for i in range(i1 - i0):
+            rows[i] = (1 << (j1 - j0)) - 1
         active = (i1 - i0) * (j1 - j0)
         for s in range(offsets[t], offsets[t + 1]):
             g = params[ids[s]]
-            u, v = g[_U], g[_V]
+            u, v, cut = g[_U], g[_V], g[_PC]
             # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, within the tile.
             ra = max(i0, int(np.ceil(v - g[_EY] - 0.5)))
             rb = min(i1 - 1, int(np.floor(v + g[_EY] - 0.5)))
-            ca = max(j0, int(np.ceil(u - g[_EX] - 0.5)))
-            cb = min(j1 - 1, int(np.floor(u + g[_EX] - 0.5)))
+            ca = max(j0, int(np.ceil(u - g[_EX] - 0.5))) - j0
+            cb = min(j1 - 1, int(np.floor(u + g[_EX] - 0.5))) - j0
+            if ra > rb or ca > cb:
+                continue
+            span = (full >> (TILE - 1 - cb)) & ~((1 << ca) - 1)
             for i in range(ra, rb + 1):
+                r = i - i0
+                m = rows[r] & span
+                if m == 0:
+                    continue
                 dy = v - (np.float32(i) + _F0_5)
-                row = (i - i0) * TILE - j0
-                for j in range(ca, cb + 1):
-                    p = row + j
-                    if done[p]:
-                        continue
-                    dx = u - (np.float32(j) + _F0_5)
+                while m != 0:
+                    c = lowbit[m]
+                    m &= m - 1
+                    dx = u - (np.float32(j0 + c) + _F0_5)
                     power = _FM0_5 * (g[_CA] * dx * dx + g[_CC] * dy * dy) - g[_CB] * dx * dy
-                    if power > 0:
+                    if power > 0 or power < cut:  # below the cut alpha < 1/255 for sure
                         continue
                     alpha = min(_ALPHA_MAX, g[_OP] * np.exp(power))
                     if alpha < _ALPHA_MIN:
                         continue
+                    p = r * TILE + c
                     t_next = trans[p] * (_F1 - alpha)
                     if t_next < _T_MIN:
-                        done[p] = True
+                        rows[r] &= ~(1 << c)
                         active -= 1
                         continue
                     w = alpha * trans[p]
@@ -436,7 +537,7 @@ def composite_splats(prep: Prepared, offsets, ids, chunk: int = 2):
     old = numba.set_parallel_chunksize(chunk)
     try:
         _composite_tiles(offsets, ids, prep.params, tiles, gx, prep.width, prep.height,
-                         prep.background, image, depth)
+                         prep.background, _LOWBIT, image, depth)
     finally:
         numba.set_parallel_chunksize(old)
     return image, depth

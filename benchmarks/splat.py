@@ -1,0 +1,174 @@
+"""Benchmark the Gaussian rasterisation twins on an avatar-like scene (CPU).
+
+One run prints, side by side, frames per second and milliseconds per stage (project, bin/sort,
+composite) for the numba splatter (``dwg.runtime.splat``), the numpy reference
+(``dwg.runtime.splat_reference``) and the torch rasteriser (``dwg.train.render.rasterize``, forward
+only, CPU), at each image size and Gaussian count. The scene is Gaussians on the surface of an
+ellipsoid-union body (1.9 m tall) with scales 0.005-0.02 m, seen from 2.4 m with a 55 degree fov.
+
+    .venv/bin/python benchmarks/splat.py                      # 512 and 1024, 10k/100k/300k
+    .venv/bin/python benchmarks/splat.py --sizes 512 --counts 100000 --repeats 5
+    .venv/bin/python benchmarks/splat.py --slow-limit 0        # fast path only
+
+Slow paths (reference, torch) run only where count x pixels is below ``--slow-limit``; skipped cells
+say so in the table.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+# (centre, semi-axes) in metres, y up, facing +Z: a rough A-posed body.
+BODY = [
+    ((0.0, 0.72, 0.0), (0.10, 0.12, 0.11)),   # head
+    ((0.0, 0.57, 0.0), (0.05, 0.06, 0.05)),   # neck
+    ((0.0, 0.28, 0.0), (0.17, 0.26, 0.11)),   # torso
+    ((0.0, -0.04, 0.0), (0.16, 0.11, 0.10)),  # pelvis
+    ((-0.30, 0.38, 0.0), (0.14, 0.05, 0.05)), ((0.30, 0.38, 0.0), (0.14, 0.05, 0.05)),  # upper arms
+    ((-0.55, 0.24, 0.0), (0.13, 0.04, 0.04)), ((0.55, 0.24, 0.0), (0.13, 0.04, 0.04)),  # forearms
+    ((-0.72, 0.14, 0.0), (0.06, 0.03, 0.05)), ((0.72, 0.14, 0.0), (0.06, 0.03, 0.05)),  # hands
+    ((-0.09, -0.38, 0.0), (0.075, 0.25, 0.075)), ((0.09, -0.38, 0.0), (0.075, 0.25, 0.075)),  # thighs
+    ((-0.09, -0.83, 0.0), (0.055, 0.22, 0.055)), ((0.09, -0.83, 0.0), (0.055, 0.22, 0.055)),  # shins
+    ((-0.09, -1.05, 0.05), (0.05, 0.03, 0.11)), ((0.09, -1.05, 0.05), (0.05, 0.03, 0.11)),  # feet
+]
+
+
+def avatar_scene(n: int, seed: int = 0, scale_range=(0.005, 0.02), sh_degree: int | None = None):
+    """``n`` Gaussians on the body surface: (means, quats, scales, opacities, colors) float32."""
+    rng = np.random.default_rng(seed)
+    axes = np.array([a for _, a in BODY])
+    centres = np.array([c for c, _ in BODY])
+    # Surface area of an ellipsoid (Knud Thomsen's approximation) sets each part's share.
+    p = 1.6075
+    ab, bc, ca = (axes[:, 0] * axes[:, 1]) ** p, (axes[:, 1] * axes[:, 2]) ** p, (axes[:, 2] * axes[:, 0]) ** p
+    area = 4 * np.pi * ((ab + bc + ca) / 3) ** (1 / p)
+    part = rng.choice(len(BODY), size=n, p=area / area.sum())
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    means = centres[part] + axes[part] * d
+    quats = rng.normal(size=(n, 4))
+    scales = np.exp(rng.uniform(np.log(scale_range[0]), np.log(scale_range[1]), size=(n, 3)))
+    opacities = rng.uniform(0.3, 1.0, size=n)
+    if sh_degree is None:
+        colors = rng.uniform(0.0, 1.0, size=(n, 3))
+    else:
+        colors = rng.normal(0.0, 0.3, size=(n, (sh_degree + 1) ** 2, 3))
+        colors[:, 0] = rng.uniform(-1.5, 1.5, size=(n, 3))
+    return tuple(x.astype(np.float32) for x in (means, quats, scales, opacities, colors))
+
+
+def camera(size: int):
+    from dwg.runtime.cameras import spherical_camera
+
+    cam = spherical_camera(2.4, 0.0, 90.0, 55.0, width=size, height=size)
+    return cam.viewmat, cam.K
+
+
+def _best(fn, repeats):
+    times = []
+    out = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return min(times), out
+
+
+def bench_fast(scene, viewmat, K, size, repeats):
+    from dwg.runtime.splatting import bin_splats, composite_splats, prepare_splats
+
+    prepare_splats(*scene, viewmat, K, size, size)  # JIT (or cache load) outside the timings
+    composite_splats(*((p := prepare_splats(*scene, viewmat, K, size, size)),) , *bin_splats(p))
+    stages = {"project": [], "bin/sort": [], "composite": [], "total": []}
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        prep = prepare_splats(*scene, viewmat, K, size, size)
+        t1 = time.perf_counter()
+        offsets, ids = bin_splats(prep)
+        t2 = time.perf_counter()
+        composite_splats(prep, offsets, ids)
+        t3 = time.perf_counter()
+        for k, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)):
+            stages[k].append(v)
+    # Per stage, the median over repeats (the machine is shared); fps from the median total.
+    return {k: float(np.median(v)) for k, v in stages.items()}
+
+
+def bench_reference(scene, viewmat, K, size, repeats):
+    from dwg.runtime.splatting import check_inputs, project_gaussians, splat_reference
+
+    args = check_inputs(*scene, viewmat, K, size, size)
+    t_proj, _ = _best(lambda: project_gaussians(*args[:9], sh_degree=args[10]), repeats)
+    t_total, _ = _best(lambda: splat_reference(*scene, viewmat, K, size, size), repeats)
+    # The reference bins inside its tile loop (a mask per tile), so bin/sort is part of composite.
+    return {"project": t_proj, "bin/sort": float("nan"), "composite": t_total - t_proj, "total": t_total}
+
+
+def bench_torch(scene, viewmat, K, size, repeats):
+    import torch
+
+    from dwg.train.render.rasterization import ALPHA_MIN, bin_tiles, composite, project
+
+    ts = [torch.from_numpy(x) for x in scene]
+    vm, Kt = torch.as_tensor(viewmat, dtype=torch.float64), torch.as_tensor(K, dtype=torch.float64)
+    stages = {"project": [], "bin/sort": [], "composite": [], "total": []}
+    bg = torch.zeros(3)
+    with torch.no_grad():
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            m2, con, dep, rad, rgb = project(ts[0], ts[1], ts[2], ts[4], vm, Kt, size, size)
+            t1 = time.perf_counter()
+            tid, sid = bin_tiles(m2, dep, rad, size, size, ts[3] >= ALPHA_MIN)
+            t2 = time.perf_counter()
+            composite(m2, con, ts[3], rgb, dep, tid, sid, size, size, bg)
+            t3 = time.perf_counter()
+            for k, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)):
+                stages[k].append(v)
+    return {k: float(np.median(v)) for k, v in stages.items()}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[512, 1024])
+    ap.add_argument("--counts", type=int, nargs="+", default=[10_000, 100_000, 300_000])
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per cell (median for the fast path)")
+    ap.add_argument("--slow-limit", type=float, default=3e10,
+                    help="run the reference and torch paths only when count x pixels is below this")
+    ap.add_argument("--sh-degree", type=int, default=None, help="SH colours of this degree instead of RGB")
+    ap.add_argument("--torch-threads", type=int, default=os.cpu_count())
+    args = ap.parse_args(argv)
+    try:
+        import torch
+        torch.set_num_threads(args.torch_threads)
+    except ImportError:
+        torch = None
+
+    import numba
+    print(f"CPU cores: {os.cpu_count()}, numba threads: {numba.get_num_threads()} "
+          f"({numba.threading_layer() if False else 'default layer'}), torch threads: "
+          f"{torch.get_num_threads() if torch else 'n/a'}; SH degree: {args.sh_degree}")
+    header = f"{'path':<10} {'size':>5} {'N':>7} {'fps':>7} {'project':>9} {'bin/sort':>9} {'composite':>10} {'total':>9}"
+    print(header)
+    print("-" * len(header))
+    for size in args.sizes:
+        viewmat, K = camera(size)
+        for n in args.counts:
+            scene = avatar_scene(n, seed=0, sh_degree=args.sh_degree)
+            slow_ok = n * size * size < args.slow_limit
+            for name, fn in (("fast", bench_fast), ("reference", bench_reference), ("torch", bench_torch)):
+                if name != "fast" and (not slow_ok or (name == "torch" and torch is None)):
+                    why = "torch missing" if name == "torch" and torch is None else \
+                        f"skipped (N x pixels > --slow-limit {args.slow_limit:.0e}: minutes)"
+                    print(f"{name:<10} {size:>5} {n:>7} {why}")
+                    continue
+                r = fn(scene, viewmat, K, size, args.repeats if name == "fast" else 1)
+                ms = {k: (f"{1e3 * v:.1f}" if v == v else "in comp.") for k, v in r.items()}
+                print(f"{name:<10} {size:>5} {n:>7} {1 / r['total']:>7.2f} {ms['project']:>9} "
+                      f"{ms['bin/sort']:>9} {ms['composite']:>10} {ms['total']:>9}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

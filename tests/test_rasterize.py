@@ -1,0 +1,329 @@
+"""The Gaussian rasterisation twins: torch rasteriser, numpy reference and numba splatter.
+
+All three are checked against each other at float32 (1e-4 per channel) and against a brute-force
+float64 per-pixel evaluation of REFERENCE 6 written independently here (full matrices, Inria's
+getRect with C truncation, a plain per-pixel front-to-back loop).
+"""
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dwg.runtime import SplatInputError, splat, splat_reference
+from dwg.runtime.cameras import spherical_camera
+from dwg.train.render import RasterizeError, rasterize
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("bench_splat", ROOT / "benchmarks" / "splat.py")
+bench = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench)
+
+
+# ------------------------------------------------------------------ independent float64 oracle
+def _sh_basis(d, degree):
+    """Real SH basis values (Inria's order and signs) at unit direction d, as a list."""
+    x, y, z = d
+    out = [0.28209479177387814]
+    if degree >= 1:
+        c1 = 0.4886025119029199
+        out += [-c1 * y, c1 * z, -c1 * x]
+    if degree >= 2:
+        out += [1.0925484305920792 * x * y, -1.0925484305920792 * y * z,
+                0.31539156525252005 * (2 * z * z - x * x - y * y), -1.0925484305920792 * x * z,
+                0.5462742152960396 * (x * x - y * y)]
+    if degree >= 3:
+        out += [-0.5900435899266435 * y * (3 * x * x - y * y), 2.890611442640554 * x * y * z,
+                -0.4570457994644658 * y * (4 * z * z - x * x - y * y),
+                0.3731763325901154 * z * (2 * z * z - 3 * x * x - 3 * y * y),
+                -0.4570457994644658 * x * (4 * z * z - x * x - y * y),
+                1.445305721320277 * z * (x * x - y * y), -0.5900435899266435 * x * (x * x - 3 * y * y)]
+    return np.array(out)
+
+
+def brute_force(means, quats, scales, opacities, colors, viewmat, K, W, H, background=None,
+                sh_degree=None):
+    """(rgb (H, W, 3), alpha (H, W), depth (H, W), radii (N,)) in float64, one pixel at a time."""
+    f = lambda a: np.asarray(a, np.float64)  # noqa: E731
+    means, quats, scales, opacities, colors, viewmat, K = map(f, (means, quats, scales, opacities, colors,
+                                                                 viewmat, K))
+    bg = np.zeros(3) if background is None else f(background)
+    Rw, tw = viewmat[:3, :3], viewmat[:3, 3]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    limx, limy = 1.3 * W / (2 * fx), 1.3 * H / (2 * fy)
+    centre = -Rw.T @ tw
+    splats, radii = [], np.zeros(len(means), int)
+    for g in range(len(means)):
+        pc = Rw @ means[g] + tw
+        z = pc[2]
+        if z <= 0.2:
+            continue
+        n = np.linalg.norm(quats[g])
+        w, x, y, q3 = quats[g] / n if n > 0 else (1.0, 0.0, 0.0, 0.0)
+        Rq = np.array([[w * w + x * x - y * y - q3 * q3, 2 * (x * y - w * q3), 2 * (x * q3 + w * y)],
+                       [2 * (x * y + w * q3), w * w - x * x + y * y - q3 * q3, 2 * (y * q3 - w * x)],
+                       [2 * (x * q3 - w * y), 2 * (y * q3 + w * x), w * w - x * x - y * y + q3 * q3]])
+        sigma = Rq @ np.diag(scales[g] ** 2) @ Rq.T
+        xz, yz = np.clip(pc[0] / z, -limx, limx), np.clip(pc[1] / z, -limy, limy)
+        J = np.array([[fx / z, 0, -fx * xz / z], [0, fy / z, -fy * yz / z]])
+        cov = J @ Rw @ sigma @ Rw.T @ J.T + 0.3 * np.eye(2)
+        det = np.linalg.det(cov)
+        if det <= 0:
+            continue
+        mid = 0.5 * (cov[0, 0] + cov[1, 1])
+        r = math.ceil(3 * math.sqrt(mid + math.sqrt(max(0.1, mid * mid - det))))
+        mu = np.array([fx * pc[0] / z + cx, fy * pc[1] / z + cy])
+        p = mu - 0.5  # Inria's pixel grid, then its getRect with C's int() truncation
+        gx, gy = (W + 15) // 16, (H + 15) // 16
+        rect = (min(gx, max(0, int((p[0] - r) / 16))), min(gy, max(0, int((p[1] - r) / 16))),
+                min(gx, max(0, int((p[0] + r + 15) / 16))), min(gy, max(0, int((p[1] + r + 15) / 16))))
+        if (rect[2] - rect[0]) * (rect[3] - rect[1]) == 0:
+            continue
+        radii[g] = r
+        if colors.ndim == 3:
+            deg = sh_degree if sh_degree is not None else int(math.isqrt(colors.shape[1])) - 1
+            d = means[g] - centre
+            basis = _sh_basis(d / np.linalg.norm(d), deg)
+            col = np.maximum(basis @ colors[g, :len(basis)] + 0.5, 0)
+        else:
+            col = colors[g]
+        splats.append((z, g, mu, np.linalg.inv(cov), opacities[g], col, rect))
+    splats.sort(key=lambda s: (s[0], s[1]))
+    rgb, alpha, depth = np.zeros((H, W, 3)), np.zeros((H, W)), np.zeros((H, W))
+    for i in range(H):
+        for j in range(W):
+            T, C, D = 1.0, np.zeros(3), 0.0
+            for z, _, mu, inv, o, col, rect in splats:
+                if not (rect[0] <= j // 16 < rect[2] and rect[1] <= i // 16 < rect[3]):
+                    continue
+                d = np.array([j + 0.5, i + 0.5]) - mu
+                a = min(0.99, o * math.exp(-0.5 * d @ inv @ d))
+                if a < 1 / 255:
+                    continue
+                if T * (1 - a) < 1e-4:
+                    break
+                C += col * a * T
+                D += z * a * T
+                T *= 1 - a
+            rgb[i, j], alpha[i, j], depth[i, j] = C + T * bg, 1 - T, D
+    return rgb, alpha, depth, radii
+
+
+# ------------------------------------------------------------------ scenes
+def random_scene(n, cam, seed, sh_degree=None):
+    """Gaussians in camera space: mixed sizes, anisotropic, partly off screen, some behind."""
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(0.5, 4.0, n)
+    z[: n // 10] = rng.uniform(-1.0, 0.25, n // 10)  # behind the camera or inside the near plane
+    fov_x = cam.width / (2 * cam.K[0, 0])
+    fov_y = cam.height / (2 * cam.K[1, 1])
+    x = rng.uniform(-1.4, 1.4, n) * fov_x * np.abs(z)  # a band beyond the edges
+    y = rng.uniform(-1.4, 1.4, n) * fov_y * np.abs(z)
+    pc = np.stack([x, y, z], 1)
+    R, t = cam.viewmat[:3, :3], cam.viewmat[:3, 3]
+    means = (pc - t) @ R  # camera -> world
+    quats = rng.normal(size=(n, 4)) * rng.uniform(0.5, 2.0, (n, 1))  # unnormalised
+    scales = np.exp(rng.uniform(np.log(0.003), np.log(0.25), (n, 3)))
+    scales[: n // 8, 0] = 1e-5  # flat splats
+    opac = rng.uniform(0.05, 1.0, n)
+    if sh_degree is None:
+        colors = rng.uniform(0, 1, (n, 3))
+    else:
+        colors = rng.normal(0, 0.4, (n, (sh_degree + 1) ** 2, 3))
+    return [a.astype(np.float32) for a in (means, quats, scales, opac, colors)]
+
+
+def run_all(scene, cam, background=None, sh_degree=None, chunk_elems=1 << 22):
+    """(torch, reference, fast) results as dicts of float64 numpy arrays."""
+    W, H = cam.width, cam.height
+    out = rasterize(*[torch.from_numpy(a) for a in scene], cam.viewmat, cam.K, W, H,
+                    background=None if background is None else torch.tensor(background, dtype=torch.float32),
+                    sh_degree=sh_degree, backend="torch", chunk_elems=chunk_elems)
+    res = [{"rgb": out["rgb"].numpy(), "alpha": out["alpha"].numpy(), "depth": out["depth"].numpy(),
+            "radii": out["radii"].numpy()}]
+    for fn in (splat_reference, splat):
+        img, dep = fn(*scene, cam.viewmat, cam.K, W, H, background=background, sh_degree=sh_degree,
+                      return_depth=True)
+        assert img.dtype == np.float32 and img.shape == (H, W, 4) and dep.shape == (H, W)
+        res.append({"rgb": img[..., :3], "alpha": img[..., 3], "depth": dep})
+    return [{k: v.astype(np.float64) for k, v in r.items()} for r in res]
+
+
+def assert_close(a, b, tol=1e-4, what=""):
+    for k in ("rgb", "alpha", "depth"):
+        err = np.abs(a[k] - b[k]).max()
+        assert err <= tol, f"{what} {k}: max |diff| {err:.3g} > {tol}"
+
+
+CAM = spherical_camera(2.4, 30.0, 80.0, 55.0, width=53, height=37)  # edges off the 16 grid
+
+
+@pytest.mark.parametrize("sh_degree", [None, 0, 1, 3])
+def test_twins_match_brute_force_on_random_scenes(sh_degree):
+    scene = random_scene(120, CAM, seed=1 + (sh_degree or 0), sh_degree=sh_degree)
+    bg = np.array([0.2, 0.5, 0.9])
+    rgb, alpha, depth, radii = brute_force(*scene, CAM.viewmat, CAM.K, CAM.width, CAM.height, bg, sh_degree)
+    brute = {"rgb": rgb, "alpha": alpha, "depth": depth}
+    assert 0.15 < alpha.mean() < 0.999 and (radii == 0).sum() >= 12  # a real scene with culled splats
+    torch_r, ref, fast = run_all(scene, CAM, background=bg, sh_degree=sh_degree)
+    np.testing.assert_array_equal(torch_r["radii"], radii)
+    for name, r in (("torch", torch_r), ("reference", ref), ("fast", fast)):
+        assert_close(r, brute, what=name)
+
+
+def test_twins_agree_on_a_larger_random_scene():
+    cam = spherical_camera(2.4, -40.0, 70.0, 55.0, width=150, height=110)
+    scene = random_scene(600, cam, seed=7, sh_degree=2)
+    torch_r, ref, fast = run_all(scene, cam, background=np.array([1.0, 1.0, 1.0]))
+    assert 0.5 < ref["alpha"].mean() and (ref["alpha"] < 0.9).mean() > 0.001
+    assert_close(torch_r, ref, what="torch vs reference")
+    assert_close(fast, ref, what="fast vs reference")
+
+
+def test_twins_agree_on_a_body_surface():
+    """Dense small splats on an ellipsoid-union body: deep tile lists, early stops everywhere."""
+    cam = spherical_camera(2.4, 20.0, 85.0, 55.0, width=160, height=160)
+    scene = bench.avatar_scene(30_000, seed=3, sh_degree=1)
+    torch_r, ref, fast = run_all(scene, cam)
+    assert (ref["alpha"] > 0.999).mean() > 0.1  # saturated pixels: the T stop is exercised
+    assert_close(torch_r, ref, what="torch vs reference")
+    assert_close(fast, ref, what="fast vs reference")
+
+
+def test_torch_chunking_does_not_change_the_image():
+    scene = random_scene(400, CAM, seed=11)
+    big = run_all(scene, CAM)[0]
+    small = run_all(scene, CAM, chunk_elems=700)[0]  # one tile per chunk, cut into pixel slices
+    assert_close(small, big, tol=1e-6, what="chunked")
+
+
+# ------------------------------------------------------------------ gradients
+def _grad_scene(seed=0):
+    """Five splats well inside a 20x18 image, opacities away from the 0.99 clamp."""
+    cam = spherical_camera(2.0, 10.0, 85.0, 40.0, width=20, height=18)
+    rng = np.random.default_rng(seed)
+    pc = np.stack([rng.uniform(-0.15, 0.15, 5), rng.uniform(-0.12, 0.12, 5), 2.0 + np.arange(5) * 0.07], 1)
+    R, t = cam.viewmat[:3, :3], cam.viewmat[:3, 3]
+    d = lambda a: torch.tensor(a, dtype=torch.float64, requires_grad=True)  # noqa: E731
+    return cam, dict(means=d((pc - t) @ R), quats=d(rng.normal(size=(5, 4))),
+                     scales=d(rng.uniform(0.02, 0.06, (5, 3))), opacities=d(rng.uniform(0.4, 0.85, 5)),
+                     colors=d(rng.uniform(0.1, 0.9, (5, 3))), sh=d(rng.normal(0, 0.3, (5, 4, 3))))
+
+
+@pytest.mark.parametrize("wrt", ["means", "quats", "scales", "opacities", "colors", "sh"])
+def test_gradcheck(wrt):
+    cam, p = _grad_scene()
+    names = ["means", "quats", "scales", "opacities", "colors" if wrt != "sh" else "sh"]
+    bg = torch.tensor([0.3, 0.1, 0.6], dtype=torch.float64)
+
+    def f(x):
+        args = [x if n == wrt else p[n].detach() for n in names]
+        out = rasterize(*args, cam.viewmat, cam.K, cam.width, cam.height, background=bg, backend="torch")
+        return out["rgb"], out["alpha"], out["depth"]
+
+    # The image really depends on the input (not a vacuous check).
+    g = torch.autograd.grad(sum(o.sum() for o in f(p[wrt])), p[wrt])[0]
+    assert g.abs().max() > 1e-3
+    # fast_mode compares u^T J v for random u, v: one backward instead of one per output pixel.
+    assert torch.autograd.gradcheck(f, (p[wrt],), eps=1e-6, atol=1e-5, rtol=1e-3, fast_mode=True)
+
+
+def test_adam_fits_a_target_image():
+    cam = spherical_camera(2.4, 0.0, 90.0, 55.0, width=32, height=32)
+    target_scene = random_scene(40, cam, seed=5)
+    target = torch.from_numpy(splat_reference(*target_scene, cam.viewmat, cam.K, 32, 32)[..., :3])
+    rng = np.random.default_rng(6)
+    init = [a.copy() for a in target_scene]
+    init[0] = init[0] + rng.normal(0, 0.03, init[0].shape).astype(np.float32)
+    init[4] = rng.uniform(0, 1, init[4].shape).astype(np.float32)
+    params = [torch.tensor(a, requires_grad=True) for a in init]
+    opt = torch.optim.Adam(params, lr=0.01)
+    losses = []
+    for _ in range(25):
+        opt.zero_grad()
+        out = rasterize(*params, cam.viewmat, cam.K, 32, 32)
+        loss = ((out["rgb"] - target) ** 2).mean()
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            params[3].clamp_(0, 1)
+            params[2].clamp_(min=1e-5)
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0]
+
+
+# ------------------------------------------------------------------ edge cases
+def _one(mean_cam, scale, opacity=0.8, cam=CAM):
+    R, t = cam.viewmat[:3, :3], cam.viewmat[:3, 3]
+    return [np.array(a, np.float32) for a in (((np.array([mean_cam]) - t) @ R), [[1.0, 0.2, -0.3, 0.1]],
+                                              [scale], [opacity], [[0.9, 0.4, 0.1]])]
+
+
+def test_empty_scene_and_zero_opacity_give_the_background():
+    bg = np.array([0.1, 0.2, 0.3])
+    empty = [np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3))]
+    scene = random_scene(50, CAM, seed=2)
+    scene[3][:] = 0.0
+    for sc in (empty, [a.astype(np.float32) for a in scene]):
+        for r in run_all(sc, CAM, background=bg):
+            np.testing.assert_array_equal(r["rgb"], np.broadcast_to(bg.astype(np.float32), r["rgb"].shape))
+            assert not r["alpha"].any() and not r["depth"].any()
+
+
+@pytest.mark.parametrize("scale", [[0.0, 0.0, 0.0], [1e-9, 0.05, 0.05], [50.0, 80.0, 30.0]])
+def test_degenerate_and_huge_scales(scale):
+    scene = _one([0.05, -0.02, 1.5], scale)
+    rgb, alpha, depth, _ = brute_force(*scene, CAM.viewmat, CAM.K, CAM.width, CAM.height)
+    assert alpha.max() > 0.1
+    for r in run_all(scene, CAM):
+        assert_close(r, {"rgb": rgb, "alpha": alpha, "depth": depth})
+
+
+def test_near_plane_is_exclusive():
+    """Camera z <= 0.2 is culled (float64 compare), just beyond it is drawn; identity view."""
+    viewmat = np.eye(4)
+    base = _one([0.0, 0.0, 0.2], [0.05, 0.05, 0.05], cam=spherical_camera(1, 0, 90, 55))
+    W, H = CAM.width, CAM.height
+    for z, visible in ((0.2, False), (0.2 + 1e-9, True)):
+        sc = [np.array([[0.0, 0.0, z]])] + [a.astype(np.float64) for a in base[1:]]
+        img = splat(*sc, viewmat, CAM.K, W, H)
+        ref = splat_reference(*sc, viewmat, CAM.K, W, H)
+        out = rasterize(*[torch.tensor(a) for a in sc], viewmat, CAM.K, W, H)
+        np.testing.assert_allclose(img, ref, atol=1e-6)
+        np.testing.assert_allclose(out["rgb"].numpy(), ref[..., :3], atol=1e-6)
+        assert (img[..., 3].max() > 0.5) == visible
+        assert (out["radii"][0].item() > 0) == visible
+
+
+@pytest.mark.parametrize("field", ["means", "quats", "scales", "opacities", "colors", "viewmat", "K"])
+def test_nan_is_rejected_with_the_argument_named(field):
+    scene = random_scene(5, CAM, seed=0)
+    args = dict(zip(["means", "quats", "scales", "opacities", "colors"], scene))
+    args["viewmat"], args["K"] = CAM.viewmat.copy(), CAM.K.copy()
+    args[field] = args[field].astype(np.float64).copy()
+    args[field].flat[1] = np.nan if field != "K" else np.inf
+    for fn in (splat, splat_reference):
+        with pytest.raises(SplatInputError, match=field):
+            fn(width=CAM.width, height=CAM.height, **args)
+    targs = {k: (torch.tensor(v) if k not in ("viewmat", "K") else v) for k, v in args.items()}
+    with pytest.raises(RasterizeError, match=field):
+        rasterize(width=CAM.width, height=CAM.height, **targs)
+    assert issubclass(RasterizeError, ValueError)
+
+
+def test_gsplat_backend_requested_without_it_is_a_clear_error():
+    scene = [torch.from_numpy(a) for a in random_scene(5, CAM, seed=0)]
+    try:
+        import gsplat  # noqa: F401
+    except ImportError:
+        match = "gsplat package is not installed"
+    else:
+        match = "needs CUDA tensors"
+    with pytest.raises(RasterizeError, match=match):
+        rasterize(*scene, CAM.viewmat, CAM.K, CAM.width, CAM.height, backend="gsplat")
+    # auto on CPU tensors is the torch path
+    a = rasterize(*scene, CAM.viewmat, CAM.K, CAM.width, CAM.height, backend="auto")["rgb"]
+    b = rasterize(*scene, CAM.viewmat, CAM.K, CAM.width, CAM.height, backend="torch")["rgb"]
+    assert torch.equal(a, b)
