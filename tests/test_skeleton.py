@@ -6,6 +6,7 @@ import trimesh
 
 from dwg.runtime.cameras import spherical_camera
 from dwg.runtime.skeleton import OPENPOSE_BODY18_FACE_POINTS
+from dwg.train.poses import a_pose
 from dwg.train.skeleton import (OPENPOSE_COLORS, OPENPOSE_HAND_EDGES, OPENPOSE_LIMBS, OcclusionCuller, SkeletonError,
                                 draw_openpose, project_keypoints, skeleton_image)
 
@@ -227,3 +228,59 @@ def test_points_behind_camera_or_off_screen_are_dropped():
     cam_inside = spherical_camera(0.01, 0.0, 90.0, 40.0, (0.0, 1.2, 0.0), 64, 64)
     uv = project_keypoints({"body": kp["body"]}, cam_inside, None)
     assert np.isnan(uv["body"][0]).all()  # the nose is behind this camera
+
+
+# ---- the same on the free body (the default body, via load_body_model) ----
+
+@pytest.fixture(scope="module")
+def free_body():
+    import torch
+
+    from dwg.train.body import load_body_model
+    model = load_body_model()
+
+    def pose(body_pose):
+        with torch.no_grad():
+            out = model(body_pose=torch.as_tensor(body_pose, dtype=torch.float32)[None])
+        kp = {k: v[0].double().numpy() for k, v in out.keypoints.items()}
+        return kp, out.vertices[0].double().numpy(), np.asarray(model.faces)
+    return pose
+
+
+def _hidden(uv):
+    return {k: np.isnan(v).any(axis=1) for k, v in uv.items()}
+
+
+def test_free_body_front_keeps_face_back_culls_it(free_body):
+    kp, V, F = free_body(a_pose())
+    assert len(F) > 10000
+    culler = OcclusionCuller(V, F)
+    target = 0.5 * (V.min(0) + V.max(0))
+    front = _hidden(project_keypoints(kp, spherical_camera(2.4, 0.0, 90.0, 55.0, target, 512, 512), culler))
+    back = _hidden(project_keypoints(kp, spherical_camera(2.4, 180.0, 90.0, 55.0, target, 512, 512), culler))
+    assert not front["body"][[0, 14, 15]].any()      # nose and eyes seen from the front
+    assert front["face"].mean() < 0.05
+    assert not front["left_hand"].any() and not front["right_hand"].any()  # A-pose hands beside the hips
+    assert back["body"][[0, 14, 15]].all()            # hidden from behind
+    # All 51 inner landmarks go; a few jaw-contour points by the ears sit within 2 cm of the
+    # silhouette seen from behind and may stay, as the threshold rule intends.
+    assert back["face"][17:].all() and back["face"].mean() > 0.8
+    assert not back["body"][np.setdiff1d(np.arange(18), OPENPOSE_BODY18_FACE_POINTS)].any()
+    # A close face camera (face focus) keeps the whole face.
+    face_cam = spherical_camera(0.7, 0.0, 90.0, 50.0, 0.5 * (kp["body"][16] + kp["body"][17]), 512, 512)
+    assert _hidden(project_keypoints(kp, face_cam, culler))["face"].mean() < 0.05
+
+
+def test_free_body_hand_behind_torso_culled_from_front(free_body):
+    pose = a_pose().reshape(21, 3)
+    pose[15] = [0.0, np.pi / 2, 0.0]   # left upper arm straight back
+    pose[17] = [0.0, np.pi / 2, 0.0]   # left forearm folded across, behind the back
+    kp, V, F = free_body(pose.reshape(63))
+    assert kp["left_hand"][:, 2].max() < kp["body"][1, 2] - 0.15  # the hand really is behind the back
+    culler = OcclusionCuller(V, F)
+    target = 0.5 * (V.min(0) + V.max(0))
+    front = _hidden(project_keypoints(kp, spherical_camera(2.4, 0.0, 90.0, 55.0, target, 512, 512), culler))
+    back = _hidden(project_keypoints(kp, spherical_camera(2.4, 180.0, 90.0, 55.0, target, 512, 512), culler))
+    assert front["left_hand"].mean() > 0.8
+    assert not back["left_hand"].any()
+    assert not front["right_hand"].any()
