@@ -1,0 +1,183 @@
+"""``dwg-play``: render an avatar driven by a motion file to an H.264 mp4 (or PNGs) on the CPU.
+
+    dwg-play AVATAR.usdz MOTION.npz -o out.mp4 [--size 512] [--fps 30] [--camera front|orbit|follow]
+             [--background white|#rrggbb|r,g,b|IMAGE] [--png-dir DIR] [--motion-fps F] [--sample]
+
+Streams: the motion is posed and rendered ``--chunk`` frames at a time and each frame goes
+straight to the encoder, so memory stays flat however long the motion is.
+Bad input (avatar, motion, output path, options) ends with one line on stderr and exit status 2;
+no output is left behind.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from importlib import resources
+
+import numpy as np
+
+from dwg.runtime.cameras import Camera, intrinsics, look_at
+from dwg.runtime.motion import MotionError, load_motion, resample
+from dwg.runtime.video import Mp4Writer, PngWriter, VideoError
+from dwg.usd import AssetError
+
+SAMPLE_AVATAR = "sample_avatar.usdz"
+SAMPLE_MOTION = "sample_motion.npz"
+NAMED_COLOURS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "grey": (0.5, 0.5, 0.5),
+                 "gray": (0.5, 0.5, 0.5), "green": (0.0, 1.0, 0.0), "blue": (0.0, 0.0, 1.0)}
+
+
+class PlayError(ValueError):
+    """A command-line option is unusable (the message names it and the fix)."""
+
+
+def sample_paths() -> tuple[str, str]:
+    base = resources.files("dwg.runtime.data")
+    return str(base / SAMPLE_AVATAR), str(base / SAMPLE_MOTION)
+
+
+def parse_background(value: str, size: int):
+    """A colour (name, #rrggbb, or r,g,b in 0..1 or 0..255) -> ((3,), None); an image path -> (None, (H, W, 3))."""
+    v = value.strip().lower()
+    if v in NAMED_COLOURS:
+        return np.array(NAMED_COLOURS[v]), None
+    if v.startswith("#") and len(v) == 7:
+        try:
+            return np.array([int(v[i:i + 2], 16) for i in (1, 3, 5)]) / 255.0, None
+        except ValueError:
+            pass
+    if "," in v:
+        try:
+            c = np.array([float(x) for x in v.split(",")])
+        except ValueError:
+            c = np.zeros(0)
+        if c.shape == (3,) and np.isfinite(c).all() and c.min() >= 0:
+            return (c / 255.0 if c.max() > 1 else c), None
+        raise PlayError(f"--background: {value!r} is not r,g,b; use e.g. 1,1,1 or 255,255,255")
+    if os.path.isfile(value):
+        import cv2
+        img = cv2.imread(value, cv2.IMREAD_COLOR)
+        if img is None:
+            raise PlayError(f"{value}: --background: not a readable image; pass a PNG/JPEG or a colour")
+        img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+        return None, img[..., ::-1].astype(np.float32) / 255.0
+    raise PlayError(f"--background: {value!r} is neither a colour (white, #rrggbb, r,g,b) nor an image file")
+
+
+def make_camera(kind: str, frame: int, n_frames: int, avatar, size: int, joints: np.ndarray,
+                fovy: float = 30.0) -> Camera:
+    """front: fixed on +Z at the canonical body; orbit: one turn over the clip; follow: front view
+    that tracks the pelvis (joint 0) sideways and in depth."""
+    base = avatar.front_camera(size, fovy)
+    centre = -base.R.T @ base.t
+    lo, hi = avatar.asset.free_positions.min(0), avatar.asset.free_positions.max(0)
+    target = 0.5 * (lo + hi)
+    dist = float(np.linalg.norm(centre - target))
+    K = intrinsics(fovy, size, size)
+    if kind == "front":
+        return base
+    if kind == "orbit":
+        a = 2 * np.pi * frame / max(n_frames, 1)
+        eye = target + dist * np.array([np.sin(a), 0.0, np.cos(a)])
+        return Camera(look_at(eye, target), K, size, size)
+    shift = joints[0] - avatar.asset.rest_joints[0]
+    tgt = target + np.array([shift[0], 0.0, shift[2]])
+    return Camera(look_at(tgt + np.array([0.0, 0.0, dist]), tgt), K, size, size)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dwg-play", description="Render a dwg avatar driven by an SMPL-X motion to video.")
+    p.add_argument("avatar", nargs="?", help="avatar .usdz (from dwg-export or dwg-train)")
+    p.add_argument("motion", nargs="?", help="motion: AMASS SMPL-X .npz, SMPL-X keys .npz, or Motion-X .npy")
+    p.add_argument("-o", "--output", help="output .mp4 (H.264)")
+    p.add_argument("--size", type=int, default=512, help="frame width and height in pixels (even)")
+    p.add_argument("--fps", type=float, default=30.0, help="output frame rate; the motion is resampled to it")
+    p.add_argument("--motion-fps", type=float, default=None, help="frame rate of a motion file that has none (Motion-X)")
+    p.add_argument("--camera", choices=("front", "orbit", "follow"), default="front")
+    p.add_argument("--background", default="white", help="colour (white, #rrggbb, r,g,b) or an image file")
+    p.add_argument("--png-dir", default=None, help="also/instead write frame_NNNNNN.png into this new folder")
+    p.add_argument("--sample", action="store_true", help="play the built-in sample avatar and motion")
+    p.add_argument("--chunk", type=int, default=8, help="frames posed per graph call")
+    p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def play(args, out=sys.stderr) -> dict:
+    """Run the player for parsed ``args``; return per-stage seconds and the frame count."""
+    from dwg.runtime.avatar import Avatar
+
+    if args.sample:
+        s_avatar, s_motion = sample_paths()
+        args.avatar = args.avatar or s_avatar
+        args.motion = args.motion or s_motion
+    if not args.avatar or not args.motion:
+        raise PlayError("AVATAR and MOTION: both are needed (or pass --sample)")
+    if not args.output and not args.png_dir:
+        raise PlayError("-o/--output: give an .mp4 path (or --png-dir)")
+    if args.size <= 0 or args.size % 2:
+        raise PlayError(f"--size: {args.size} must be a positive even number of pixels")
+    if not np.isfinite(args.fps) or args.fps <= 0:
+        raise PlayError(f"--fps: {args.fps} must be a positive number")
+    if args.chunk <= 0:
+        raise PlayError(f"--chunk: {args.chunk} must be positive")
+    timings = {"motion parse": 0.0, "skinning": 0.0, "deformation": 0.0, "splat": 0.0, "encode": 0.0}
+    t = time.perf_counter()
+    motion = resample(load_motion(args.motion, fps=args.motion_fps), args.fps)
+    timings["motion parse"] = time.perf_counter() - t
+    colour, image = parse_background(args.background, args.size)
+    avatar = Avatar.load(args.avatar, threads=args.threads)
+    n = motion.num_frames if args.max_frames is None else min(motion.num_frames, max(1, args.max_frames))
+
+    sinks = []
+    try:
+        if args.output:
+            sinks.append(Mp4Writer(args.output, args.size, args.size, args.fps))
+        if args.png_dir:
+            sinks.append(PngWriter(args.png_dir))
+        from tqdm import tqdm
+        bar = tqdm(total=n, unit="frame", file=out, disable=args.quiet, desc="dwg-play")
+        for start in range(0, n, args.chunk):
+            stop = min(n, start + args.chunk)
+            posed = avatar.pose(motion.params(start, stop, avatar.num_expression))
+            for f in range(stop - start):
+                cam = make_camera(args.camera, start + f, n, avatar, args.size, posed.joints[f])
+                rgb = avatar.render(posed, f, cam, background=colour if colour is not None else (1, 1, 1), image=image)
+                t = time.perf_counter()
+                for s in sinks:
+                    s.write(rgb)
+                timings["encode"] += time.perf_counter() - t
+                bar.update(1)
+        bar.close()
+        t = time.perf_counter()
+        for s in sinks:
+            s.close()
+        timings["encode"] += time.perf_counter() - t
+    except BaseException:
+        for s in sinks:
+            s.abort()
+        raise
+    for k in ("skinning", "deformation", "splat"):
+        timings[k] = avatar.timings[k]
+    timings["frames"] = n
+    return timings
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        play(args)
+    except (PlayError, MotionError, AssetError, VideoError) as e:
+        print(f"dwg-play: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("dwg-play: interrupted; no output written", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
