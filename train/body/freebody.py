@@ -451,11 +451,11 @@ def _contour_vertices(verts, head_skin, centre, yaw_deg):
     keep = p[:, 2] > 0.0
     ids, p = ids[keep], p[keep]
     out = []
-    for t in np.linspace(np.pi, 2 * np.pi, 17):  # from -x round the chin to +x
+    for k, t in enumerate(np.linspace(np.pi, 2 * np.pi, 17)):  # from -x round the chin to +x
         d = np.array([np.cos(t), np.sin(t)])
         proj = p[:, :2] @ d
         side = np.abs(p[:, :2] @ np.array([-d[1], d[0]]))
-        cand = side < 0.006
+        cand = side < (0.0015 if k == 8 else 0.006)  # the chin on the midline
         out.append(int(ids[cand][np.argmax(proj[cand])]))
     return np.array(out, dtype=np.int64)
 
@@ -639,7 +639,7 @@ def build(log=print):
 
 def _npy_bytes(a):
     buf = io.BytesIO()
-    np.lib.format.write_array(buf, np.ascontiguousarray(a), allow_pickle=False)
+    np.lib.format.write_array(buf, np.array(a, order="C", copy=True), allow_pickle=False)
     return buf.getvalue()
 
 
