@@ -11,7 +11,7 @@ Conventions and constants (REFERENCE 6; the Inria rasterizer the paper's authors
   (fx x / z + cx, fy y / z + cy).
 - 3D covariance R S S^T R^T; 2D covariance J W Sigma W^T J^T + 0.3 I, with the EWA Jacobian
   evaluated at x/z, y/z clamped to +-1.3 tan(fov/2) (tan(fovx/2) = W / (2 fx)). Gaussians with
-  camera z <= 0.2 or a singular 2D covariance are culled (radius 0).
+  camera z <= 0.2 (compared in float64) or a singular 2D covariance are culled (radius 0).
 - Screen radius ceil(3 sqrt(lambda_max)) with lambda_max = mid + sqrt(max(0.1, mid^2 - det))
   (Inria's guard); a Gaussian is binned into every 16x16 tile that Inria's ``getRect`` gives for
   that radius, and inside a tile it is evaluated at every pixel (so binning is part of the image).
@@ -21,9 +21,11 @@ Conventions and constants (REFERENCE 6; the Inria rasterizer the paper's authors
 - RGB = sum c_i a_i T_i + T_final * background; A = 1 - T_final; depth = sum z_i a_i T_i (the
   alpha-weighted camera z, not normalised: divide by A for the expected depth).
 
-``splat_reference`` is the readable vectorised-numpy oracle; ``splat`` is the fast path: projection
-vectorised in numpy, one stable depth sort per frame, tile binning and per-tile compositing in
-numba (parallel over tiles, per-pixel early stop, JIT cached on disk).
+``splat_reference`` is the readable vectorised-numpy oracle; ``splat`` is the fast path: a numba
+per-Gaussian projection (the same float64 formulas, written as scalars), one stable numpy depth sort
+per frame, numba tile binning and per-tile compositing (parallel over tiles, heaviest first; a
+pixel leaves its row's live bitmask when its transmittance is spent, so later splats skip it; JIT
+cached on disk, so only the first run on a machine pays the compile).
 """
 from __future__ import annotations
 
@@ -343,29 +345,27 @@ def _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, hei
             qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
         else:
             qw, qx, qy, qz = 1.0, 0.0, 0.0, 0.0
-        rot = np.empty((3, 3))
-        rot[0, 0] = 1 - 2 * (qy * qy + qz * qz)
-        rot[0, 1] = 2 * (qx * qy - qw * qz)
-        rot[0, 2] = 2 * (qx * qz + qw * qy)
-        rot[1, 0] = 2 * (qx * qy + qw * qz)
-        rot[1, 1] = 1 - 2 * (qx * qx + qz * qz)
-        rot[1, 2] = 2 * (qy * qz - qw * qx)
-        rot[2, 0] = 2 * (qx * qz - qw * qy)
-        rot[2, 1] = 2 * (qy * qz + qw * qx)
-        rot[2, 2] = 1 - 2 * (qx * qx + qy * qy)
-        cxx = BLUR
-        cxy = 0.0
-        cyy = BLUR
-        for c in range(3):  # columns of R S: covariance = sum_c m_c m_c^T
-            a0 = 0.0
-            a1 = 0.0
-            for r in range(3):
-                m = rot[r, c] * scales[g, c]
-                a0 += fx / pz * (V[0, r] - tx * V[2, r]) * m
-                a1 += fy / pz * (V[1, r] - ty * V[2, r]) * m
-            cxx += a0 * a0
-            cxy += a0 * a1
-            cyy += a1 * a1
+        # Columns of R S (no per-Gaussian heap arrays: this loop runs 1e5 times a frame).
+        r00, r01, r02 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)
+        r10, r11, r12 = 2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)
+        r20, r21, r22 = 2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)
+        # Rows of J W with J = [[fx/z, 0, -fx tx/z], [0, fy/z, -fy ty/z]] (tx = clamped x/z).
+        w00 = fx / pz * (V[0, 0] - tx * V[2, 0])
+        w01 = fx / pz * (V[0, 1] - tx * V[2, 1])
+        w02 = fx / pz * (V[0, 2] - tx * V[2, 2])
+        w10 = fy / pz * (V[1, 0] - ty * V[2, 0])
+        w11 = fy / pz * (V[1, 1] - ty * V[2, 1])
+        w12 = fy / pz * (V[1, 2] - ty * V[2, 2])
+        s0, s1, s2 = scales[g, 0], scales[g, 1], scales[g, 2]
+        a00 = (w00 * r00 + w01 * r10 + w02 * r20) * s0
+        a01 = (w00 * r01 + w01 * r11 + w02 * r21) * s1
+        a02 = (w00 * r02 + w01 * r12 + w02 * r22) * s2
+        a10 = (w10 * r00 + w11 * r10 + w12 * r20) * s0
+        a11 = (w10 * r01 + w11 * r11 + w12 * r21) * s1
+        a12 = (w10 * r02 + w11 * r12 + w12 * r22) * s2
+        cxx = a00 * a00 + a01 * a01 + a02 * a02 + BLUR
+        cxy = a00 * a10 + a01 * a11 + a02 * a12
+        cyy = a10 * a10 + a11 * a11 + a12 * a12 + BLUR
         det = cxx * cyy - cxy * cxy
         if not det > 0:
             continue
