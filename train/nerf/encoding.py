@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 HASH_PRIMES = (1, 2654435761, 805459861)
@@ -70,9 +71,6 @@ class HashGridEncoding(nn.Module):
         self.register_buffer("hashed", torch.tensor(hashed, dtype=torch.bool), persistent=False)
         self.register_buffer("offsets", torch.tensor(offsets, dtype=torch.int64), persistent=False)
         self.register_buffer("primes", torch.tensor(HASH_PRIMES, dtype=torch.int64), persistent=False)
-        # The 8 cube corners as (8, 3) 0/1 offsets, corner c = bits (x, y, z) of c.
-        corners = torch.tensor([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtype=torch.int64)
-        self.register_buffer("corners", corners, persistent=False)
         self.embeddings = nn.Parameter(
             torch.empty(sum(sizes), self.features_per_level).uniform_(-init_scale, init_scale))
 
@@ -89,22 +87,27 @@ class HashGridEncoding(nn.Module):
         # Clamp the lower corner so u = 1 uses the last cell with weight 1 on its far vertices.
         base = torch.minimum(torch.floor(pos), (res - 1.0)[None, :, None])
         frac = pos - base  # (N, L, 3)
-        base = base.to(torch.int64)
-        vert = base[:, :, None, :] + self.corners[None, None, :, :]  # (N, L, 8, 3)
-
-        stride = (self.resolutions + 1)[None, :, None]  # (1, L, 1)
-        dense = vert[..., 0] + vert[..., 1] * stride + vert[..., 2] * stride * stride
-        pv = vert * self.primes
-        hashed = torch.bitwise_xor(torch.bitwise_xor(pv[..., 0], pv[..., 1]), pv[..., 2])
-        index = torch.where(self.hashed[None, :, None], hashed, dense)
+        lo = base.to(torch.int64)
+        # Per axis, the two lattice coordinates of the cell (N, L, 3, 2); the corner terms are formed per
+        # axis and combined by broadcasting, which is ~3x cheaper than materialising (N, L, 8, 3).
+        v = torch.stack([lo, lo + 1], dim=-1)
+        stride = self.resolutions + 1  # (L,)
+        dense_mult = torch.stack([torch.ones_like(stride), stride, stride * stride], dim=-1)  # (L, 3)
+        hp = v * self.primes[None, None, :, None]
+        dp = v * dense_mult[None, :, :, None]
+        hashed = torch.bitwise_xor(torch.bitwise_xor(hp[:, :, 0, :, None, None], hp[:, :, 1, None, :, None]),
+                                   hp[:, :, 2, None, None, :])
+        dense = dp[:, :, 0, :, None, None] + dp[:, :, 1, None, :, None] + dp[:, :, 2, None, None, :]
+        index = torch.where(self.hashed[None, :, None, None, None], hashed, dense).reshape(n, self.num_levels, 8)
         index = torch.remainder(index, self.table_sizes[None, :, None]) + self.offsets[None, :, None]
 
-        # Trilinear weights: product over axes of frac (corner bit 1) or 1 - frac (bit 0).
-        cf = self.corners.to(frac.dtype)  # (8, 3)
-        w = frac[:, :, None, :] * cf + (1.0 - frac[:, :, None, :]) * (1.0 - cf)  # (N, L, 8, 3)
-        w = w[..., 0] * w[..., 1] * w[..., 2]  # (N, L, 8)
+        # Trilinear weights in the same (x, y, z) corner layout: w = wx * wy * wz, each (1 - f, f).
+        w = torch.stack([1.0 - frac, frac], dim=-1)  # (N, L, 3, 2)
+        w = (w[:, :, 0, :, None, None] * w[:, :, 1, None, :, None] * w[:, :, 2, None, None, :]).reshape(
+            n, self.num_levels, 8)
 
-        feats = self.embeddings[index.reshape(-1)].reshape(n, self.num_levels, 8, self.features_per_level)
+        feats = F.embedding(index.reshape(n, self.num_levels * 8), self.embeddings)
+        feats = feats.reshape(n, self.num_levels, 8, self.features_per_level)
         out = (feats * w[..., None].to(feats.dtype)).sum(dim=2)  # (N, L, F)
         return out.reshape(n, self.output_dim)
 

@@ -46,7 +46,7 @@ class NGPField(nn.Module):
 
     def __init__(self, num_levels=16, features_per_level=2, log2_table_size=19, base_resolution=16,
                  finest_resolution=4096.0, bound=2.0, init_scale=1e-4, hidden_dim=64, num_hidden_layers=2,
-                 grid_backend="torch"):
+                 grid_backend="torch", density_bias_init=-2.0):
         super().__init__()
         self.bound = float(bound)
         self.encoding = make_hash_grid(
@@ -59,6 +59,9 @@ class NGPField(nn.Module):
             layers += [nn.Linear(width, hidden_dim), nn.ReLU(inplace=True)]
             width = hidden_dim
         layers.append(nn.Linear(width, 4))
+        # Start nearly empty (density ~ e^-2 per metre): with a zero bias the random field has density ~1
+        # everywhere, every 4 m ray through the cube is ~98% opaque and the mask loss starts saturated.
+        nn.init.constant_(layers[-1].bias[:1], density_bias_init)
         self.mlp = nn.Sequential(*layers)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,0 +1,194 @@
+"""Stage I loop: template pretraining, local geometry loss, resume, NaN handling, configs, CLI smoke."""
+import json
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from dwg.runtime.cameras import spherical_camera
+from dwg.train.cameras import view_prompt
+from dwg.train.config import ConfigError, apply_overrides, build_stage1_config, parse_set
+from dwg.train.nerf.field import NGPField
+from dwg.train.nerf.geometry import PartSurfaceSampler, local_geometry_loss
+from dwg.train.stage1 import Stage1Trainer, TrainingDiverged
+from dwg.train.template import Template
+
+
+def toy_template() -> Template:
+    """A blocky stand-in body (boxes + spheres, ~1.7 m, facing +Z) with OpenPose keypoints and parts."""
+    def box(c, e):
+        m = trimesh.creation.box(extents=e)
+        m.apply_translation(c)
+        return m
+
+    def ball(c, r, sub=1):
+        m = trimesh.creation.icosphere(sub, r)
+        m.apply_translation(c)
+        return m
+
+    meshes = [box((0, 0.0, 0), (0.36, 0.6, 0.2)), ball((0, 0.45, 0), 0.11, 2),
+              box((-0.1, -0.65, 0), (0.12, 0.7, 0.12)), box((0.1, -0.65, 0), (0.12, 0.7, 0.12)),
+              box((-0.26, 0.05, 0), (0.1, 0.5, 0.1)), box((0.26, 0.05, 0), (0.1, 0.5, 0.1)),
+              ball((0.26, -0.25, 0), 0.05), ball((-0.26, -0.25, 0), 0.05)]
+    v, f, ranges, off = [], [], [], 0
+    for m in meshes:
+        ranges.append((sum(len(x) for x in f), sum(len(x) for x in f) + len(m.faces)))
+        v.append(m.vertices)
+        f.append(m.faces + off)
+        off += len(m.vertices)
+    body = np.array([(0, 0.45, 0.1), (0, 0.3, 0), (-0.2, 0.28, 0), (-0.26, 0.05, 0), (-0.26, -0.2, 0),
+                     (0.2, 0.28, 0), (0.26, 0.05, 0), (0.26, -0.2, 0), (-0.1, -0.3, 0), (-0.1, -0.65, 0),
+                     (-0.1, -1.0, 0), (0.1, -0.3, 0), (0.1, -0.65, 0), (0.1, -1.0, 0), (-0.04, 0.48, 0.1),
+                     (0.04, 0.48, 0.1), (-0.1, 0.45, 0), (0.1, 0.45, 0)], float)
+    kp = {"body": body, "left_hand": np.tile(body[7], (21, 1)), "right_hand": np.tile(body[4], (21, 1)),
+          "face": np.tile(body[0], (68, 1))}
+    parts = {"face": np.arange(*ranges[1]), "left_hand": np.arange(*ranges[6]), "right_hand": np.arange(*ranges[7])}
+    return Template(np.concatenate(v), np.concatenate(f), kp, parts)
+
+
+@pytest.fixture(scope="module")
+def template():
+    return toy_template()
+
+
+@pytest.fixture(scope="module")
+def standin(tmp_path_factory):
+    from dwg.train.guidance.loading import load_guidance_models
+    from dwg.train.guidance.standin import build_standin
+
+    sd, cn = build_standin(tmp_path_factory.mktemp("standin"))
+    return load_guidance_models(str(sd), str(cn))
+
+
+def tiny_cfg(**over):
+    base = {"prompt": "a knight", "pretrain.steps": 3, "sds_steps": 3, "pretrain.resolution": 16,
+            "resolution_schedule": [[0, 16]], "march.max_steps": 64, "march.grid_resolution": 16,
+            "march.warmup_steps": 2, "march.update_every": 2, "checkpoint_every": 2, "snapshot_every": 3,
+            "geometry.num_points": 64, "geometry.pool_size": 500, "guidance.resolution": 32}
+    base.update(over)
+    return build_stage1_config("smoke", overrides=base)
+
+
+def _iou(trainer, cam):
+    mask, _ = trainer.template.render_mask_depth(cam)
+    with torch.no_grad():
+        op = trainer.render(cam, jitter=False)["opacity"].numpy()
+    a, b = op > 0.5, mask > 0.5
+    return (a & b).sum() / (a | b).sum()
+
+
+def test_template_pretraining_reaches_silhouette_iou(template, tmp_path):
+    cfg = tiny_cfg(**{"pretrain.steps": PRETRAIN_STEPS, "sds_steps": 0, "pretrain.resolution": 32,
+                      "march.max_steps": 128, "march.grid_resolution": 32, "march.warmup_steps": 30,
+                      "march.update_every": 8, "snapshot_every": 0, "checkpoint_every": 0})
+    tr = Stage1Trainer(cfg, tmp_path, template=template, progress=False)
+    cams = [spherical_camera(2.0, az, 90.0, 50.0, (0.0, -0.2, 0.0), 64, 64) for az in (0, 70, 160, 250)]
+    before = np.mean([_iou(tr, c) for c in cams])
+    tr.run()
+    ious = [_iou(tr, c) for c in cams]
+    assert min(ious) >= 0.9, (before, ious)
+
+
+PRETRAIN_STEPS = 100
+
+
+def test_local_geometry_loss_pulls_density_to_the_part_surface():
+    sphere = trimesh.creation.icosphere(4, 0.1)  # fine enough that facets sit < 0.5 mm inside the sphere
+    sampler = PartSurfaceSampler(sphere.vertices, sphere.faces, {"face": np.arange(len(sphere.faces))},
+                                 parts=("face",), pool_size=2000)
+    d = np.linalg.norm(sampler.negatives, axis=1)
+    assert (np.abs(d - 0.1) > 0.004).all() and (np.abs(d - 0.1) < 0.026).all()
+    torch.manual_seed(0)
+    field = NGPField(num_levels=6, log2_table_size=12, base_resolution=8, finest_resolution=256, bound=2.0,
+                     hidden_dim=32)
+    opt = torch.optim.Adam(field.param_groups(5e-2, 1e-2), betas=(0.9, 0.99), eps=1e-15)
+    rng = np.random.default_rng(0)
+    pos_eval, neg_eval = (torch.tensor(a, dtype=torch.float32) for a in sampler.sample(np.random.default_rng(9), 500))
+
+    def gap():
+        with torch.no_grad():
+            return float(field(pos_eval)[0].mean()), float(field(neg_eval)[0].mean())
+
+    p0, n0 = gap()
+    for _ in range(120):
+        pos, neg = (torch.tensor(a, dtype=torch.float32) for a in sampler.sample(rng, 256))
+        loss = local_geometry_loss(lambda x: field(x)[0], pos, neg, -15.0, 15.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    p1, n1 = gap()
+    # Positives rise towards tau_max, negatives sink towards tau_min: a gap opens at the surface.
+    assert p1 > p0 + 5 and n1 < n0 and p1 - n1 > 15, (p0, n0, p1, n1)
+
+
+def _losses(out):
+    return {r["step"]: r["loss"] for r in map(json.loads, (out / "log.jsonl").read_text().splitlines())}
+
+
+def test_resume_reproduces_the_next_step(template, standin, tmp_path):
+    cfg = tiny_cfg()
+    full = tmp_path / "full"
+    Stage1Trainer(cfg, full, template=template, guidance_models=standin, progress=False).run()
+    part = tmp_path / "part"
+    Stage1Trainer(cfg, part, template=template, guidance_models=standin, progress=False).run(stop_at=4)
+    assert sorted(_losses(part)) == [0, 1, 2, 3]
+    Stage1Trainer(cfg, part, template=template, guidance_models=standin, progress=False).run(resume=True)
+    a, b = _losses(full), _losses(part)
+    assert len(a) == 6 and b[4] == a[4] and b[5] == a[5]  # step 4 is SDS (3 pretrain steps)
+    assert (full / "field.pt").exists() and (full / "config.yaml").exists()
+    assert any((full / "snapshots").glob("*.png"))
+
+
+def test_sds_prompts_follow_the_camera(template, standin, tmp_path):
+    cfg = tiny_cfg(**{"pretrain.steps": 0, "sds_steps": 6, "geometry.enabled": False})
+    tr = Stage1Trainer(cfg, tmp_path, template=template, guidance_models=standin, progress=False)
+    recs = [tr.train_step() for _ in range(6)]
+    for r in recs:
+        assert r["prompt"] == view_prompt("a knight", r["azimuth"], r["elevation"])
+    cam_front = {"azimuth": 10.0, "elevation": 90.0}
+    cam_back = {"azimuth": 180.0, "elevation": 90.0}
+    assert view_prompt("p", **{"azimuth_deg": cam_front["azimuth"], "elevation_deg": 90}).startswith("front")
+    assert view_prompt("p", cam_back["azimuth"], cam_back["elevation"]).startswith("back")
+
+
+def test_nan_loss_is_skipped_then_stops(template, tmp_path):
+    cfg = tiny_cfg(**{"max_consecutive_bad_steps": 3, "march.warmup_steps": 100})
+    tr = Stage1Trainer(cfg, tmp_path, template=template, progress=False)
+    before = [p.detach().clone() for p in tr.field.parameters()]
+    real = tr.pretrain_loss
+    tr.pretrain_loss = lambda cam: (real(cam)[0] * float("nan"), {})
+    rec = tr.train_step()
+    assert rec["skipped"] and tr.bad_steps == 1
+    assert all(torch.equal(a, b) for a, b in zip(before, tr.field.parameters()))
+    tr.train_step()
+    with pytest.raises(TrainingDiverged, match="3 consecutive"):
+        tr.train_step()
+
+
+def test_config_yaml_overrides_and_errors(tmp_path):
+    y = tmp_path / "c.yaml"
+    y.write_text("nerf:\n  num_levels: 4\nguidance:\n  t_range: [0.1, 0.9]\n")
+    cfg = build_stage1_config("paper", y, parse_set(["sds_steps=7", "optim.betas=[0.8, 0.9]"]))
+    assert cfg.nerf.num_levels == 4 and cfg.guidance.t_range == (0.1, 0.9) and cfg.sds_steps == 7
+    assert cfg.optim.betas == (0.8, 0.9) and cfg.nerf.log2_table_size == 19 and cfg.march.grid_resolution == 128
+    assert cfg.resolution_at(0) == 64 and cfg.resolution_at(5000) == 128 and cfg.resolution_at(12000) == 512
+    with pytest.raises(ConfigError, match="nerf.num_levelz"):
+        apply_overrides(cfg, {"nerf.num_levelz": 3})
+    with pytest.raises(ConfigError, match="sds_steps"):
+        apply_overrides(cfg, {"sds_steps": "many"})
+
+
+def test_cli_smoke_run(template, monkeypatch, tmp_path, capsys):
+    import dwg.train.stage1 as stage1
+    from dwg.train.cli import main
+
+    monkeypatch.setattr(stage1, "load_template", lambda cfg: template)
+    out = tmp_path / "run"
+    args = ["--prompt", "a dancer", "--out", str(out), "--stage", "1", "--preset", "smoke", "--no-progress",
+            "--set", "pretrain.steps=3", "--set", "sds_steps=3", "--set", "guidance.standin_dir=" + str(tmp_path / "si")]
+    assert main(args) == 0
+    assert len(_losses(out)) == 6
+    assert main(["--out", str(out), "--stage", "1", "--resume", "--no-progress"]) == 0  # already finished
+    assert main(["--out", str(out), "--prompt", "x", "--set", "nerf.bogus=1"]) == 2
+    assert "nerf.bogus" in capsys.readouterr().err

@@ -1,0 +1,62 @@
+"""dwg-train: text prompt -> canonical avatar (Stage I).
+
+    dwg-train --prompt "a knight in armour" --out runs/knight --stage 1
+    dwg-train --prompt "..." --out runs/smoke --stage 1 --preset smoke        # CPU, offline stand-in
+    dwg-train --out runs/knight --stage 1 --resume                            # continue a stopped run
+    dwg-train ... --config my.yaml --set guidance.sd_model=/models/sd15 --set sds_steps=3000
+
+Bad input exits with status 2 and one line naming the field and the fix.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dwg-train", description=__doc__.split("\n\n")[0])
+    p.add_argument("--prompt", default=None, help="text prompt (required unless --resume)")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--stage", type=int, default=1, choices=[1], help="training stage (only 1 so far)")
+    p.add_argument("--preset", default="paper", help="config preset: paper (default) or smoke")
+    p.add_argument("--config", default=None, help="YAML file of config keys")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dotted config override")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/last.pt")
+    p.add_argument("--smplx", default=None, help="SMPL-X model file or folder (default: the built-in free body)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv=None) -> int:
+    from dwg.train.config import ConfigError, build_stage1_config, parse_set
+    from dwg.train.stage1 import TrainingDiverged, train_stage1
+
+    args = build_parser().parse_args(argv)
+    out = Path(args.out)
+    try:
+        overrides = parse_set(args.set)
+        yaml_path = args.config
+        if args.resume and yaml_path is None and (out / "config.yaml").exists():
+            yaml_path = out / "config.yaml"  # the run's own resolved config
+        if args.prompt is not None:
+            overrides["prompt"] = args.prompt
+        if args.smplx is not None:
+            overrides["body_model"] = args.smplx
+        cfg = build_stage1_config(args.preset, yaml_path, overrides)
+        if not cfg.prompt:
+            raise ConfigError("--prompt: a text prompt is required (or --set prompt=...)")
+        summary = train_stage1(cfg, out, resume=args.resume, progress=not args.no_progress)
+    except TrainingDiverged as exc:
+        print(f"dwg-train: {exc}", file=sys.stderr)
+        return 1
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"dwg-train: {exc}", file=sys.stderr)
+        return 2
+    print(f"stage 1 done: step {summary['step']}, {summary['bad_steps']} skipped steps, "
+          f"{summary['steps_per_second']:.2f} steps/s -> {summary['out']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

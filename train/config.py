@@ -1,0 +1,284 @@
+"""Typed configs for training (Stage I), with YAML files and dotted command-line overrides.
+
+Defaults reproduce the paper (REFERENCE 1-3); ``PRESETS["smoke"]`` shrinks everything for a CPU run on
+the offline stand-in guidance. Overrides: ``apply_overrides(cfg, {"nerf.num_levels": 8})``; a YAML
+file holds the same nested keys (``nerf: {num_levels: 8}``). Unknown keys and ill-typed values raise
+ConfigError naming the key.
+"""
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dwg.train.cameras import CameraSamplerConfig
+
+
+class ConfigError(ValueError):
+    """A config file or override is malformed (the message names the key and the fix)."""
+
+
+@dataclass
+class NeRFConfig:
+    """Hash grid + MLP (REFERENCE 1). finest resolution = finest_per_bound * bound."""
+
+    num_levels: int = 16
+    features_per_level: int = 2
+    log2_table_size: int = 19
+    base_resolution: int = 16
+    finest_per_bound: float = 2048.0
+    bound: float = 2.0
+    init_scale: float = 1e-4
+    hidden_dim: int = 64
+    num_hidden_layers: int = 2
+    grid_backend: str = "torch"  # torch | tcnn | auto
+    density_bias_init: float = -2.0
+
+
+@dataclass
+class MarchConfig:
+    """Occupancy grid and ray marching (REFERENCE 1)."""
+
+    grid_resolution: int = 128
+    update_every: int = 16
+    decay: float = 0.95
+    density_threshold: float = 10.0
+    # Every cell counts as occupied until this step (Instant-NGP's initial state), so template
+    # pretraining sees, and empties, the whole cube before the grid starts culling samples.
+    warmup_steps: int = 256
+    max_steps: int = 1024
+    near: float = 0.1
+    max_samples_per_chunk: int = 2**22
+
+
+@dataclass
+class OptimConfig:
+    lr_grid: float = 1e-2
+    lr_mlp: float = 1e-3
+    betas: tuple[float, float] = (0.9, 0.99)
+    eps: float = 1e-15
+
+
+@dataclass
+class PretrainConfig:
+    """Template pretraining: MSE(opacity, mask) + MSE(depth, depth) from random cameras."""
+
+    steps: int = 5000
+    resolution: int = 64
+    mask_weight: float = 1.0
+    depth_weight: float = 1.0
+
+
+@dataclass
+class GuidanceConfig:
+    """SkelSDS (REFERENCE 2). standin: build the tiny offline stack under standin_dir (or the run dir)."""
+
+    sd_model: str = "stable-diffusion-v1-5/stable-diffusion-v1-5"
+    controlnet_model: str = "lllyasviel/control_v11p_sd15_openpose"
+    standin: bool = False
+    standin_dir: str = ""
+    local_files_only: bool = False
+    resolution: int = 512
+    guidance_scale: float = 50.0
+    conditioning_scale: float = 1.0
+    t_range: tuple[float, float] = (0.02, 0.98)
+    weight: float = 1.0
+    negative_prompt: str = ""  # empty: the built-in list (dwg.train.guidance.sds.DEFAULT_NEGATIVE_PROMPT)
+    fp16: bool = True  # on CUDA only; CPU always runs fp32
+    cull: bool = True
+
+
+@dataclass
+class GeometryConfig:
+    """Local geometry loss on the hands and face (REFERENCE 1), on raw density."""
+
+    enabled: bool = True
+    parts: tuple[str, ...] = ("left_hand", "right_hand", "face")
+    num_points: int = 5000
+    normal_offset: float = 0.025
+    min_distance: float = 0.005
+    wrist_radius: float = 0.02  # negatives from hand points this close to the wrist cut are dropped
+    tau_min: float = -15.0
+    tau_max: float = 15.0
+    weight: float = 1.0
+    pool_size: int = 50000
+
+
+@dataclass
+class Stage1Config:
+    prompt: str = ""
+    seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda
+    body_model: str = ""  # empty: the built-in free body (or DWG_SMPLX_DIR)
+    sds_steps: int = 15000
+    # (first step, render resolution) pairs over the SDS steps: 64 -> 128 -> 256 over 10k, then 512.
+    resolution_schedule: tuple[tuple[int, int], ...] = ((0, 64), (3333, 128), (6667, 256), (10000, 512))
+    background: str = "random"  # random | white | black, behind the SDS renders
+    checkpoint_every: int = 1000
+    snapshot_every: int = 500
+    log_every: int = 10
+    max_consecutive_bad_steps: int = 20
+    nerf: NeRFConfig = field(default_factory=NeRFConfig)
+    march: MarchConfig = field(default_factory=MarchConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    geometry: GeometryConfig = field(default_factory=GeometryConfig)
+    camera: CameraSamplerConfig = field(default_factory=CameraSamplerConfig)
+
+    @property
+    def total_steps(self) -> int:
+        return self.pretrain.steps + self.sds_steps
+
+    def resolution_at(self, sds_step: int) -> int:
+        res = self.resolution_schedule[0][1]
+        for start, r in self.resolution_schedule:
+            if sds_step >= start:
+                res = r
+        return int(res)
+
+    def validate(self) -> "Stage1Config":
+        if self.background not in ("random", "white", "black"):
+            raise ConfigError(f"background={self.background!r}: use random, white or black")
+        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise ConfigError(f"device={self.device!r}: use auto, cpu or cuda")
+        if not self.resolution_schedule or self.resolution_schedule[0][0] != 0:
+            raise ConfigError("resolution_schedule: must start with a (0, resolution) pair")
+        if self.march.max_steps < 1 or self.march.grid_resolution < 1:
+            raise ConfigError("march.max_steps / march.grid_resolution: must be positive")
+        return self
+
+
+PRESETS: dict[str, dict] = {
+    "paper": {},
+    "smoke": {
+        "sds_steps": 20, "resolution_schedule": [[0, 32], [10, 48]], "checkpoint_every": 20,
+        "snapshot_every": 10, "log_every": 1,
+        "nerf.num_levels": 8, "nerf.log2_table_size": 14, "nerf.finest_per_bound": 128.0, "nerf.hidden_dim": 32,
+        "march.grid_resolution": 32, "march.max_steps": 96, "march.warmup_steps": 20, "march.update_every": 8,
+        "pretrain.steps": 30, "pretrain.resolution": 32,
+        "guidance.standin": True, "guidance.resolution": 64,
+        "geometry.num_points": 512, "geometry.pool_size": 4000,
+    },
+}
+
+
+def _coerce(value, tp, key: str):
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        raise ConfigError(f"{key}: is a section; set its fields as {key}.<field>")
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{key}: expected true/false, got {value!r}")
+    if tp in (int, float, str):
+        if tp is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if tp is int and isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if tp is str:
+            return str(value)
+        raise ConfigError(f"{key}: expected {tp.__name__}, got {value!r}")
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], key) for v in value)
+        if len(args) != len(value):
+            raise ConfigError(f"{key}: expected {len(args)} values, got {value!r}")
+        return tuple(_coerce(v, a, key) for v, a in zip(value, args))
+    return value
+
+
+def _hints(cls):
+    return typing.get_type_hints(cls)
+
+
+def apply_overrides(cfg, overrides: dict, source: str = "override"):
+    """Set dotted keys (or nested dicts) on a config dataclass in place; returns cfg."""
+    flat: dict = {}
+
+    def flatten(prefix, d):
+        for k, v in d.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, dict):
+                flatten(key + ".", v)
+            else:
+                flat[key] = v
+    flatten("", overrides)
+    for key, value in flat.items():
+        obj = cfg
+        parts = key.split(".")
+        for p in parts[:-1]:
+            if not dataclasses.is_dataclass(obj) or p not in {f.name for f in dataclasses.fields(obj)}:
+                raise ConfigError(f"{source}: unknown config key {key!r}")
+            obj = getattr(obj, p)
+        name = parts[-1]
+        if not dataclasses.is_dataclass(obj) or name not in {f.name for f in dataclasses.fields(obj)}:
+            raise ConfigError(f"{source}: unknown config key {key!r}")
+        setattr(obj, name, _coerce(value, _hints(type(obj))[name], f"{source}: {key}"))
+    if hasattr(cfg, "camera"):
+        cfg.camera.__post_init__()
+    return cfg
+
+
+def to_dict(cfg) -> dict:
+    """Plain nested dict (tuples as lists) for YAML."""
+    def conv(v):
+        if dataclasses.is_dataclass(v):
+            return {f.name: conv(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, (tuple, list)):
+            return [conv(x) for x in v]
+        return v
+    return conv(cfg)
+
+
+def load_yaml(path) -> dict:
+    import yaml
+
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(f"{path}: cannot read the config ({type(exc).__name__}); fix the YAML") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of config keys")
+    return data
+
+
+def parse_set(items) -> dict:
+    """['a.b=3', 'c=[1, 2]'] -> {'a.b': 3, 'c': [1, 2]} (values parsed as YAML scalars/lists)."""
+    import yaml
+
+    out = {}
+    for item in items or ():
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected key=value")
+        k, v = item.split("=", 1)
+        out[k.strip()] = yaml.safe_load(v) if v.strip() else ""
+    return out
+
+
+def build_stage1_config(preset: str = "paper", yaml_path=None, overrides: dict | None = None) -> Stage1Config:
+    """Preset, then the YAML file, then dotted overrides; validated."""
+    if preset not in PRESETS:
+        raise ConfigError(f"preset {preset!r}: choose one of {', '.join(PRESETS)}")
+    cfg = apply_overrides(Stage1Config(), PRESETS[preset], f"preset {preset}")
+    if yaml_path:
+        cfg = apply_overrides(cfg, load_yaml(yaml_path), str(yaml_path))
+    if overrides:
+        cfg = apply_overrides(cfg, overrides, "--set")
+    return cfg.validate()
+
+
+def save_yaml(cfg, path) -> None:
+    import os
+
+    import yaml
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False), encoding="utf-8")
+    os.replace(tmp, path)
