@@ -14,8 +14,7 @@ from dwg.train.body.model import batch_rodrigues, dynamic_contour_bins, neck_cha
 
 smplx = pytest.importorskip("smplx")  # dev extra; `make test` installs it
 
-FREEBODY = DATA_DIR / "freebody.npz"
-needs_freebody = pytest.mark.skipif(not FREEBODY.is_file(), reason=f"{FREEBODY} not built yet")
+FREEBODY = DATA_DIR / "freebody.npz"  # package data: these tests must run, never skip
 
 POSE_SIZES = dict(global_orient=3, body_pose=63, jaw_pose=3, leye_pose=3, reye_pose=3,
                   left_hand_pose=45, right_hand_pose=45, transl=3)
@@ -91,7 +90,6 @@ def test_dynamic_contour_follows_head_turn_like_smplx(synthetic):
     assert rows[0] == 39 and rows[-1] == 78 and rows[6] == 0 and len(set(rows.tolist())) == 9
 
 
-@needs_freebody
 def test_parity_with_smplx_free_body():
     check_parity(FREEBODY, 10, 10, torch.float32, 1e-5)
 
@@ -255,7 +253,6 @@ def test_malformed_part_file(tmp_path, synthetic):
 
 # --- the free body ------------------------------------------------------------------------------
 
-@needs_freebody
 def test_free_body_rest_geometry():
     model = load_body_model()
     assert model.meta["is_smplx"] is False and "free body" in (model.meta["source"] + model.meta["name"]).lower()
@@ -272,7 +269,6 @@ def test_free_body_rest_geometry():
     assert set(model.parts.vertex_ids) == {"left_hand", "right_hand", "face"}
 
 
-@needs_freebody
 def test_free_body_shoulder_moves_only_its_arm():
     model = load_body_model()
     pose = torch.zeros(1, 63)

@@ -4,9 +4,7 @@ import pytest
 
 from dwg.runtime import skeleton
 from dwg.train import poses
-from dwg.train.body.loader import DATA_DIR
 
-FREEBODY = DATA_DIR / "freebody.npz"
 PI = np.pi
 
 
@@ -150,7 +148,6 @@ def test_curriculum_phases():
     assert kw["body_pose"].shape == (1, 63) and kw["body_pose"].dtype == torch.float32
 
 
-@pytest.mark.skipif(not FREEBODY.is_file(), reason=f"{FREEBODY} not built yet")
 def test_limit_signs_on_the_free_body():
     """The sign conventions written next to the limits, checked by posing the body."""
     torch = pytest.importorskip("torch")
