@@ -477,7 +477,10 @@ def _composite_tiles(offsets, ids, params, tiles, grid_x, width, height, backgro
         active = (i1 - i0) * (j1 - j0)
         for s in range(offsets[t], offsets[t + 1]):
             g = params[ids[s]]
-            u, v, cut = g[_U], g[_V], g[_PC]
+            # Scalars in locals: the stores into acc/trans could alias params for the compiler.
+            u, v, cut, op = g[_U], g[_V], g[_PC], g[_OP]
+            qa, qb, qc = g[_CA], g[_CB], g[_CC]
+            cr, cg, cb_, cz = g[_R], g[_G], g[_B], g[_Z]
             # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, within the tile.
             ra = max(i0, int(np.ceil(v - g[_EY] - 0.5)))
             rb = min(i1 - 1, int(np.floor(v + g[_EY] - 0.5)))
@@ -496,10 +499,10 @@ def _composite_tiles(offsets, ids, params, tiles, grid_x, width, height, backgro
                     c = lowbit[m]
                     m &= m - 1
                     dx = u - (np.float32(j0 + c) + _F0_5)
-                    power = _FM0_5 * (g[_CA] * dx * dx + g[_CC] * dy * dy) - g[_CB] * dx * dy
+                    power = _FM0_5 * (qa * dx * dx + qc * dy * dy) - qb * dx * dy
                     if power > 0 or power < cut:  # below the cut alpha < 1/255 for sure
                         continue
-                    alpha = min(_ALPHA_MAX, g[_OP] * np.exp(power))
+                    alpha = min(_ALPHA_MAX, op * np.exp(power))
                     if alpha < _ALPHA_MIN:
                         continue
                     p = r * TILE + c
@@ -509,10 +512,10 @@ def _composite_tiles(offsets, ids, params, tiles, grid_x, width, height, backgro
                         active -= 1
                         continue
                     w = alpha * trans[p]
-                    acc[p, 0] += g[_R] * w
-                    acc[p, 1] += g[_G] * w
-                    acc[p, 2] += g[_B] * w
-                    acc[p, 3] += g[_Z] * w
+                    acc[p, 0] += cr * w
+                    acc[p, 1] += cg * w
+                    acc[p, 2] += cb_ * w
+                    acc[p, 3] += cz * w
                     trans[p] = t_next
             if active == 0:
                 break
