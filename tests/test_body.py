@@ -1,6 +1,5 @@
 """Our SMPL-X layer against the smplx package (dev-only oracle), its kinematics, parts and loader."""
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
