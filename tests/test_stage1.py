@@ -81,7 +81,9 @@ def _iou(trainer, cam):
 def test_template_pretraining_reaches_silhouette_iou(template, tmp_path):
     cfg = tiny_cfg(**{"pretrain.steps": PRETRAIN_STEPS, "sds_steps": 0, "pretrain.resolution": 32,
                       "march.max_steps": 128, "march.grid_resolution": 32, "march.warmup_steps": 30,
-                      "march.update_every": 8, "snapshot_every": 0, "checkpoint_every": 0})
+                      "march.update_every": 8, "snapshot_every": 0, "checkpoint_every": 0,
+                      # Raised from the paper's 1e-2 / 1e-3 so ~100 CPU steps stand in for its ~5000.
+                      "optim.lr_grid": 5e-2, "optim.lr_mlp": 1e-2})
     tr = Stage1Trainer(cfg, tmp_path, template=template, progress=False)
     cams = [spherical_camera(2.0, az, 90.0, 50.0, (0.0, -0.2, 0.0), 64, 64) for az in (0, 70, 160, 250)]
     before = np.mean([_iou(tr, c) for c in cams])
@@ -90,7 +92,7 @@ def test_template_pretraining_reaches_silhouette_iou(template, tmp_path):
     assert min(ious) >= 0.9, (before, ious)
 
 
-PRETRAIN_STEPS = 100
+PRETRAIN_STEPS = 90
 
 
 def test_local_geometry_loss_pulls_density_to_the_part_surface():
