@@ -564,7 +564,11 @@ def build(log=print):
     eye_r_m = float(np.linalg.norm(v[eye_l] - eyes_c[0], axis=1).max())
     lmk_f, lmk_b, _ = _face_landmarks(v, anny.faces, skin, eyes_c, eye_r_m, np.nonzero(head_skin)[0])
     ear_z = v[targets["left_ear"], 2]
-    head_front = head_skin & (v[:, 2] > ear_z + 0.02)
+    # The jaw line runs in front of the ears: what sticks out (|x| > 6.6 cm) within 5.5 cm of the
+    # ear vertices is left out.
+    ear_dist = np.minimum(np.linalg.norm(v - v[targets["left_ear"]], axis=1),
+                          np.linalg.norm(v - v[targets["right_ear"]], axis=1))
+    head_front = head_skin & (v[:, 2] > ear_z + 0.02) & ((ear_dist > 0.055) | (np.abs(v[:, 0]) < 0.066))
     nose_tip = v[targets["nose"]]
     contour_centre = np.array([0.0, 0.5 * (eyes_c[0, 1] + nose_tip[1]), J[SMPLX_JOINT_NAMES.index("head"), 2]])
     face_of, corner = _vertex_adjacency_faces(anny.faces, nV)
