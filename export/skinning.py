@@ -25,6 +25,11 @@ one home is the USD stage, see ``dwg.usd.asset``):
     space before skinning: position (F, N, 3), linear scale (F, N, 3), quaternion (F, N, 4) (added,
     then normalised). Until Stage II trains one it is the identity (all offsets zero).
 
+Precision: the frames of millimetre triangles (fingers, lips) are computed from differences of
+vertices a metre from the origin, which float32 resolves to ~1e-4 in rotation. Forward
+kinematics, the part meshes and the triangle frames therefore run in float64 inside the graph
+(cheap: 55 joints, a few thousand vertices); the free Gaussians, the bulk of the work, in float32.
+
 Shapes: F frames, N free Gaussians, M bound Gaussians, Vp part vertices, E expressions, P keypoints.
 """
 from __future__ import annotations
@@ -136,12 +141,12 @@ class Skinning(nn.Module):
                 keypoints, keypoint_weights, part_points, part_weights, part_exprdirs, bound_vertices,
                 bound_barycentrics, bound_local_rotations):
         F = global_orient.shape[0]
+        d = torch.float64  # kinematics and the part meshes in double: see the module docstring
         pose = torch.cat([global_orient, body_pose, jaw_pose, leye_pose, reye_pose, left_hand_pose,
-                          right_hand_pose], 1).reshape(F, -1, 3)
-        rot = rodrigues(pose)  # (F, J, 3, 3)
-        G = forward_kinematics(rot, rest_joints, self.parents)
-        posed_joints = G[:, :, :3, 3]
-        S = (G @ bind_inverse[None])[:, :, :3, :]  # (F, J, 3, 4) canonical -> posed, before transl
+                          right_hand_pose], 1).reshape(F, -1, 3).to(d)
+        G = forward_kinematics(rodrigues(pose), rest_joints.to(d), self.parents)
+        S64 = (G @ bind_inverse.to(d)[None])[:, :, :3, :]  # (F, J, 3, 4) canonical -> posed, before transl
+        S = S64.to(torch.float32)
         t = transl[:, None, :]
 
         L = torch.einsum("nj,fjrc->fnrc", free_weights, S)  # (F, N, 3, 4)
@@ -150,14 +155,15 @@ class Skinning(nn.Module):
 
         Lk = torch.einsum("pj,fjrc->fprc", keypoint_weights, S)
         kp = (Lk[..., :3] @ keypoints[:, :, None])[..., 0] + Lk[..., 3] + t
-        joints = torch.cat([posed_joints + t, kp], 1)
+        joints = torch.cat([G[:, :, :3, 3].to(torch.float32) + t, kp], 1)
 
-        verts = part_points + torch.einsum("fe,evc->fvc", expression, part_exprdirs)  # (F, Vp, 3)
-        Lp = torch.einsum("vj,fjrc->fvrc", part_weights, S)
-        verts = (Lp[..., :3] @ verts[..., None])[..., 0] + Lp[..., 3] + t
+        verts = part_points.to(d) + torch.einsum("fe,evc->fvc", expression.to(d), part_exprdirs.to(d))
+        Lp = torch.einsum("vj,fjrc->fvrc", part_weights.to(d), S64)
+        verts = (Lp[..., :3] @ verts[..., None])[..., 0] + Lp[..., 3]  # (F, Vp, 3), transl added last
         corners = verts[:, bound_vertices]  # (F, M, 3, 3)
-        bound_pos = torch.einsum("mk,fmkc->fmc", bound_barycentrics, corners)
-        bound_rot = quat_mul(quat_from_matrix(triangle_frames(corners)), bound_local_rotations)
+        bound_pos = torch.einsum("mk,fmkc->fmc", bound_barycentrics.to(d), corners).to(torch.float32) + t
+        q_tri = quat_from_matrix(triangle_frames(corners)).to(torch.float32)
+        bound_rot = quat_mul(q_tri, bound_local_rotations)
         return free_pos, free_rot, bound_pos, bound_rot, joints
 
 

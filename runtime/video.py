@@ -78,6 +78,9 @@ class Mp4Writer(_Sink):
         for packet in self._stream.encode():
             self._container.mux(packet)
         self._container.close()
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(self._tmp, 0o666 & ~umask)  # mkstemp makes 0600
         os.replace(self._tmp, self.path)
 
     def abort(self) -> None:

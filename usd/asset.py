@@ -387,6 +387,9 @@ def write_avatar(asset: AvatarAsset, path) -> None:
             for rel in graph_paths.values():
                 w.AddFile(os.path.join(tmp, rel), rel)
             w.Save()
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp_out, 0o666 & ~umask)  # mkstemp makes 0600; give the file ordinary permissions
             os.replace(tmp_out, path)
         except BaseException:
             if os.path.exists(tmp_out):

@@ -1,0 +1,87 @@
+"""``dwg-export``: write an avatar .usdz (and optionally a 3DGS PLY).
+
+    dwg-export -o avatar.usdz [--smplx PATH] [--gaussians 20000] [--seed 0] [--prompt TEXT] [--ply out.ply]
+    dwg-export --sample          rebuild the player's built-in sample avatar and motion (package data)
+
+Until Stage II writes trained avatars, this writes the template avatar of the body model (the
+built-in free body unless --smplx / $DWG_SMPLX_DIR names SMPL-X). Bad input: one line, exit 2.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+SAMPLE_GAUSSIANS = 12000
+
+
+def build_parser():
+    from dwg.train.body import add_body_model_argument
+    p = argparse.ArgumentParser(prog="dwg-export", description="Write a dwg avatar as one .usdz (and a 3DGS PLY).")
+    p.add_argument("-o", "--output", help="output .usdz")
+    add_body_model_argument(p)
+    p.add_argument("--gaussians", type=int, default=20000, help="free Gaussians on the body surface")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--prompt", default="", help="stored as the avatar's prompt")
+    p.add_argument("--ply", default=None, help="also write the canonical Gaussians as a standard 3DGS PLY")
+    p.add_argument("--sample", action="store_true", help="rebuild dwg/runtime/data/sample_avatar.usdz + sample_motion.npz")
+    return p
+
+
+def write_sample(folder=None) -> tuple[str, str]:
+    """Build the player's sample avatar (free body, SAMPLE_GAUSSIANS) and sample motion into ``folder``."""
+    from importlib import resources
+
+    from dwg.export.template import template_avatar
+    from dwg.runtime.motion import make_sample_motion
+    from dwg.runtime.play import SAMPLE_AVATAR, SAMPLE_MOTION
+    from dwg.train.body import load_body_model
+    from dwg.usd import write_avatar
+    folder = str(folder or resources.files("dwg.runtime.data"))
+    model = load_body_model(None, num_expression=10)
+    asset = template_avatar(model, num_free=SAMPLE_GAUSSIANS, seed=0, prompt="template avatar (free body)")
+    avatar_path = os.path.join(folder, SAMPLE_AVATAR)
+    write_avatar(asset, avatar_path)
+    motion_path = os.path.join(folder, SAMPLE_MOTION)
+    np.savez_compressed(motion_path, **make_sample_motion())
+    return avatar_path, motion_path
+
+
+def main(argv=None) -> int:
+    from dwg.train.body import BodyModelError, load_body_model
+    from dwg.usd import AssetError, write_avatar
+    args = build_parser().parse_args(argv)
+    try:
+        if args.sample:
+            for p in write_sample():
+                print(p)
+            return 0
+        if not args.output:
+            raise AssetError("-o/--output: give the .usdz path to write")
+        if args.gaussians < 2:
+            raise AssetError(f"--gaussians: {args.gaussians} must be at least 2")
+        if args.ply:  # checked up front so a bad --ply leaves no .usdz behind either
+            out_dir = os.path.dirname(os.path.abspath(args.ply))
+            if not os.path.isdir(out_dir) or not os.access(out_dir, os.W_OK):
+                raise AssetError(f"{args.ply}: --ply: folder {out_dir} is not writable; choose another path")
+        from dwg.export.ply import write_ply
+        from dwg.export.template import template_avatar
+        model = load_body_model(getattr(args, "smplx", None), num_expression=10)
+        asset = template_avatar(model, num_free=args.gaussians, seed=args.seed, prompt=args.prompt)
+        write_avatar(asset, args.output)
+        if args.ply:
+            write_ply(args.ply, np.concatenate([asset.free_positions, asset.bound_positions]),
+                      np.concatenate([asset.free_orientations, asset.bound_orientations]),
+                      np.concatenate([asset.free_scales, asset.bound_scales]),
+                      np.concatenate([asset.free_opacities, asset.bound_opacities]),
+                      np.concatenate([asset.free_sh, asset.bound_sh]))
+    except (AssetError, BodyModelError) as e:
+        print(f"dwg-export: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,145 @@
+"""Export: the ONNX skinning matches its torch twin, the player matches the body layer, dwg-export writes
+a clean .usdz and a standard PLY. One graph export per session (the graphs hold no per-avatar data)."""
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from dwg.export.cli import main as export_main
+from dwg.export.skinning import Skinning, forward_kinematics, rodrigues, skinning_inputs
+from dwg.export.template import template_avatar
+from dwg.runtime.avatar import Avatar
+from dwg.runtime.motion import PARAM_SIZES
+from dwg.train.body import load_body_model
+from dwg.train.body.model import batch_rodrigues, kinematic_chain, skin_points
+from dwg.usd import read_avatar, validate_package, write_avatar
+
+
+@pytest.fixture(scope="module")
+def body():
+    return load_body_model(None, num_expression=10)
+
+
+@pytest.fixture(scope="module")
+def exported(body, tmp_path_factory):
+    asset = template_avatar(body, num_free=400, seed=1)
+    path = tmp_path_factory.mktemp("export") / "a.usdz"
+    write_avatar(asset, path)
+    return asset, path
+
+
+def random_params(F=4, E=10, seed=0, scale=0.4):
+    rng = np.random.default_rng(seed)
+    p = {n: (scale * rng.normal(size=(F, w))).astype(np.float32) for n, w in PARAM_SIZES}
+    p["expression"] = rng.normal(size=(F, E)).astype(np.float32)
+    p["transl"] = rng.normal(size=(F, 3)).astype(np.float32)
+    p["global_orient"][0] = [0.0, 3.1, 0.0]  # near a half turn: where quaternion signs flip
+    p["body_pose"][1] = 0.0  # the exact zero vector (Rodrigues guard)
+    return p
+
+
+def qerr(a, b):
+    return np.minimum(np.abs(a - b).max(-1), np.abs(a + b).max(-1)).max()
+
+
+def test_fk_and_rodrigues_match_the_body_layer():
+    rng = np.random.default_rng(0)
+    v = torch.as_tensor(rng.normal(size=(3, 55, 3)), dtype=torch.float64)
+    v[0, 3] = 0
+    assert torch.allclose(rodrigues(v), batch_rodrigues(v), atol=1e-9)
+    rest = torch.as_tensor(rng.normal(size=(55, 3)), dtype=torch.float64)
+    from dwg.runtime.skeleton import SMPLX_PARENTS
+    G = forward_kinematics(batch_rodrigues(v), rest, SMPLX_PARENTS)
+    joints, A = kinematic_chain(batch_rodrigues(v), rest[None].expand(3, 55, 3), [int(p) for p in SMPLX_PARENTS])
+    assert torch.allclose(G[:, :, :3, 3], joints, atol=1e-9)
+    assert torch.allclose(G[:, :, :3, :3], A[:, :, :3, :3], atol=1e-12)
+
+
+def test_onnx_matches_torch(exported):
+    asset, path = exported
+    avatar = Avatar.load(path)
+    params = random_params()
+    posed = avatar.pose(params)
+    with torch.no_grad():
+        fp, fq, bp, bq, joints = (t.numpy() for t in Skinning()(*skinning_inputs(asset, params).values()))
+    N = asset.num_free
+    assert np.abs(posed.means[:, :N] - fp).max() < 1e-5
+    assert np.abs(posed.means[:, N:] - bp).max() < 1e-5
+    assert np.abs(posed.joints - joints).max() < 1e-5
+    assert qerr(posed.quats[:, :N], fq) < 1e-5
+    assert qerr(posed.quats[:, N:], bq) < 1e-5
+    assert np.allclose(np.linalg.norm(posed.quats, axis=-1), 1, atol=1e-5)
+
+
+def test_player_matches_the_body_layer(body, exported):
+    """Independent of our graph: bound Gaussians = barycentric blend of the body's posed vertices,
+    joints = the body's joints, free Gaussians = the body layer's own LBS with the same weights."""
+    asset, path = exported
+    assert not body.posedirs.abs().max() > 0, "the free body has no pose correctives"
+    avatar = Avatar.load(path)
+    params = random_params(F=3, seed=2)
+    params["expression"][:] = 0  # rest joints here do not follow expression (documented)
+    posed = avatar.pose(params)
+    with torch.no_grad():
+        out = body(**{k: torch.as_tensor(v) for k, v in params.items()})
+        W = torch.as_tensor(avatar.feeds["free_weights"])
+        free, _ = skin_points(torch.as_tensor(asset.free_positions), W, out.transforms)
+    verts = out.vertices.numpy()
+    vid = np.concatenate([body.parts.vertex_ids[n] for n in ("left_hand", "right_hand", "face")])
+    _, tris = asset.part_triangles()
+    ref = np.einsum("mk,fmkc->fmc", asset.bound_barycentrics, verts[:, vid][:, tris[asset.bound_triangles]])
+    N = asset.num_free
+    assert np.abs(posed.means[:, N:] - ref).max() < 2e-5
+    assert np.abs(posed.joints[:, :76] - out.joints[:, :76].numpy()).max() < 2e-5
+    assert np.abs(posed.means[:, :N] - free.numpy()).max() < 2e-5
+    # with expression, the face moves exactly as the body layer's does (part vertices follow it)
+    params["expression"] = np.random.default_rng(3).normal(size=(3, 10)).astype(np.float32)
+    posed = avatar.pose(params)
+    with torch.no_grad():
+        out = body(**{k: torch.as_tensor(v) for k, v in params.items()})
+    ref = np.einsum("mk,fmkc->fmc", asset.bound_barycentrics,
+                    out.vertices.numpy()[:, vid][:, tris[asset.bound_triangles]])
+    moved = np.abs(ref - posed.means[:, N:]).max()
+    assert moved < 0.02  # joint shift from expression only (J_regressor of the expression offsets)
+
+
+def test_template_layout(exported, body):
+    asset, _ = exported
+    T = sum(len(body.parts.face_ids[n]) for n in ("left_hand", "right_hand", "face"))
+    assert asset.num_bound == 6 * T
+    assert np.allclose(asset.bound_barycentrics[:6].sum(1), 1) and np.allclose(asset.bound_scales[:, 2], 0)
+    assert np.allclose(asset.bound_barycentrics[:6], [[2/3, 1/6, 1/6], [1/6, 2/3, 1/6], [1/6, 1/6, 2/3],
+                                                      [1/6, 5/12, 5/12], [5/12, 1/6, 5/12], [5/12, 5/12, 1/6]])
+    assert asset.free_joint_indices.shape[1] == 8 and np.allclose(asset.free_joint_weights.sum(1), 1, atol=1e-6)
+    assert asset.body_model_is_free and asset.body_model == body.meta["name"]
+
+
+def test_cli_writes_clean_usdz_and_ply(tmp_path):
+    out, ply = tmp_path / "cli.usdz", tmp_path / "cli.ply"
+    assert export_main(["-o", str(out), "--gaussians", "300", "--ply", str(ply), "--prompt", "a test"]) == 0
+    asset = read_avatar(out)
+    assert asset.prompt == "a test" and asset.num_free == 300
+    errors = validate_package(out)
+    assert errors and all(n == "UnsupportedFileExtensionInPackage" and ".onnx" in m for n, m in errors)
+    blob = ply.read_bytes()
+    head, body = blob.split(b"end_header\n", 1)
+    props = [l.split()[-1].decode() for l in head.splitlines() if l.startswith(b"property")]
+    assert props[:9] == ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+    assert props[-8:] == ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    n = asset.num_free + asset.num_bound
+    data = np.frombuffer(body, "<f4").reshape(n, len(props))
+    assert np.array_equal(data[:300, :3], asset.free_positions)
+    assert np.allclose(np.exp(data[:300, -7:-4]), asset.free_scales, rtol=1e-5)
+    assert np.allclose(1 / (1 + np.exp(-data[:300, -8])), asset.free_opacities, atol=1e-6)
+    assert np.allclose(data[:300, -4:], asset.free_orientations)
+
+
+def test_cli_bad_paths_exit_2_and_leave_nothing(tmp_path, capsys):
+    assert export_main(["-o", str(tmp_path / "x.usdz"), "--gaussians", "300",
+                        "--ply", str(tmp_path / "no" / "x.ply")]) == 2
+    assert export_main(["-o", str(tmp_path / "no" / "x.usdz"), "--gaussians", "300"]) == 2
+    assert export_main(["-o", str(tmp_path / "y.usdz"), "--smplx", str(tmp_path / "missing.npz")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(l.startswith("dwg-export: error:") for l in err)
+    assert os.listdir(tmp_path) == []
