@@ -631,8 +631,19 @@ def build(log=print):
     seg["eyeballs"] = np.nonzero(np.isin(new_part, [SMPLX_JOINT_NAMES.index("left_eye"),
                                                     SMPLX_JOINT_NAMES.index("right_eye")]))[0].tolist()
     seg = {k: sorted(seg[k]) for k in sorted(seg)}
-    # Face region: the head's skin in front of the ears, above the chin's underside.
-    face = head_skin & (v[:, 2] > ear_z + 0.005) & (v[:, 1] > v[targets["nose"], 1] - 0.09)
+    # Face region (like SMPL-X__FLAME_vertex_ids.npy with FLAME's face mask applied).
+    # Seen from the front or turned up to 60 degrees either way: the mouth cavity and the eye
+    # sockets behind the lids are left out.
+    head_c = J[SMPLX_JOINT_NAMES.index("head")]
+    seen = np.zeros(nV, bool)
+    for yaw in (-60, -30, 0, 30, 60):
+        a = np.radians(yaw)
+        R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+        seen |= _visible_vertices((v - head_c) @ R.T, anny.faces, np.array([0.0, 0.04, 0.0]), 0.13)
+    # Chin to hairline (~7 cm above the eyes), in front of the ears, the ears left out.
+    ears = (ear_dist < 0.055) & (np.abs(v[:, 0]) > 0.066)
+    face = (head_skin & seen & ~ears & (v[:, 2] > ear_z + 0.005) & (v[:, 1] > nose_tip[1] - 0.09)
+            & (v[:, 1] < eyes_c[0, 1] + 0.07))
     flame_ids = np.sort(where[np.nonzero(face)[0]]).astype(np.int64)
     log(f"built in {time.time() - t0:.1f} s")
     return arrays, seg, flame_ids
