@@ -303,13 +303,15 @@ _NPARAM = 13
 class Prepared:
     """Projected splats in front-to-back order, ready for binning.
 
-    params (M, 13) float32 rows (u, v, conic a b c, opacity, r g b, z, x/y half-extent of the
-    alpha >= 1/255 ellipse, power cutoff log(1/(255 o))); rects (4, M) int64 tile ranges
-    x0 x1 y0 y1; radii (N,) int32 for all input Gaussians; background (3,) float32.
+    params (N, 13) float32 rows (u, v, conic a b c, opacity, r g b, z, x/y half-extent of the
+    alpha >= 1/255 ellipse, power cutoff log(1/(255 o))); rects (4, N) int64 tile ranges
+    x0 x1 y0 y1; order (M,) the drawn Gaussians front to back (rows are not moved: the tile lists
+    index them); radii (N,) int32; background (3,) float32.
     """
 
     params: np.ndarray
     rects: np.ndarray
+    order: np.ndarray
     radii: np.ndarray
     background: np.ndarray
     width: int
@@ -421,16 +423,15 @@ def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, h
     # A splat whose peak alpha (its opacity) is under 1/255 is skipped at every pixel: drop it here.
     live = np.where(opacities.astype(np.float32) >= _ALPHA_MIN, radii, 0)
     order = depth_order(depth, live)
-    return Prepared(params[order], rects[:, order], radii, background.astype(np.float32), width, height)
+    return Prepared(params, rects, order, radii, background.astype(np.float32), width, height)
 
 
 @numba.njit(cache=True)
-def _bin_tiles(rects, grid_x, n_tiles):
-    """Per-tile lists of splat rows, concatenated; each list keeps the input (depth) order."""
+def _bin_tiles(rects, order, grid_x, n_tiles):
+    """Per-tile lists of splat rows, concatenated; each list keeps the ``order`` (depth) order."""
     x0, x1, y0, y1 = rects[0], rects[1], rects[2], rects[3]
-    n = x0.size
     offsets = np.zeros(n_tiles + 1, np.int64)
-    for k in range(n):
+    for k in order:
         for ty in range(y0[k], y1[k]):
             for tx in range(x0[k], x1[k]):
                 offsets[ty * grid_x + tx + 1] += 1
@@ -438,7 +439,7 @@ def _bin_tiles(rects, grid_x, n_tiles):
         offsets[t + 1] += offsets[t]
     cursor = offsets[:-1].copy()
     ids = np.empty(offsets[n_tiles], np.int32)
-    for k in range(n):
+    for k in order:
         for ty in range(y0[k], y1[k]):
             for tx in range(x0[k], x1[k]):
                 t = ty * grid_x + tx
@@ -451,81 +452,87 @@ def bin_splats(prep: Prepared):
     """Stage 2 of ``splat``: (offsets (T+1,), ids (P,)) tile lists in front-to-back order."""
     gx = (prep.width + TILE - 1) // TILE
     gy = (prep.height + TILE - 1) // TILE
-    return _bin_tiles(prep.rects, gx, gx * gy)
+    return _bin_tiles(prep.rects, prep.order, gx, gx * gy)
 
 
 # Index of the lowest set bit of a 16-bit row mask (entry 0 unused).
 _LOWBIT = np.array([(m & -m).bit_length() - 1 for m in range(1 << TILE)], np.int8)
 
 
+@numba.njit(cache=True)
+def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, lowbit, image, depth):
+    """Composite one 16x16 tile front to back (a plain function: the parallel loop only calls it)."""
+    full = (1 << TILE) - 1
+    i0 = (t // grid_x) * TILE
+    j0 = (t % grid_x) * TILE
+    i1 = min(i0 + TILE, height)
+    j1 = min(j0 + TILE, width)
+    trans = np.ones(TILE * TILE, np.float32)
+    acc = np.zeros((TILE * TILE, 4), np.float32)  # r, g, b, depth
+    # One bit per pixel still compositing, per tile row: finished pixels cost nothing later.
+    rows = np.zeros(TILE, np.int64)
+    for i in range(i1 - i0):
+        rows[i] = (1 << (j1 - j0)) - 1
+    active = (i1 - i0) * (j1 - j0)
+    for s in range(offsets[t], offsets[t + 1]):
+        g = params[ids[s]]
+        # Scalars in locals: the stores into acc/trans could alias params for the compiler.
+        u, v, cut, op = g[_U], g[_V], g[_PC], g[_OP]
+        qa, qb, qc = g[_CA], g[_CB], g[_CC]
+        cr, cg, cb_, cz = g[_R], g[_G], g[_B], g[_Z]
+        # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, within the tile.
+        ra = max(i0, int(np.ceil(v - g[_EY] - 0.5)))
+        rb = min(i1 - 1, int(np.floor(v + g[_EY] - 0.5)))
+        ca = max(j0, int(np.ceil(u - g[_EX] - 0.5))) - j0
+        cb = min(j1 - 1, int(np.floor(u + g[_EX] - 0.5))) - j0
+        if ra > rb or ca > cb:
+            continue
+        span = (full >> (TILE - 1 - cb)) & ~((1 << ca) - 1)
+        for i in range(ra, rb + 1):
+            r = i - i0
+            m = rows[r] & span
+            if m == 0:
+                continue
+            dy = v - (np.float32(i) + _F0_5)
+            while m != 0:
+                c = lowbit[m]
+                m &= m - 1
+                dx = u - (np.float32(j0 + c) + _F0_5)
+                power = _FM0_5 * (qa * dx * dx + qc * dy * dy) - qb * dx * dy
+                if power > 0 or power < cut:  # below the cut alpha < 1/255 for sure
+                    continue
+                alpha = min(_ALPHA_MAX, op * np.exp(power))
+                if alpha < _ALPHA_MIN:
+                    continue
+                p = r * TILE + c
+                t_next = trans[p] * (_F1 - alpha)
+                if t_next < _T_MIN:
+                    rows[r] &= ~(1 << c)
+                    active -= 1
+                    continue
+                w = alpha * trans[p]
+                acc[p, 0] += cr * w
+                acc[p, 1] += cg * w
+                acc[p, 2] += cb_ * w
+                acc[p, 3] += cz * w
+                trans[p] = t_next
+        if active == 0:
+            break
+    for i in range(i0, i1):
+        for j in range(j0, j1):
+            p = (i - i0) * TILE + (j - j0)
+            for c in range(3):
+                image[i, j, c] = acc[p, c] + trans[p] * background[c]
+            image[i, j, 3] = _F1 - trans[p]
+            depth[i, j] = acc[p, 3]
+
+
 @numba.njit(parallel=True, cache=True)
 def _composite_tiles(offsets, ids, params, tiles, grid_x, width, height, background, lowbit,
                      image, depth):
-    full = (1 << TILE) - 1
     for q in numba.prange(tiles.size):
-        t = tiles[q]
-        i0 = (t // grid_x) * TILE
-        j0 = (t % grid_x) * TILE
-        i1 = min(i0 + TILE, height)
-        j1 = min(j0 + TILE, width)
-        trans = np.ones(TILE * TILE, np.float32)
-        acc = np.zeros((TILE * TILE, 4), np.float32)  # r, g, b, depth
-        # One bit per pixel still compositing, per tile row: finished pixels cost nothing later.
-        rows = np.zeros(TILE, np.int64)
-        for i in range(i1 - i0):
-            rows[i] = (1 << (j1 - j0)) - 1
-        active = (i1 - i0) * (j1 - j0)
-        for s in range(offsets[t], offsets[t + 1]):
-            g = params[ids[s]]
-            # Scalars in locals: the stores into acc/trans could alias params for the compiler.
-            u, v, cut, op = g[_U], g[_V], g[_PC], g[_OP]
-            qa, qb, qc = g[_CA], g[_CB], g[_CC]
-            cr, cg, cb_, cz = g[_R], g[_G], g[_B], g[_Z]
-            # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, within the tile.
-            ra = max(i0, int(np.ceil(v - g[_EY] - 0.5)))
-            rb = min(i1 - 1, int(np.floor(v + g[_EY] - 0.5)))
-            ca = max(j0, int(np.ceil(u - g[_EX] - 0.5))) - j0
-            cb = min(j1 - 1, int(np.floor(u + g[_EX] - 0.5))) - j0
-            if ra > rb or ca > cb:
-                continue
-            span = (full >> (TILE - 1 - cb)) & ~((1 << ca) - 1)
-            for i in range(ra, rb + 1):
-                r = i - i0
-                m = rows[r] & span
-                if m == 0:
-                    continue
-                dy = v - (np.float32(i) + _F0_5)
-                while m != 0:
-                    c = lowbit[m]
-                    m &= m - 1
-                    dx = u - (np.float32(j0 + c) + _F0_5)
-                    power = _FM0_5 * (qa * dx * dx + qc * dy * dy) - qb * dx * dy
-                    if power > 0 or power < cut:  # below the cut alpha < 1/255 for sure
-                        continue
-                    alpha = min(_ALPHA_MAX, op * np.exp(power))
-                    if alpha < _ALPHA_MIN:
-                        continue
-                    p = r * TILE + c
-                    t_next = trans[p] * (_F1 - alpha)
-                    if t_next < _T_MIN:
-                        rows[r] &= ~(1 << c)
-                        active -= 1
-                        continue
-                    w = alpha * trans[p]
-                    acc[p, 0] += cr * w
-                    acc[p, 1] += cg * w
-                    acc[p, 2] += cb_ * w
-                    acc[p, 3] += cz * w
-                    trans[p] = t_next
-            if active == 0:
-                break
-        for i in range(i0, i1):
-            for j in range(j0, j1):
-                p = (i - i0) * TILE + (j - j0)
-                for c in range(3):
-                    image[i, j, c] = acc[p, c] + trans[p] * background[c]
-                image[i, j, 3] = _F1 - trans[p]
-                depth[i, j] = acc[p, 3]
+        _composite_tile(tiles[q], offsets, ids, params, grid_x, width, height, background, lowbit,
+                        image, depth)
 
 
 def composite_splats(prep: Prepared, offsets, ids, chunk: int = 2):
