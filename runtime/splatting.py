@@ -295,16 +295,16 @@ _ALPHA_MAX = np.float32(ALPHA_MAX)
 _ALPHA_MIN = np.float32(ALPHA_MIN)
 _T_MIN = np.float32(T_MIN)
 # Columns of the per-splat parameter rows handed to the compositor (front-to-back order).
-_U, _V, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _EX, _EY, _PC = range(13)
-_NPARAM = 13
+_U, _V, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _EX, _EY = range(12)
+_NPARAM = 12
 
 
 @dataclass
 class Prepared:
     """Projected splats in front-to-back order, ready for binning.
 
-    params (N, 13) float32 rows (u, v, conic a b c, opacity, r g b, z, x/y half-extent of the
-    alpha >= 1/255 ellipse, power cutoff log(1/(255 o))); rects (4, N) int64 tile ranges
+    params (N, 12) float32 rows (u, v, conic a b c, opacity, r g b, z, x/y half-extent of the
+    alpha >= 1/255 ellipse); rects (4, N) int64 tile ranges
     x0 x1 y0 y1; order (M,) the drawn Gaussians front to back (rows are not moved: the tile lists
     index them); radii (N,) int32; background (3,) float32.
     """
@@ -397,7 +397,6 @@ def _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, hei
         params[g, _Z] = pz
         params[g, _EX] = np.sqrt(reach * cxx) * (1 + 1e-4) + 1e-3
         params[g, _EY] = np.sqrt(reach * cyy) * (1 + 1e-4) + 1e-3
-        params[g, _PC] = np.log(ALPHA_MIN / max(o, 1e-30)) - 1e-3
 
 
 def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, height,
@@ -477,7 +476,7 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
     for s in range(offsets[t], offsets[t + 1]):
         g = params[ids[s]]
         # Scalars in locals: the stores into acc/trans could alias params for the compiler.
-        u, v, cut, op = g[_U], g[_V], g[_PC], g[_OP]
+        u, v, op = g[_U], g[_V], g[_OP]
         qa, qb, qc = g[_CA], g[_CB], g[_CC]
         cr, cg, cb_, cz = g[_R], g[_G], g[_B], g[_Z]
         # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, within the tile.
@@ -499,11 +498,10 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
                 m &= m - 1
                 dx = u - (np.float32(j0 + c) + _F0_5)
                 power = _FM0_5 * (qa * dx * dx + qc * dy * dy) - qb * dx * dy
-                if power > 0 or power < cut:  # below the cut alpha < 1/255 for sure
-                    continue
                 alpha = min(_ALPHA_MAX, op * np.exp(power))
-                if alpha < _ALPHA_MIN:
-                    continue
+                # Branch-free skip (mispredictions cost more than the exp): a skipped splat gets
+                # alpha 0, which leaves T, the colour and the depth exactly unchanged below.
+                alpha = alpha if (power <= 0) & (alpha >= _ALPHA_MIN) else np.float32(0)
                 p = r * TILE + c
                 t_next = trans[p] * (_F1 - alpha)
                 if t_next < _T_MIN:
