@@ -1,5 +1,6 @@
 """The distribution ships every subpackage, and the player's half never needs torch."""
 import pathlib
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -19,9 +20,17 @@ def _source_packages():
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory):
+    # Build from a fresh copy: setuptools reuses an in-tree build/ folder, whose stale files
+    # would end up in the wheel and hide a missing package.
+    src = tmp_path_factory.mktemp("src")
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    for folder in FOLDERS:
+        shutil.copytree(ROOT / folder, src / folder, ignore=ignore)
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
     out = tmp_path_factory.mktemp("wheel")
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out), str(ROOT)],
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out), str(src)],
         check=True,
     )
     (whl,) = out.glob("dwg-*.whl")
