@@ -27,7 +27,7 @@ def _yaw(deg):
 def render(verts, faces, points=(), yaw=0.0, size=(360, 480), centre=None, half_height=None,
            colours=None, radius=2):
     """Orthographic view from +Z after turning the body by `yaw` degrees about y; returns BGR uint8.
-    points: list of ((N,3) array, BGR colour) drawn on top (hidden ones are still drawn, smaller)."""
+    points: list of ((N,3) array, BGR colour) drawn on top of the mesh (hidden ones too)."""
     W, H = size
     R = _yaw(yaw)
     v = verts @ R.T
@@ -60,13 +60,11 @@ def render(verts, faces, points=(), yaw=0.0, size=(360, 480), centre=None, half_
             continue
         col = (base if colours is None else colours[i]) * shade[i]
         cv2.fillConvexPoly(img, pix[i], tuple(float(c) for c in col), lineType=cv2.LINE_8, shift=2)
-    zbuf_depth = tri[:, :, 2].max(1)
     for pts, colour in points:
         p = np.asarray(pts) @ R.T
         q = proj(p)
-        for (x, y), z in zip(q, p[:, 2]):
+        for x, y in q:
             cv2.circle(img, (int(round(x)), int(round(y))), radius, colour, -1, lineType=cv2.LINE_AA)
-    del zbuf_depth
     return img
 
 

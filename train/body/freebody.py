@@ -19,9 +19,9 @@ What the builder does, in order:
    translated so that its pelvis joint sits at PELVIS_AT (SMPL-X's neutral pelvis is near there).
 4. Anny's bone weights are summed onto the 55 SMPL-X joints (BONE_TO_JOINT); a joint sits at the
    head of its first bone (the foot at the mean of the first toe-segment heads).
-5. The J_regressor uses the ~150 vertices nearest each joint, weights as close to uniform as
-   possible under the constraints that it reproduces the joint at rest and its first-order motion
-   under each shape direction (exact to round-off; some weights are negative).
+5. The J_regressor uses the 600 vertices nearest each joint (the face's joints skip vertices that
+   expressions move), with weights as close to uniform as possible such that it reproduces the
+   joint at rest exactly and follows it under the shape directions (soft, ~4 mm worst per unit).
 6. shapedirs (V, 3, 400): columns 0..5 are phenotype central differences (one unit = +-0.25 of the
    phenotype, SHAPE_ORDER), 6..299 zeros; 300..351 are the 52 facial actions (value 1 minus 0),
    352..399 zeros. posedirs are zero. Hand PCA is the identity with a zero mean.
@@ -55,7 +55,7 @@ PHENOTYPES = {"gender": 0.5, "age": 0.78, "muscle": 0.5, "weight": 0.5, "height"
 SHAPE_ORDER = ("height", "weight", "muscle", "gender", "proportions", "age")
 SHAPE_STEP = 0.25
 REGRESSOR_NEIGHBOURS = 600
-REGRESSOR_SHAPE_WEIGHT = 1e4
+REGRESSOR_SHAPE_WEIGHT = 1e4  # trade-off: joints follow the shapes vs. weights stay near uniform
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 # SMPL-X joint <- Anny bones; the joint sits at the head of the first bone listed.
@@ -124,6 +124,17 @@ class _Anny:
         np.add.at(w, (np.repeat(np.arange(V), idx.shape[1]), idx.ravel()), val.ravel())
         self.weights = w / w.sum(1, keepdims=True)
         self.base_index = m.base_mesh_vertex_indices.cpu().numpy().astype(np.int64)
+
+    def posed_vertices(self, local, root_head, phenotypes=None):
+        """Anny's own forward pass with per-bone rotations `local` (B,3,3) as "local-ref" deltas."""
+        torch = self.torch
+        D = np.tile(np.eye(4), (1, len(self.bones), 1, 1))
+        D[0, :, :3, :3] = local
+        D[0, 0, :3, 3] = root_head
+        ph = {k: torch.tensor([float(v)], dtype=torch.float64) for k, v in (phenotypes or PHENOTYPES).items()}
+        with torch.no_grad():
+            out = self.model(pose_parameters=torch.tensor(D), phenotype_kwargs=ph, pose_parameterization="local-ref")
+        return out["vertices"][0].double().cpu().numpy()
 
     def rest(self, phenotypes: dict, actions: dict | None = None):
         """(vertices (V,3), bone heads (B,3)) at rest, Anny axes."""
@@ -215,7 +226,6 @@ def _tpose_rotations(anny: _Anny, heads):
         for n in (2, 3, 4, 5):
             ph, _ = posed_heads()
             knuckle_dir = ph[ix[f"finger{n}-1.{S}"]] - ph[ix[f"wrist.{S}"]]
-            knuckle_dir = knuckle_dir - front * (knuckle_dir @ front) * 0.0
             chain = [f"finger{n}-1.{S}", f"finger{n}-2.{S}", f"finger{n}-3.{S}"]
             for a, c in zip(chain[:-1], chain[1:]):
                 align(a, a, c, knuckle_dir)
@@ -330,7 +340,7 @@ def _visible_vertices(verts, faces, centre, half, res=1200):
     order = order[np.argsort(tri[order, :, 2].mean(1), kind="stable")]
     pix = np.round(uv[faces] * 8).astype(np.int32)
     for i in order:
-        # Face ids as colours need an int image: draw into a float32 buffer channel.
+        # Later (nearer) faces overwrite earlier ones in the int32 face-id buffer.
         cv2.fillConvexPoly(buf, pix[i], int(i), lineType=cv2.LINE_8, shift=3)
     seen = np.unique(buf[buf >= 0])
     vis = np.zeros(len(verts), bool)
@@ -354,7 +364,7 @@ def _eye_margin(verts, skin_vis, centre, radius):
 
 
 def _polyline_at_x(points, x):
-    """y (and z) of a polyline (sorted by x) at x, linear interpolation."""
+    """y of a polyline (any order, sorted here by x) at x, linear interpolation."""
     o = np.argsort(points[:, 0])
     p = points[o]
     return np.interp(x, p[:, 0], p[:, 1])
@@ -508,10 +518,17 @@ def build(log=print):
         return _to_smplx(verts), _to_smplx(_joint_positions(heads, ix))
 
     v, J = posed(V0, H0)
+    # Our kinematics must be Anny's: its own forward pass with the same rotations ("local-ref"
+    # deltas; the root's delta is its world pose, hence its head as translation).
+    native = _to_smplx(anny.posed_vertices(local, H0[0]))
+    err = np.abs(native - v).max()
+    if err > 1e-8:
+        raise RuntimeError(f"T-pose differs from Anny's own skinning by {err:.1e} m: anny changed?")
     offset = PELVIS_AT - J[0]
     v, J = v + offset, J + offset
     nV = len(v)
-    log(f"anny rest and T-pose: {time.time() - t0:.1f} s, V={nV}, F={len(anny.faces)}")
+    log(f"anny rest and T-pose: {time.time() - t0:.1f} s, V={nV}, F={len(anny.faces)}, "
+        f"agrees with Anny's own skinning to {err:.1e} m")
 
     shape_v, shape_j = [], []
     for name in SHAPE_ORDER:
