@@ -95,14 +95,23 @@ for _s, _P in (("left", "left"), ("right", "right")):
 # ----------------------------------------------------------------------------------------------
 # Anny access (the only place that imports anny)
 
+class FreeBodyBuildError(RuntimeError):
+    """The free body cannot be built here (anny missing, or it changed); the CLI exits with 2."""
+
+
 class _Anny:
     """Anny's rest data for a phenotype / facial-action setting, as float64 numpy arrays."""
 
     def __init__(self):
         os.environ.setdefault("ANNY_CACHE_DIR", "/work/anny-cache")
-        import torch
-        import anny
-        from anny.models.model_data import RigConfig, _bones_to_remove_from_modifiers
+        try:
+            import torch
+            import anny
+            from anny.models.model_data import RigConfig, _bones_to_remove_from_modifiers
+        except ImportError as e:
+            raise FreeBodyBuildError(
+                f"building the free body needs anny ({e}): in a separate venv, "
+                f"pip install torch anny=={ANNY_VERSION} and this repo (pip install -e .)") from None
 
         self.torch = torch
         self.version = getattr(anny, "__version__", ANNY_VERSION)
@@ -234,6 +243,45 @@ def _tpose_rotations(anny: _Anny, heads):
 
 # ----------------------------------------------------------------------------------------------
 # Geometry helpers
+
+def _rodrigues(r):
+    th = np.linalg.norm(r)
+    return np.eye(3) if th < 1e-12 else _axis_angle(r / th, th)
+
+
+def _smplx_fk(J, pose):
+    """SMPL-X world transforms (55,3,3), (55,3) for axis-angle `pose` (55,3) about rest joints J."""
+    G, t = np.zeros((NUM_JOINTS, 3, 3)), np.zeros((NUM_JOINTS, 3))
+    for j in range(NUM_JOINTS):
+        R, p = _rodrigues(pose[j]), SMPLX_PARENTS[j]
+        G[j] = R if p < 0 else G[p] @ R
+        t[j] = J[j] - G[j] @ J[j] if p < 0 else G[p] @ J[j] + t[p] - G[j] @ J[j]
+    return G, t
+
+
+def _native_agreement(anny, V0, G_t, t_t, offset, v, Wj, J, ix, trials=5, sigma=0.3):
+    """Vertex distances between the free body posed by SMPL-X LBS (joint weights summed from Anny's
+    bones, from the T-pose) and Anny posed natively with the same joint rotations (each bone's
+    transform composed with its T-pose transform): what merging bones into joints costs."""
+    C = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # Anny -> SMPL-X axes
+    bone_joint = np.zeros(len(anny.bones), np.int64)
+    for j, name in enumerate(SMPLX_JOINT_NAMES):
+        bone_joint[[ix[b] for b in _JOINT_BONES[name]]] = j
+    Gs, ts = np.einsum("ab,nbc,dc->nad", C, G_t, C), t_t @ C.T + offset
+    xr = _to_smplx(V0)
+    rng = np.random.default_rng(0)
+    errs = []
+    for _ in range(trials):
+        pose = rng.normal(0.0, sigma, (NUM_JOINTS, 3))
+        pose[0] = 0.0
+        G, t = _smplx_fk(J, pose)
+        ours = np.einsum("vj,jab,vb->va", Wj, G, v) + Wj @ t
+        Gb = np.einsum("nab,nbc->nac", G[bone_joint], Gs)
+        tb = np.einsum("nab,nb->na", G[bone_joint], ts) + t[bone_joint]
+        native = np.einsum("vb,bac,vc->va", anny.weights, Gb, xr) + anny.weights @ tb
+        errs.append(np.linalg.norm(native - ours, axis=1))
+    return np.concatenate(errs)
+
 
 def _to_smplx(p):
     """Anny axes (Z up, facing -Y) -> SMPL-X axes (y up, facing +Z)."""
@@ -446,7 +494,7 @@ def _face_landmarks(verts, faces, skin, eyes_c, eye_r, head_ids):
     xy = np.array([L[k] for k in range(17, 68)])
     f, b = _raycast_front(verts, skin_faces, xy)
     if (f < 0).any():
-        raise RuntimeError(f"landmarks {np.nonzero(f < 0)[0] + 17} missed the face")
+        raise FreeBodyBuildError(f"landmarks {np.nonzero(f < 0)[0] + 17} missed the face")
     return skin_face_ids[f], b, margin
 
 
@@ -523,7 +571,8 @@ def build(log=print):
     native = _to_smplx(anny.posed_vertices(local, H0[0]))
     err = np.abs(native - v).max()
     if err > 1e-8:
-        raise RuntimeError(f"T-pose differs from Anny's own skinning by {err:.1e} m: anny changed?")
+        raise FreeBodyBuildError(f"T-pose differs from Anny's own skinning by {err:.1e} m: "
+                                 f"use anny=={ANNY_VERSION}")
     offset = PELVIS_AT - J[0]
     v, J = v + offset, J + offset
     nV = len(v)
@@ -554,6 +603,11 @@ def build(log=print):
         for b in _JOINT_BONES[name]:
             Wj[:, j] += anny.weights[:, ix[b]]
     assert np.allclose(Wj.sum(1), 1.0), "every Anny bone must map onto a SMPL-X joint"
+
+    G_t, t_t = _fk(anny.parents, H0, local)
+    e = _native_agreement(anny, V0, G_t, t_t, offset, v, Wj, J, ix)
+    log(f"SMPL-X LBS vs native Anny, random poses (0.3 rad): mean {e.mean() * 1e3:.1f} mm, "
+        f"99% {np.percentile(e, 99) * 1e3:.1f} mm, max {e.max() * 1e3:.1f} mm")
 
     moved_by_expr = np.max([np.linalg.norm(e, axis=1) for e in expr_v], 0) > 1e-7
     Jreg = _regressor(v, J, shape_j, shape_v, moved_by_expr)
@@ -711,7 +765,11 @@ def main(argv=None):
     ap.add_argument("--check", action="store_true",
                     help="rebuild into a temporary folder and compare sha256 with the files in --out")
     args = ap.parse_args(argv)
-    arrays, seg, flame_ids = build()
+    try:
+        arrays, seg, flame_ids = build()
+    except FreeBodyBuildError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if not args.check:
         write_outputs(args.out, arrays, seg, flame_ids)
         for n, h in sha256s(args.out).items():
