@@ -82,8 +82,9 @@ def bench_fast(scene, viewmat, K, size, repeats):
 
     prepare_splats(*scene, viewmat, K, size, size)  # JIT (or cache load) outside the timings
     composite_splats(*((p := prepare_splats(*scene, viewmat, K, size, size)),) , *bin_splats(p))
-    stages = {"project": [], "bin/sort": [], "composite": [], "total": []}
+    stages = {"project": [], "bin/sort": [], "composite": [], "total": [], "cpu": []}
     for _ in range(repeats):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         prep = prepare_splats(*scene, viewmat, K, size, size)
         t1 = time.perf_counter()
@@ -91,7 +92,8 @@ def bench_fast(scene, viewmat, K, size, repeats):
         t2 = time.perf_counter()
         composite_splats(prep, offsets, ids)
         t3 = time.perf_counter()
-        for k, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)):
+        c3 = time.process_time()
+        for k, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0, c3 - c0)):
             stages[k].append(v)
     # Per stage, the median over repeats (the machine is shared); fps from the median total.
     return {k: float(np.median(v)) for k, v in stages.items()}
@@ -104,7 +106,8 @@ def bench_reference(scene, viewmat, K, size, repeats):
     t_proj, _ = _best(lambda: project_gaussians(*args[:9], sh_degree=args[10]), repeats)
     t_total, _ = _best(lambda: splat_reference(*scene, viewmat, K, size, size), repeats)
     # The reference bins inside its tile loop (a mask per tile), so bin/sort is part of composite.
-    return {"project": t_proj, "bin/sort": float("nan"), "composite": t_total - t_proj, "total": t_total}
+    return {"project": t_proj, "bin/sort": float("nan"), "composite": t_total - t_proj, "total": t_total,
+            "cpu": float("nan")}
 
 
 def bench_torch(scene, viewmat, K, size, repeats):
@@ -114,10 +117,11 @@ def bench_torch(scene, viewmat, K, size, repeats):
 
     ts = [torch.from_numpy(x) for x in scene]
     vm, Kt = torch.as_tensor(viewmat, dtype=torch.float64), torch.as_tensor(K, dtype=torch.float64)
-    stages = {"project": [], "bin/sort": [], "composite": [], "total": []}
+    stages = {"project": [], "bin/sort": [], "composite": [], "total": [], "cpu": []}
     bg = torch.zeros(3)
     with torch.no_grad():
         for _ in range(repeats):
+            c0 = time.process_time()
             t0 = time.perf_counter()
             m2, con, dep, rad, rgb = project(ts[0], ts[1], ts[2], ts[4], vm, Kt, size, size)
             t1 = time.perf_counter()
@@ -125,7 +129,8 @@ def bench_torch(scene, viewmat, K, size, repeats):
             t2 = time.perf_counter()
             composite(m2, con, ts[3], rgb, dep, tid, sid, size, size, bg)
             t3 = time.perf_counter()
-            for k, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)):
+            c3 = time.process_time()
+            for k, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0, c3 - c0)):
                 stages[k].append(v)
     return {k: float(np.median(v)) for k, v in stages.items()}
 
@@ -147,10 +152,13 @@ def main(argv=None):
         torch = None
 
     import numba
-    print(f"CPU cores: {os.cpu_count()}, numba threads: {numba.get_num_threads()} "
-          f"({numba.threading_layer() if False else 'default layer'}), torch threads: "
-          f"{torch.get_num_threads() if torch else 'n/a'}; SH degree: {args.sh_degree}")
-    header = f"{'path':<10} {'size':>5} {'N':>7} {'fps':>7} {'project':>9} {'bin/sort':>9} {'composite':>10} {'total':>9}"
+    print(f"CPU cores: {os.cpu_count()}, numba threads: {numba.get_num_threads()}, torch threads: "
+          f"{torch.get_num_threads() if torch else 'n/a'}, load average {os.getloadavg()[0]:.1f}; "
+          f"SH degree: {args.sh_degree}")
+    print("times in ms (wall, median of --repeats for fast/torch); cpu ms = process CPU time per frame "
+          "(all threads): on a shared machine 1000 * threads / cpu ms is the fps it would get alone")
+    header = (f"{'path':<10} {'size':>5} {'N':>7} {'fps':>7} {'project':>9} {'bin/sort':>9} {'composite':>10} "
+              f"{'total':>9} {'cpu ms':>8}")
     print(header)
     print("-" * len(header))
     for size in args.sizes:
@@ -165,9 +173,9 @@ def main(argv=None):
                     print(f"{name:<10} {size:>5} {n:>7} {why}")
                     continue
                 r = fn(scene, viewmat, K, size, args.repeats if name == "fast" else 1)
-                ms = {k: (f"{1e3 * v:.1f}" if v == v else "in comp.") for k, v in r.items()}
+                ms = {k: (f"{1e3 * v:.1f}" if v == v else ("in comp." if k == "bin/sort" else "-")) for k, v in r.items()}
                 print(f"{name:<10} {size:>5} {n:>7} {1 / r['total']:>7.2f} {ms['project']:>9} "
-                      f"{ms['bin/sort']:>9} {ms['composite']:>10} {ms['total']:>9}", flush=True)
+                      f"{ms['bin/sort']:>9} {ms['composite']:>10} {ms['total']:>9} {ms['cpu']:>8}", flush=True)
 
 
 if __name__ == "__main__":

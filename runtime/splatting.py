@@ -474,16 +474,17 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
         rows[i] = (1 << (j1 - j0)) - 1
     active = (i1 - i0) * (j1 - j0)
     for s in range(offsets[t], offsets[t + 1]):
-        g = params[ids[s]]
+        k = ids[s]
         # Scalars in locals: the stores into acc/trans could alias params for the compiler.
-        u, v, op = g[_U], g[_V], g[_OP]
-        qa, qb, qc = g[_CA], g[_CB], g[_CC]
-        cr, cg, cb_, cz = g[_R], g[_G], g[_B], g[_Z]
+        u, v, op = params[k, _U], params[k, _V], params[k, _OP]
+        qa, qb, qc = params[k, _CA], params[k, _CB], params[k, _CC]
+        cr, cg, cb_, cz = params[k, _R], params[k, _G], params[k, _B], params[k, _Z]
+        ex, ey = params[k, _EX], params[k, _EY]
         # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, within the tile.
-        ra = max(i0, int(np.ceil(v - g[_EY] - 0.5)))
-        rb = min(i1 - 1, int(np.floor(v + g[_EY] - 0.5)))
-        ca = max(j0, int(np.ceil(u - g[_EX] - 0.5))) - j0
-        cb = min(j1 - 1, int(np.floor(u + g[_EX] - 0.5))) - j0
+        ra = max(i0, int(np.ceil(v - ey - _F0_5)))
+        rb = min(i1 - 1, int(np.floor(v + ey - _F0_5)))
+        ca = max(j0, int(np.ceil(u - ex - _F0_5))) - j0
+        cb = min(j1 - 1, int(np.floor(u + ex - _F0_5))) - j0
         if ra > rb or ca > cb:
             continue
         span = (full >> (TILE - 1 - cb)) & ~((1 << ca) - 1)
