@@ -126,15 +126,19 @@ def main(argv=None):
                          half_height=1.05, radius=2)
             cv2.putText(img, f"{label} {vname}", (6, 18), label_font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
             tiles.append(img)
-    # Face close-ups: rest with the 68 landmarks, and an open jaw with a smile expression.
+    # Face close-ups: the 68 landmarks at rest, then with the neck turned 35 degrees (the dynamic jaw
+    # contour follows the silhouette), then an open jaw with a smile expression.
     v, j, f = _smplx_pose(args.model)
     head = j[15]
-    for yaw in (0, 35):
+    for turn in (0, 35):
+        pose = np.zeros((21, 3))
+        pose[11, 1] = np.radians(turn)  # neck (joint 12)
+        v, j, f = _smplx_pose(args.model, pose)
         lm = j[LANDMARK_START:NUM_OUTPUTS]
         img = render(v, f, [(lm[:51], (0, 160, 0)), (lm[51:], (0, 0, 220)),
-                            (v[EXTRA_JOINT_VERTEX_IDS[:5]], (200, 0, 0))], yaw=yaw, size=(200, 340),
-                     centre=head + [0, 0.03, 0], half_height=0.16, radius=3)
-        cv2.putText(img, f"face {yaw}", (6, 18), label_font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+                            (v[EXTRA_JOINT_VERTEX_IDS[:5]], (200, 0, 0))], size=(200, 340),
+                     centre=[lm[:, 0].mean(), head[1] + 0.03, head[2]], half_height=0.16, radius=3)
+        cv2.putText(img, f"face, neck {turn}", (6, 18), label_font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
         tiles.append(img)
     expr = np.zeros(100)
     expr[24] = 0.6  # jawOpen
