@@ -80,8 +80,8 @@ def _best(fn, repeats):
 def bench_fast(scene, viewmat, K, size, repeats):
     from dwg.runtime.splatting import bin_splats, composite_splats, prepare_splats
 
-    prepare_splats(*scene, viewmat, K, size, size)  # JIT (or cache load) outside the timings
-    composite_splats(*((p := prepare_splats(*scene, viewmat, K, size, size)),) , *bin_splats(p))
+    warm = prepare_splats(*scene, viewmat, K, size, size)  # JIT (or cache load) outside the timings
+    composite_splats(warm, *bin_splats(warm))
     stages = {"project": [], "bin/sort": [], "composite": [], "total": [], "cpu": []}
     for _ in range(repeats):
         c0 = time.process_time()
@@ -173,7 +173,8 @@ def main(argv=None):
                     print(f"{name:<10} {size:>5} {n:>7} {why}")
                     continue
                 r = fn(scene, viewmat, K, size, args.repeats if name == "fast" else 1)
-                ms = {k: (f"{1e3 * v:.1f}" if v == v else ("in comp." if k == "bin/sort" else "-")) for k, v in r.items()}
+                ms = {k: (f"{1e3 * v:.1f}" if v == v else ("in comp." if k == "bin/sort" else "-"))
+                      for k, v in r.items()}
                 print(f"{name:<10} {size:>5} {n:>7} {1 / r['total']:>7.2f} {ms['project']:>9} "
                       f"{ms['bin/sort']:>9} {ms['composite']:>10} {ms['total']:>9} {ms['cpu']:>8}", flush=True)
 
