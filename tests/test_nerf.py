@@ -143,3 +143,33 @@ def test_field_exports_to_onnx_and_matches(tmp_path):
         rd, rc = field(x2)
     np.testing.assert_allclose(dens, rd.numpy(), atol=1e-5)
     np.testing.assert_allclose(col, rc.numpy(), atol=1e-5)
+
+
+def test_cpu_kernels_match_the_torch_formulation():
+    """The numba encoding (forward and table gradient) and marcher against the torch/dense formulations."""
+    torch.manual_seed(0)
+    enc = HashGridEncoding(num_levels=6, features_per_level=2, log2_table_size=10, base_resolution=4,
+                           finest_resolution=96, bound=1.5, init_scale=1.0)
+    x = torch.rand(3000, 3) * 3.4 - 1.7
+    g = torch.randn(3000, enc.output_dim)
+    grads = []
+    for fast in (False, True):
+        enc.cpu_kernel = fast
+        enc.embeddings.grad = None
+        out = enc(x)
+        (out * g).sum().backward()
+        grads.append((out.detach(), enc.embeddings.grad.clone()))
+    torch.testing.assert_close(grads[1][0], grads[0][0], atol=2e-5, rtol=1e-5)
+    torch.testing.assert_close(grads[1][1], grads[0][1], atol=1e-4, rtol=1e-5)
+
+    from dwg.runtime.cameras import spherical_camera
+    from dwg.train.nerf.renderer import camera_rays, march_rays
+
+    occ = OccupancyGrid(resolution=16, bound=2.0)
+    occ.occupied.copy_(torch.rand(16**3, generator=torch.Generator().manual_seed(1)) > 0.5)
+    o, d = camera_rays(spherical_camera(2.0, 30.0, 80.0, 50.0, (0.0, -0.2, 0.0), 24, 24))
+    a, b = (march_rays(o, d, 2.0, 0.1, 96, occ, True, torch.Generator().manual_seed(0), dense=dn)
+            for dn in (False, True))
+    assert a["ray"].numel() > 1000 and a["num_steps"] == b["num_steps"]
+    for key in ("ray", "step", "t", "points"):
+        assert torch.equal(a[key], b[key]), key

@@ -12,13 +12,14 @@ Conventions (REFERENCE 1):
 - Features are trilinearly interpolated from the 8 surrounding vertices and the levels concatenated,
   level 0 first: output (N, L * F).
 
-Only ops with ONNX equivalents at opset 18 are used (floor, mul, BitwiseXor, Mod, Where, Gather), so the
+Only ops with ONNX equivalents at opset 18 are used (floor, mul, BitwiseXor, BitwiseAnd, Where, Gather), so the
 module exports with torch.onnx.export(dynamo=True).
 """
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -73,13 +74,27 @@ class HashGridEncoding(nn.Module):
         self.register_buffer("primes", torch.tensor(HASH_PRIMES, dtype=torch.int64), persistent=False)
         self.embeddings = nn.Parameter(
             torch.empty(sum(sizes), self.features_per_level).uniform_(-init_scale, init_scale))
+        self.cpu_kernel = True  # False forces the torch formulation (tests compare the two)
+        self._np = (np.asarray(res, np.int64), np.asarray(hashed, np.bool_), np.asarray(sizes, np.int64),
+                    np.asarray(offsets, np.int64))
 
     @property
     def output_dim(self) -> int:
         return self.num_levels * self.features_per_level
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x (N, 3) world points -> (N, L * F) features, in the embeddings' dtype."""
+        """x (N, 3) world points -> (N, L * F) features, in the embeddings' dtype.
+
+        On CPU, for float32 tables and points that need no gradient (ray samples), this runs the fused
+        numba kernels of ``_hashgrid_cpu``; otherwise (CUDA, gradients w.r.t. x, export tracing) the
+        torch formulation below. Both compute the same formula.
+        """
+        if self.cpu_kernel and _use_cpu_kernel(x, self.embeddings):
+            return _HashGridCPU.apply(x, self.embeddings, self)
+        return self.forward_torch(x)
+
+    def forward_torch(self, x: torch.Tensor) -> torch.Tensor:
+        """The pure-torch formulation (any device, differentiable in x, exports to ONNX)."""
         n = x.shape[0]
         u = ((x.float() + self.bound) / (2.0 * self.bound)).clamp(0.0, 1.0)
         res = self.resolutions.to(u.dtype)  # (L,)
@@ -98,8 +113,11 @@ class HashGridEncoding(nn.Module):
         hashed = torch.bitwise_xor(torch.bitwise_xor(hp[:, :, 0, :, None, None], hp[:, :, 1, None, :, None]),
                                    hp[:, :, 2, None, None, :])
         dense = dp[:, :, 0, :, None, None] + dp[:, :, 1, None, :, None] + dp[:, :, 2, None, None, :]
+        # Hashed levels' tables hold exactly T = 2^log2 rows, so "mod T" is a mask of the low bits; a dense
+        # index is below its table size by construction.
+        hashed = torch.bitwise_and(hashed, 2**self.log2_table_size - 1)
         index = torch.where(self.hashed[None, :, None, None, None], hashed, dense).reshape(n, self.num_levels, 8)
-        index = torch.remainder(index, self.table_sizes[None, :, None]) + self.offsets[None, :, None]
+        index = index + self.offsets[None, :, None]
 
         # Trilinear weights in the same (x, y, z) corner layout: w = wx * wy * wz, each (1 - f, f).
         w = torch.stack([1.0 - frac, frac], dim=-1)  # (N, L, 3, 2)
@@ -110,6 +128,32 @@ class HashGridEncoding(nn.Module):
         feats = feats.reshape(n, self.num_levels, 8, self.features_per_level)
         out = (feats * w[..., None].to(feats.dtype)).sum(dim=2)  # (N, L, F)
         return out.reshape(n, self.output_dim)
+
+
+def _use_cpu_kernel(x: torch.Tensor, emb: torch.Tensor) -> bool:
+    return (x.device.type == "cpu" and emb.dtype == torch.float32 and not x.requires_grad
+            and not torch.compiler.is_compiling() and not torch.jit.is_tracing())
+
+
+class _HashGridCPU(torch.autograd.Function):
+    """Numba forward/backward of the encoding; the gradient flows to the tables only (x is data)."""
+
+    @staticmethod
+    def forward(ctx, x, emb, enc):
+        from . import _hashgrid_cpu as k
+
+        xs = np.ascontiguousarray(x.detach().float().numpy())
+        out = k.hashgrid_forward(xs, emb.detach().numpy(), *enc._np, enc.bound)
+        ctx.x, ctx.enc, ctx.rows = xs, enc, emb.shape[0]
+        return torch.from_numpy(out)
+
+    @staticmethod
+    def backward(ctx, grad):
+        from . import _hashgrid_cpu as k
+
+        enc = ctx.enc
+        g = k.hashgrid_backward(ctx.x, np.ascontiguousarray(grad.float().numpy()), ctx.rows, *enc._np, enc.bound)
+        return None, torch.from_numpy(g), None
 
 
 class TcnnHashGridEncoding(nn.Module):

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from typing import Callable
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -86,9 +87,13 @@ def ray_aabb(rays_o: torch.Tensor, rays_d: torch.Tensor, bound: float) -> tuple[
 
 def march_rays(rays_o, rays_d, bound: float = 2.0, near: float = 0.1, max_steps: int = 1024,
                occupancy: OccupancyGrid | None = None, jitter: bool = False,
-               generator: torch.Generator | None = None) -> dict:
+               generator: torch.Generator | None = None, dense: bool | None = None) -> dict:
     """Sample rays (N, 3)/(N, 3): returns ray (M,) ray index, step (M,) step index, t (M,), points (M, 3),
-    dt (float) and num_steps (int, the width of the per-ray step axis)."""
+    dt (float) and num_steps (int, the width of the per-ray step axis). Samples are ordered by ray, then step.
+
+    ``dense``: build the (N, S) step grid in torch and filter it (the CUDA path); default on CPU is the
+    numba marcher, which yields the same samples without the grid.
+    """
     n = rays_o.shape[0]
     dev = rays_o.device
     dt = 2.0 * math.sqrt(3.0) * bound / max_steps
@@ -102,6 +107,10 @@ def march_rays(rays_o, rays_d, bound: float = 2.0, near: float = 0.1, max_steps:
         offset = torch.rand(n, generator=generator, device=dev)
     else:
         offset = torch.full((n,), 0.5, device=dev)
+    if dense is None:
+        dense = dev.type != "cpu"
+    if not dense and n:
+        return _march_cpu(rays_o, rays_d, t_in, t_out, offset, dt, num_steps, occupancy, bound)
     k = torch.arange(num_steps, device=dev, dtype=rays_o.dtype)
     t = t_in[:, None] + (k[None, :] + offset[:, None]) * dt  # (N, S)
     valid = hit[:, None] & (t < t_out[:, None])
@@ -112,6 +121,29 @@ def march_rays(rays_o, rays_d, bound: float = 2.0, near: float = 0.1, max_steps:
         keep = occupancy.lookup(points)
         ray, step, t, points = ray[keep], step[keep], t[keep], points[keep]
     return {"ray": ray, "step": step, "t": t, "points": points, "dt": dt, "num_steps": num_steps}
+
+
+def _march_cpu(rays_o, rays_d, t_in, t_out, offset, dt, num_steps, occupancy, bound) -> dict:
+    """The same samples as the dense formulation, from a two-pass numba marcher: each ray steps through
+    its span and keeps only steps in occupied cells, so nothing of size rays x steps is allocated."""
+    from ._hashgrid_cpu import march_count, march_fill
+
+    def np32(x):
+        return np.ascontiguousarray(x.detach().float().numpy())
+
+    o, d, ti, to, off = np32(rays_o), np32(rays_d), np32(t_in), np32(t_out), np32(offset)
+    if occupancy is None:
+        occ, res = np.ones(1, np.bool_), 1
+    else:
+        occ, res = occupancy.occupied.numpy(), occupancy.resolution
+    counts = march_count(o, d, ti, to, off, dt, num_steps, occ, res, float(bound))
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    m = int(counts.sum())
+    ray, step = np.empty(m, np.int64), np.empty(m, np.int64)
+    t, points = np.empty(m, np.float32), np.empty((m, 3), np.float32)
+    march_fill(o, d, ti, to, off, dt, num_steps, occ, res, float(bound), starts, ray, step, t, points)
+    return {"ray": torch.from_numpy(ray), "step": torch.from_numpy(step), "t": torch.from_numpy(t),
+            "points": torch.from_numpy(points), "dt": dt, "num_steps": num_steps}
 
 
 def composite(density, colour, samples: dict, num_rays: int, background=None) -> dict:

@@ -1,0 +1,163 @@
+"""CPU kernels for the hash grid (numba): fused lookup + trilinear interpolation, and its scatter-add.
+
+The torch formulation in ``encoding.py`` materialises (N, L, 8) int64 indices, weights and gathered
+features, and autograd's embedding backward sorts ~N * L * 8 rows: on CPU that is ~40 us per point at
+8 levels. These kernels recompute the corner indices and weights on the fly (nothing of size N * L * 8
+is stored), so forward and backward cost a few hundred nanoseconds per point and level.
+
+Same conventions as ``HashGridEncoding`` (see its module docstring). Forward runs in parallel over points;
+backward runs in parallel over levels, whose table rows are disjoint, so the scatter-add has no races and
+is deterministic (resume reproduces a run bit for bit).
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+_P1 = np.uint64(2654435761)
+_P2 = np.uint64(805459861)
+
+
+@numba.njit(inline="always")
+def _corner(xs, ys, zs, r, hashed, size, mask, pow2):
+    """Flat table row (within the level) of lattice vertex (xs, ys, zs)."""
+    if hashed:
+        h = np.uint64(xs) ^ (np.uint64(ys) * _P1) ^ (np.uint64(zs) * _P2)
+        if pow2:
+            return np.int64(h & np.uint64(mask))
+        return np.int64(h % np.uint64(size))
+    s = r + 1
+    return np.int64(xs + ys * s + zs * s * s)
+
+
+@numba.njit(inline="always")
+def _cell(x, bound, r):
+    """Lower lattice coordinate and fraction along one axis (u clamped to [0, 1], u = 1 in the last cell)."""
+    u = (x + bound) / (2.0 * bound)
+    if u < 0.0:
+        u = 0.0
+    elif u > 1.0:
+        u = 1.0
+    p = u * r
+    lo = np.int64(np.floor(p))
+    if lo > r - 1:
+        lo = r - 1
+    return lo, p - lo
+
+
+@numba.njit(parallel=True, cache=True)
+def hashgrid_forward(x, emb, resolutions, hashed, sizes, offsets, bound):
+    """x (N, 3) float32, emb (R, F) float32 -> (N, L * F) float32."""
+    n = x.shape[0]
+    nl = resolutions.shape[0]
+    nf = emb.shape[1]
+    out = np.zeros((n, nl * nf), dtype=np.float32)
+    b = np.float32(bound)
+    for i in numba.prange(n):
+        for lv in range(nl):
+            r = resolutions[lv]
+            rf = np.float32(r)
+            size = sizes[lv]
+            pow2 = (size & (size - 1)) == 0
+            hsh = hashed[lv]
+            off = offsets[lv]
+            x0, fx = _cell(x[i, 0], b, rf)
+            y0, fy = _cell(x[i, 1], b, rf)
+            z0, fz = _cell(x[i, 2], b, rf)
+            for c in range(8):
+                dx, dy, dz = c & 1, (c >> 1) & 1, (c >> 2) & 1
+                w = (fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy) * (fz if dz else 1.0 - fz)
+                row = off + _corner(x0 + dx, y0 + dy, z0 + dz, r, hsh, size, size - 1, pow2)
+                for f in range(nf):
+                    out[i, lv * nf + f] += w * emb[row, f]
+    return out
+
+
+@numba.njit(parallel=True, cache=True)
+def hashgrid_backward(x, grad_out, num_rows, resolutions, hashed, sizes, offsets, bound):
+    """d loss / d emb (num_rows, F) float32 from x (N, 3) and grad_out (N, L * F)."""
+    n = x.shape[0]
+    nl = resolutions.shape[0]
+    nf = grad_out.shape[1] // nl
+    grad = np.zeros((num_rows, nf), dtype=np.float32)
+    b = np.float32(bound)
+    for lv in numba.prange(nl):
+        r = resolutions[lv]
+        rf = np.float32(r)
+        size = sizes[lv]
+        pow2 = (size & (size - 1)) == 0
+        hsh = hashed[lv]
+        off = offsets[lv]
+        for i in range(n):
+            x0, fx = _cell(x[i, 0], b, rf)
+            y0, fy = _cell(x[i, 1], b, rf)
+            z0, fz = _cell(x[i, 2], b, rf)
+            for c in range(8):
+                dx, dy, dz = c & 1, (c >> 1) & 1, (c >> 2) & 1
+                w = (fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy) * (fz if dz else 1.0 - fz)
+                row = off + _corner(x0 + dx, y0 + dy, z0 + dz, r, hsh, size, size - 1, pow2)
+                for f in range(nf):
+                    grad[row, f] += w * grad_out[i, lv * nf + f]
+    return grad
+
+
+@numba.njit(parallel=True, cache=True)
+def march_count(o, d, t_in, t_out, offset, dt, max_k, occupied, res, bound):
+    """Per ray, the number of steps k < max_k with t_k = t_in + (k + offset) dt < t_out in occupied cells."""
+    n = o.shape[0]
+    counts = np.zeros(n, dtype=np.int64)
+    scale = np.float32(res)
+    b32 = np.float32(bound)
+    dt32 = np.float32(dt)
+    for i in numba.prange(n):
+        if not t_out[i] > t_in[i]:
+            continue
+        c = 0
+        k = 0
+        while k < max_k:
+            t = t_in[i] + (np.float32(k) + offset[i]) * dt32
+            if t >= t_out[i]:
+                break
+            if _occupied(o[i, 0] + t * d[i, 0], o[i, 1] + t * d[i, 1], o[i, 2] + t * d[i, 2],
+                         occupied, res, b32, scale):
+                c += 1
+            k += 1
+        counts[i] = c
+    return counts
+
+
+@numba.njit(parallel=True, cache=True)
+def march_fill(o, d, t_in, t_out, offset, dt, max_k, occupied, res, bound, starts, ray, step, ts, points):
+    """Second pass of ``march_count``: writes each ray's samples at starts[i] onward, in step order."""
+    n = o.shape[0]
+    scale = np.float32(res)
+    b32 = np.float32(bound)
+    dt32 = np.float32(dt)
+    for i in numba.prange(n):
+        if not t_out[i] > t_in[i]:
+            continue
+        j = starts[i]
+        k = 0
+        while k < max_k:
+            t = t_in[i] + (np.float32(k) + offset[i]) * dt32
+            if t >= t_out[i]:
+                break
+            px, py, pz = o[i, 0] + t * d[i, 0], o[i, 1] + t * d[i, 1], o[i, 2] + t * d[i, 2]
+            if _occupied(px, py, pz, occupied, res, b32, scale):
+                ray[j] = i
+                step[j] = k
+                ts[j] = t
+                points[j, 0] = px
+                points[j, 1] = py
+                points[j, 2] = pz
+                j += 1
+            k += 1
+
+
+@numba.njit(inline="always")
+def _occupied(x, y, z, occupied, res, b, rf):
+    """float32 arithmetic in the order of OccupancyGrid.cell_index, so both agree at cell faces."""
+    i = min(max(np.int64(np.floor((x + b) / (b + b) * rf)), 0), res - 1)
+    j = min(max(np.int64(np.floor((y + b) / (b + b) * rf)), 0), res - 1)
+    k = min(max(np.int64(np.floor((z + b) / (b + b) * rf)), 0), res - 1)
+    return occupied[(i * res + j) * res + k]
