@@ -138,8 +138,8 @@ class Skinning(nn.Module):
 
     def forward(self, global_orient, body_pose, jaw_pose, leye_pose, reye_pose, left_hand_pose, right_hand_pose,
                 expression, transl, free_positions, free_rotations, free_weights, rest_joints, bind_inverse,
-                keypoints, keypoint_weights, part_points, part_weights, part_exprdirs, bound_vertices,
-                bound_barycentrics, bound_local_rotations):
+                keypoints, keypoint_weights, part_points, part_weights, part_exprdirs, bound_triangles,
+                bound_triangle_index, bound_barycentrics, bound_local_rotations):
         F = global_orient.shape[0]
         d = torch.float64  # kinematics and the part meshes in double: see the module docstring
         pose = torch.cat([global_orient, body_pose, jaw_pose, leye_pose, reye_pose, left_hand_pose,
@@ -160,10 +160,14 @@ class Skinning(nn.Module):
         verts = part_points.to(d) + torch.einsum("fe,evc->fvc", expression.to(d), part_exprdirs.to(d))
         Lp = torch.einsum("vj,fjrc->fvrc", part_weights.to(d), S64)
         verts = (Lp[..., :3] @ verts[..., None])[..., 0] + Lp[..., 3]  # (F, Vp, 3), transl added last
-        corners = verts[:, bound_vertices]  # (F, M, 3, 3)
-        bound_pos = torch.einsum("mk,fmkc->fmc", bound_barycentrics.to(d), corners).to(torch.float32) + t
-        q_tri = quat_from_matrix(triangle_frames(corners)).to(torch.float32)
-        bound_rot = quat_mul(q_tri, bound_local_rotations)
+        # One frame per triangle (6 Gaussians share it), then gathered per Gaussian.
+        tri = torch.index_select(verts, 1, bound_triangles.reshape(-1)).reshape(F, -1, 3, 3)
+        q_tri = quat_from_matrix(triangle_frames(tri)).to(torch.float32)  # (F, T, 4)
+        bound_rot = quat_mul(torch.index_select(q_tri, 1, bound_triangle_index), bound_local_rotations)
+        ids = bound_triangles[bound_triangle_index]  # (M, 3) corner vertex ids
+        v32 = verts.to(torch.float32)
+        # Three gathers and multiply-adds: onnxruntime's ReduceSum over a middle axis is slow.
+        bound_pos = t + sum(bound_barycentrics[:, k:k + 1] * torch.index_select(v32, 1, ids[:, k]) for k in range(3))
         return free_pos, free_rot, bound_pos, bound_rot, joints
 
 
@@ -218,7 +222,8 @@ def _example_inputs(frames=2, n=7, m=5, v=11, e=6, p=13, J=55):
              bind_inverse=torch.eye(4).repeat(J, 1, 1), keypoints=torch.randn(p, 3, generator=g),
              keypoint_weights=torch.full((p, J), 1.0 / J), part_points=torch.randn(v, 3, generator=g),
              part_weights=torch.full((v, J), 1.0 / J), part_exprdirs=torch.randn(e, v, 3, generator=g),
-             bound_vertices=torch.randint(0, v, (m, 3), generator=g), bound_barycentrics=torch.full((m, 3), 1 / 3),
+             bound_triangles=torch.randint(0, v, (8, 3), generator=g),
+             bound_triangle_index=torch.randint(0, 8, (m,), generator=g), bound_barycentrics=torch.full((m, 3), 1 / 3),
              bound_local_rotations=torch.tensor([[1.0, 0, 0, 0]]).repeat(m, 1))
     return [x[k] for k in SKINNING_INPUTS]
 
@@ -237,7 +242,7 @@ def export_skinning(parents: tuple = tuple(int(p) for p in SMPLX_PARENTS)) -> by
     dyn.update(expression={0: f, 1: e}, transl=frame_only, free_positions={0: f, 1: n}, free_rotations={0: f, 1: n},
                free_weights={0: n}, rest_joints=None, bind_inverse=None, keypoints={0: p}, keypoint_weights={0: p},
                part_points={0: v}, part_weights={0: v}, part_exprdirs={0: e, 1: v},
-               bound_vertices={0: m}, bound_barycentrics={0: m}, bound_local_rotations={0: m})
+               bound_triangles={0: Dim("triangles", min=2)}, bound_triangle_index={0: m}, bound_barycentrics={0: m}, bound_local_rotations={0: m})
     dyn = tuple(dyn[name] for name in SKINNING_INPUTS)
     return _export(Skinning(parents), args, SKINNING_INPUTS, SKINNING_OUTPUTS, dyn)
 

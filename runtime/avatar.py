@@ -22,7 +22,8 @@ from dwg.usd import AssetError, AvatarAsset, read_avatar
 
 PARAM_INPUTS = tuple(n for n, _ in PARAM_SIZES) + ("expression", "transl")
 STATIC_INPUTS = ("free_weights", "rest_joints", "bind_inverse", "keypoints", "keypoint_weights", "part_points",
-                 "part_weights", "part_exprdirs", "bound_vertices", "bound_barycentrics", "bound_local_rotations")
+                 "part_weights", "part_exprdirs", "bound_triangles", "bound_triangle_index", "bound_barycentrics",
+                 "bound_local_rotations")
 SKINNING_INPUTS = PARAM_INPUTS + ("free_positions", "free_rotations") + STATIC_INPUTS
 SKINNING_OUTPUTS = ("posed_free_positions", "posed_free_rotations", "posed_bound_positions",
                     "posed_bound_rotations", "joints")
@@ -69,8 +70,8 @@ def static_feeds(asset: AvatarAsset) -> dict:
     exprdirs = np.concatenate([p.expression_offsets for p in asset.parts], axis=1)
     if exprdirs.shape[0] == 0:  # the graph takes at least one expression; a zero one changes nothing
         exprdirs = np.zeros((1, pts.shape[0], 3), np.float32)
-    bound_vertices = tris[asset.bound_triangles].astype(np.int64)
-    canon = triangle_frames(pts[bound_vertices].astype(np.float64))
+    used, tri_index = np.unique(asset.bound_triangles, return_inverse=True)
+    canon = triangle_frames(pts[tris[asset.bound_triangles]].astype(np.float64))
     local = np.swapaxes(canon, -1, -2) @ quat_to_rotmat(asset.bound_orientations.astype(np.float64))
     return {
         "free_weights": _dense(asset.free_joint_indices, asset.free_joint_weights, J),
@@ -81,7 +82,8 @@ def static_feeds(asset: AvatarAsset) -> dict:
         "part_points": pts.astype(np.float32),
         "part_weights": weights,
         "part_exprdirs": np.ascontiguousarray(exprdirs, np.float32),
-        "bound_vertices": bound_vertices,
+        "bound_triangles": tris[used].astype(np.int64),
+        "bound_triangle_index": tri_index.reshape(-1).astype(np.int64),
         "bound_barycentrics": asset.bound_barycentrics.astype(np.float32),
         "bound_local_rotations": quat_from_rotmat(local).astype(np.float32),
     }
