@@ -1,7 +1,10 @@
-# `make test` and `make demo` are all a user or CI needs; both build the venv on first use.
+# `make test` and `make demo` are all a user or CI needs; each builds its venv on first use.
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# The player's venv holds the base install only (`pip install .`): no torch, as on a user's CPU box.
+PLAY_VENV ?= .venv-play
+PLAY_STAMP := $(PLAY_VENV)/.installed
 
 .PHONY: test demo bench clean
 
@@ -13,15 +16,20 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $@
 
+$(PLAY_STAMP): pyproject.toml
+	python3 -m venv $(PLAY_VENV)
+	$(PLAY_VENV)/bin/python -m pip install -q .
+	touch $@
+
 test: $(STAMP)
 	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PY) -m pytest -q
 
-demo: $(STAMP)
+demo: $(PLAY_STAMP)
 	mkdir -p out
-	$(VENV)/bin/dwg-play --sample -o out/demo.mp4
+	$(PLAY_VENV)/bin/dwg-play --sample -o out/demo.mp4
 
 bench: $(STAMP)
 	for b in benchmarks/*.py; do $(PY) $$b || exit 1; done
 
 clean:
-	rm -rf $(VENV) build dist *.egg-info out
+	rm -rf $(VENV) $(PLAY_VENV) build dist *.egg-info out
