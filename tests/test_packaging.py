@@ -7,6 +7,8 @@ import zipfile
 
 import pytest
 
+from notorch import run_without_torch
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 FOLDERS = {"usd": "dwg/usd", "runtime": "dwg/runtime", "train": "dwg/train", "export": "dwg/export"}
 
@@ -60,13 +62,7 @@ def test_wheel_imports_from_extracted_copy(wheel, tmp_path):
     assert res.stdout.strip().startswith(str(tmp_path))
 
 
-BLOCK_TORCH = """
-import importlib.abc, sys
-class _NoTorch(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name == "torch" or name.startswith("torch."):
-            raise ImportError("torch is not installed in the player's environment")
-sys.meta_path.insert(0, _NoTorch())
+IMPORT_ALL_PLAYER_MODULES = """
 import pkgutil, importlib
 for pkg in ("dwg.usd", "dwg.runtime"):
     mod = importlib.import_module(pkg)
@@ -77,6 +73,6 @@ print("torch" in sys.modules)
 
 
 def test_runtime_and_usd_import_without_torch():
-    res = subprocess.run([sys.executable, "-c", BLOCK_TORCH], capture_output=True, text=True)
+    res = run_without_torch(IMPORT_ALL_PLAYER_MODULES)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "False"

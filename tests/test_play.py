@@ -1,21 +1,15 @@
 """dwg-play end to end: the sample plays to H.264 without torch; bad input exits 2 and leaves nothing."""
 import os
-import subprocess
 import sys
 
 import numpy as np
 import pytest
+from notorch import run_without_torch
 
 from dwg.runtime.motion import load_motion, make_sample_motion
 from dwg.runtime.play import main, sample_paths
 
-BLOCK_TORCH = """
-import importlib.abc, sys
-class _NoTorch(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name == "torch" or name.startswith("torch."):
-            raise ImportError("torch is not installed in the player's environment")
-sys.meta_path.insert(0, _NoTorch())
+PLAY = """
 from dwg.runtime.play import main
 rc = main(sys.argv[1:])
 assert "torch" not in sys.modules
@@ -34,8 +28,8 @@ def decode(path):
 
 def test_sample_plays_to_h264_without_torch(tmp_path):
     out = tmp_path / "demo.mp4"
-    res = subprocess.run([sys.executable, "-c", BLOCK_TORCH, "--sample", "-o", str(out), "--size", "96",
-                          "--max-frames", "12", "--camera", "follow", "--quiet"], capture_output=True, text=True)
+    res = run_without_torch(PLAY, "--sample", "-o", str(out), "--size", "96",
+                          "--max-frames", "12", "--camera", "follow", "--quiet")
     assert res.returncode == 0, res.stderr
     codec, frames = decode(out)
     assert codec == "h264" and len(frames) == 12 and frames[0].shape == (96, 96, 3)
