@@ -173,3 +173,27 @@ def test_cpu_kernels_match_the_torch_formulation():
     assert a["ray"].numel() > 1000 and a["num_steps"] == b["num_steps"]
     for key in ("ray", "step", "t", "points"):
         assert torch.equal(a[key], b[key]), key
+
+
+def test_fused_composite_matches_autograd_of_the_torch_formulation():
+    """Outputs and analytic backward of the numba compositor against autograd through the torch one."""
+    from dwg.train.nerf.renderer import composite
+
+    gen = torch.Generator().manual_seed(0)
+    n = 40
+    counts = torch.randint(0, 30, (n,), generator=gen)
+    ray = torch.repeat_interleave(torch.arange(n), counts)
+    step = torch.cat([torch.sort(torch.randperm(40, generator=gen)[:c])[0] for c in counts.tolist()])
+    smp = {"ray": ray, "step": step, "t": step.float() * 0.05 + 0.3, "dt": 0.05, "num_steps": 40}
+    sigma0, colour0 = torch.rand(len(ray), generator=gen) * 20, torch.rand(len(ray), 3, generator=gen)
+    probe = [torch.rand(n, 3, generator=gen), torch.rand(n, generator=gen), torch.rand(n, generator=gen)]
+    res = []
+    for fused in (False, True):
+        sigma, colour = sigma0.clone().requires_grad_(), colour0.clone().requires_grad_()
+        out = composite(sigma, colour, smp, n, torch.tensor([0.2, 0.3, 0.4]), fused=fused)
+        loss = (out["rgb"] * probe[0]).sum() + (out["opacity"] * probe[1]).sum() + (out["depth"] * probe[2]).sum()
+        loss.backward()
+        res.append([out["rgb"].detach(), out["opacity"].detach(), out["depth"].detach(), sigma.grad, colour.grad])
+    assert float(res[0][1].max()) > 0.99 and float(res[0][3].abs().max()) > 1e-3  # opaque rays and live gradients
+    for a, b in zip(*res):
+        torch.testing.assert_close(b, a, atol=1e-6, rtol=1e-5)

@@ -6,6 +6,9 @@ import pytest
 import torch
 import trimesh
 
+from dwg.train.body import load_body_model
+from dwg.train.poses import a_pose
+
 from dwg.runtime.cameras import spherical_camera
 from dwg.train.cameras import view_prompt
 from dwg.train.config import ConfigError, apply_overrides, build_stage1_config, parse_set
@@ -15,41 +18,10 @@ from dwg.train.stage1 import Stage1Trainer, TrainingDiverged
 from dwg.train.template import Template
 
 
-def toy_template() -> Template:
-    """A blocky stand-in body (boxes + spheres, ~1.7 m, facing +Z) with OpenPose keypoints and parts."""
-    def box(c, e):
-        m = trimesh.creation.box(extents=e)
-        m.apply_translation(c)
-        return m
-
-    def ball(c, r, sub=1):
-        m = trimesh.creation.icosphere(sub, r)
-        m.apply_translation(c)
-        return m
-
-    meshes = [box((0, 0.0, 0), (0.36, 0.6, 0.2)), ball((0, 0.45, 0), 0.11, 2),
-              box((-0.1, -0.65, 0), (0.12, 0.7, 0.12)), box((0.1, -0.65, 0), (0.12, 0.7, 0.12)),
-              box((-0.26, 0.05, 0), (0.1, 0.5, 0.1)), box((0.26, 0.05, 0), (0.1, 0.5, 0.1)),
-              ball((0.26, -0.25, 0), 0.05), ball((-0.26, -0.25, 0), 0.05)]
-    v, f, ranges, off = [], [], [], 0
-    for m in meshes:
-        ranges.append((sum(len(x) for x in f), sum(len(x) for x in f) + len(m.faces)))
-        v.append(m.vertices)
-        f.append(m.faces + off)
-        off += len(m.vertices)
-    body = np.array([(0, 0.45, 0.1), (0, 0.3, 0), (-0.2, 0.28, 0), (-0.26, 0.05, 0), (-0.26, -0.2, 0),
-                     (0.2, 0.28, 0), (0.26, 0.05, 0), (0.26, -0.2, 0), (-0.1, -0.3, 0), (-0.1, -0.65, 0),
-                     (-0.1, -1.0, 0), (0.1, -0.3, 0), (0.1, -0.65, 0), (0.1, -1.0, 0), (-0.04, 0.48, 0.1),
-                     (0.04, 0.48, 0.1), (-0.1, 0.45, 0), (0.1, 0.45, 0)], float)
-    kp = {"body": body, "left_hand": np.tile(body[7], (21, 1)), "right_hand": np.tile(body[4], (21, 1)),
-          "face": np.tile(body[0], (68, 1))}
-    parts = {"face": np.arange(*ranges[1]), "left_hand": np.arange(*ranges[6]), "right_hand": np.arange(*ranges[7])}
-    return Template(np.concatenate(v), np.concatenate(f), kp, parts)
-
-
 @pytest.fixture(scope="module")
 def template():
-    return toy_template()
+    """The built-in free body in the A-pose, as Stage I trains against it by default."""
+    return Template.from_body_model(load_body_model())
 
 
 @pytest.fixture(scope="module")
@@ -79,20 +51,45 @@ def _iou(trainer, cam):
 
 
 def test_template_pretraining_reaches_silhouette_iou(template, tmp_path):
-    cfg = tiny_cfg(**{"pretrain.steps": PRETRAIN_STEPS, "sds_steps": 0, "pretrain.resolution": 32,
-                      "march.max_steps": 128, "march.grid_resolution": 32, "march.warmup_steps": 30,
+    """Pretraining on the free body reaches silhouette IoU >= 0.9 at 64x64 from four unseen views.
+
+    Test override: the learning rates are raised from the paper's 1e-2 (grid) / 1e-3 (MLP) to 5e-2 / 1e-2,
+    so ~100 CPU steps at 48x48 stand in for the paper's ~5000; the paper preset keeps the paper's numbers.
+    """
+    cfg = tiny_cfg(**{"pretrain.steps": PRETRAIN_STEPS, "sds_steps": 0, "pretrain.resolution": 48,
+                      "march.max_steps": 128, "march.grid_resolution": 32, "march.warmup_steps": 4,
                       "march.update_every": 8, "snapshot_every": 0, "checkpoint_every": 0,
-                      # Raised from the paper's 1e-2 / 1e-3 so ~100 CPU steps stand in for its ~5000.
                       "optim.lr_grid": 5e-2, "optim.lr_mlp": 1e-2})
+    assert build_stage1_config("paper").optim.lr_grid == 1e-2 and build_stage1_config("paper").optim.lr_mlp == 1e-3
     tr = Stage1Trainer(cfg, tmp_path, template=template, progress=False)
-    cams = [spherical_camera(2.0, az, 90.0, 50.0, (0.0, -0.2, 0.0), 64, 64) for az in (0, 70, 160, 250)]
-    before = np.mean([_iou(tr, c) for c in cams])
+    # Whole-body views (the body spans y -1.25 .. 0.45) at azimuths the IoU is measured from.
+    cams = [spherical_camera(2.4, az, 90.0, 50.0, (0.0, -0.4, 0.0), 64, 64) for az in (0, 70, 160, 250)]
+    before = [_iou(tr, c) for c in cams]
     tr.run()
     ious = [_iou(tr, c) for c in cams]
-    assert min(ious) >= 0.9, (before, ious)
+    assert max(before) < 0.1 and min(ious) >= 0.9, (before, ious)
 
 
-PRETRAIN_STEPS = 90
+PRETRAIN_STEPS = 100
+
+
+def test_trainer_defaults_to_the_free_body_in_the_a_pose(tmp_path):
+    """Without a template the loop poses the built-in body in the A-pose, with its part meshes and landmarks."""
+    from dwg.train.cameras import landmarks_from_body18
+
+    model = load_body_model()
+    tr = Stage1Trainer(tiny_cfg(), tmp_path, progress=False)
+    with torch.no_grad():
+        out = model(body_pose=torch.as_tensor(a_pose(), dtype=torch.float32)[None])
+    np.testing.assert_allclose(tr.template.vertices, out.vertices[0].numpy(), atol=1e-6)
+    np.testing.assert_allclose(tr.template.keypoints["body"], out.keypoints["body"][0].numpy(), atol=1e-6)
+    for part in ("left_hand", "right_hand", "face"):
+        assert np.array_equal(tr.template.part_faces[part], model.parts.face_ids[part])
+    want = landmarks_from_body18(out.keypoints["body"][0].numpy())
+    assert tr.landmarks["ankle_y"] == pytest.approx(want["ankle_y"], abs=1e-6)
+    np.testing.assert_allclose(tr.landmarks["ears_mid"], want["ears_mid"], atol=1e-6)
+    # The A-pose lowers the arms: the hands end well below the shoulders (T-pose: level with them).
+    assert tr.template.keypoints["body"][4, 1] < tr.template.keypoints["body"][2, 1] - 0.3
 
 
 def test_local_geometry_loss_pulls_density_to_the_part_surface():
@@ -148,6 +145,14 @@ def test_sds_prompts_follow_the_camera(template, standin, tmp_path):
     recs = [tr.train_step() for _ in range(6)]
     for r in recs:
         assert r["prompt"] == view_prompt("a knight", r["azimuth"], r["elevation"])
+    # The last step's skeleton: the template's keypoints seen from the render's camera, occlusion-culled.
+    from dwg.train.skeleton import OcclusionCuller, skeleton_image
+    from dwg.train.stage1 import scaled_camera
+
+    cam = scaled_camera(tr._last["_cam"], cfg.guidance.resolution)
+    want = skeleton_image(template.keypoints, template.vertices, template.faces, cam, cull=True,
+                          culler=OcclusionCuller(template.vertices, template.faces))
+    assert np.array_equal(tr._last["_skel"], want) and want.any()
     cam_front = {"azimuth": 10.0, "elevation": 90.0}
     cam_back = {"azimuth": 180.0, "elevation": 90.0}
     assert view_prompt("p", **{"azimuth_deg": cam_front["azimuth"], "elevation_deg": 90}).startswith("front")
@@ -181,11 +186,10 @@ def test_config_yaml_overrides_and_errors(tmp_path):
         apply_overrides(cfg, {"sds_steps": "many"})
 
 
-def test_cli_smoke_run(template, monkeypatch, tmp_path, capsys):
-    import dwg.train.stage1 as stage1
+def test_cli_smoke_run(tmp_path, capsys):
+    """The CLI end to end on the smoke preset: its default body (the free body), the stand-in guidance."""
     from dwg.train.cli import main
 
-    monkeypatch.setattr(stage1, "load_template", lambda cfg: template)
     out = tmp_path / "run"
     args = ["--prompt", "a dancer", "--out", str(out), "--stage", "1", "--preset", "smoke", "--no-progress",
             "--set", "pretrain.steps=3", "--set", "sds_steps=3", "--set", "guidance.standin_dir=" + str(tmp_path / "si")]

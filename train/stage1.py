@@ -247,6 +247,7 @@ class Stage1Trainer:
         cam, info = sample_camera(self.rng, cfg.camera, self.landmarks, res, res)
         self.optim.zero_grad(set_to_none=True)
         loss, stats = self.pretrain_loss(cam) if pretrain else self.sds_loss(cam, info)
+        stats["_cam"] = cam
         ok = bool(torch.isfinite(loss))
         if ok:
             loss.backward()

@@ -161,3 +161,65 @@ def _occupied(x, y, z, occupied, res, b, rf):
     j = min(max(np.int64(np.floor((y + b) / (b + b) * rf)), 0), res - 1)
     k = min(max(np.int64(np.floor((z + b) / (b + b) * rf)), 0), res - 1)
     return occupied[(i * res + j) * res + k]
+
+
+@numba.njit(parallel=True, cache=True)
+def composite_forward(sigma, colour, t, starts, ends, dt):
+    """Front-to-back compositing of each ray's contiguous samples [starts[r], ends[r]).
+
+    Returns weights (M,), opacity (N,), depth (N,), rgb (N, 3), all float32.
+    """
+    n = starts.shape[0]
+    w = np.zeros(sigma.shape[0], dtype=np.float32)
+    opacity = np.zeros(n, dtype=np.float32)
+    depth = np.zeros(n, dtype=np.float32)
+    rgb = np.zeros((n, 3), dtype=np.float32)
+    for r in numba.prange(n):
+        trans = 1.0
+        o = 0.0
+        dep = 0.0
+        c0 = c1 = c2 = 0.0
+        for j in range(starts[r], ends[r]):
+            e = np.exp(-sigma[j] * dt)
+            wj = trans * (1.0 - e)
+            w[j] = wj
+            o += wj
+            dep += wj * t[j]
+            c0 += wj * colour[j, 0]
+            c1 += wj * colour[j, 1]
+            c2 += wj * colour[j, 2]
+            trans *= e
+        opacity[r] = o
+        depth[r] = dep
+        rgb[r, 0] = c0
+        rgb[r, 1] = c1
+        rgb[r, 2] = c2
+    return w, opacity, depth, rgb
+
+
+@numba.njit(parallel=True, cache=True)
+def composite_backward(sigma, colour, t, starts, ends, dt, w, g_op, g_depth, g_rgb):
+    """Gradients of composite_forward w.r.t. sigma (M,) and colour (M, 3).
+
+    With s_j = g_op + g_depth t_j + g_rgb . c_j and Y = sum_j w_j s_j, d w_j / d tau_j = T_{j+1} and
+    d w_k / d tau_j = -w_k for k > j, so dY / d tau_j = T_{j+1} s_j - sum_{k>j} w_k s_k; tau = sigma dt.
+    """
+    n = starts.shape[0]
+    gs = np.zeros(sigma.shape[0], dtype=np.float32)
+    gc = np.zeros(colour.shape, dtype=np.float32)
+    for r in numba.prange(n):
+        a, b, g0, g1, g2 = g_op[r], g_depth[r], g_rgb[r, 0], g_rgb[r, 1], g_rgb[r, 2]
+        total = 0.0
+        for j in range(starts[r], ends[r]):
+            total += w[j] * (a + b * t[j] + g0 * colour[j, 0] + g1 * colour[j, 1] + g2 * colour[j, 2])
+        trans = 1.0
+        prefix = 0.0
+        for j in range(starts[r], ends[r]):
+            s = a + b * t[j] + g0 * colour[j, 0] + g1 * colour[j, 1] + g2 * colour[j, 2]
+            trans *= np.exp(-sigma[j] * dt)
+            prefix += w[j] * s
+            gs[j] = dt * (trans * s - (total - prefix))
+            gc[j, 0] = w[j] * g0
+            gc[j, 1] = w[j] * g1
+            gc[j, 2] = w[j] * g2
+    return gs, gc

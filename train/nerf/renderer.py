@@ -146,12 +146,24 @@ def _march_cpu(rays_o, rays_d, t_in, t_out, offset, dt, num_steps, occupancy, bo
             "points": torch.from_numpy(points), "dt": dt, "num_steps": num_steps}
 
 
-def composite(density, colour, samples: dict, num_rays: int, background=None) -> dict:
+def composite(density, colour, samples: dict, num_rays: int, background=None, fused: bool | None = None) -> dict:
     """Volume-render marched samples: density (M,), colour (M, 3) -> rgb (N, 3), opacity (N,), depth (N,).
 
-    ``background`` is (3,) or (N, 3) in [0, 1], or None for black.
+    ``background`` is (3,) or (N, 3) in [0, 1], or None for black. Samples must be ordered by ray, then
+    step (as ``march_rays`` returns them). On CPU the default is a fused numba kernel with an analytic
+    backward (``fused=False`` forces the torch formulation below, which autograd differentiates).
     """
     ray, step, t, dt = samples["ray"], samples["step"], samples["t"], samples["dt"]
+    if fused is None:
+        fused = density.device.type == "cpu"
+    if fused:
+        counts = torch.bincount(ray, minlength=num_rays)
+        ends = torch.cumsum(counts, 0)
+        w, opacity, depth, rgb = _CompositeCPU.apply(density.float(), colour.float(), t, ends - counts, ends, dt)
+        if background is not None:
+            bg = torch.as_tensor(background, device=rgb.device, dtype=rgb.dtype)
+            rgb = rgb + (1.0 - opacity)[:, None] * bg.expand(num_rays, 3)
+        return {"rgb": rgb, "opacity": opacity, "depth": depth, "weights": w}
     s = samples["num_steps"]
     tau = density * dt
     # Dense (N, S) layout so the exclusive cumulative sum runs per ray; empty slots hold zero optical depth.
@@ -166,6 +178,30 @@ def composite(density, colour, samples: dict, num_rays: int, background=None) ->
         bg = torch.as_tensor(background, device=rgb.device, dtype=rgb.dtype)
         rgb = rgb + (1.0 - opacity)[:, None] * bg.expand(num_rays, 3)
     return {"rgb": rgb, "opacity": opacity, "depth": depth, "weights": w}
+
+
+class _CompositeCPU(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, sigma, colour, t, starts, ends, dt):
+        from ._hashgrid_cpu import composite_forward
+
+        a = [np.ascontiguousarray(x.detach().numpy()) for x in (sigma, colour, t, starts, ends)]
+        w, op, depth, rgb = composite_forward(*a, float(dt))
+        ctx.arrays, ctx.dt, ctx.w = a, float(dt), w
+        return tuple(torch.from_numpy(x) for x in (w, op, depth, rgb))
+
+    @staticmethod
+    def backward(ctx, g_w, g_op, g_depth, g_rgb):
+        from ._hashgrid_cpu import composite_backward
+
+        # The weights output is for inspection (its gradient is not propagated).
+        n = ctx.arrays[3].shape[0]
+
+        def arr(g, shape):
+            return np.zeros(shape, np.float32) if g is None else np.ascontiguousarray(g.float().numpy())
+
+        gs, gc = composite_backward(*ctx.arrays, ctx.dt, ctx.w, arr(g_op, n), arr(g_depth, n), arr(g_rgb, (n, 3)))
+        return torch.from_numpy(gs), torch.from_numpy(gc), None, None, None, None
 
 
 def render_rays(field_fn: FieldFn, rays_o, rays_d, bound: float = 2.0, near: float = 0.1,
