@@ -139,6 +139,33 @@ def test_resume_reproduces_the_next_step(template, standin, tmp_path):
     assert any((full / "snapshots").glob("*.png"))
 
 
+def test_field_file_round_trip_and_bad_files(template, tmp_path):
+    """load_field reads back the trained field (same outputs), from the run dir or the file; bad files fail clearly."""
+    from dwg.train.nerf import FieldFileError, load_field, load_occupancy
+
+    cfg = tiny_cfg(**{"sds_steps": 0, "pretrain.steps": 4})
+    tr = Stage1Trainer(cfg, tmp_path / "run", template=template, progress=False)
+    tr.run()
+    x = torch.rand(500, 3, generator=torch.Generator().manual_seed(3)) * 4 - 2
+    with torch.no_grad():
+        want = tr.field(x)
+        for src in (tmp_path / "run", tmp_path / "run" / "field.pt"):
+            field = load_field(src)
+            assert not field.training and field.encoding.num_levels == cfg.nerf.num_levels
+            got = field(x)
+            assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    occ = load_occupancy(tmp_path / "run")
+    assert torch.equal(occ.occupied, tr.grid.occupied) and occ.resolution == cfg.march.grid_resolution
+    (tmp_path / "empty").mkdir()
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
+    (tmp_path / "text.pt").write_text("not a torch file")
+    for bad, msg in [(tmp_path / "empty", "no field.pt"), (tmp_path / "nope.pt", "no such file"),
+                     (tmp_path / "foreign.pt", "not a Stage I field"), (tmp_path / "text.pt", "not a Stage I field")]:
+        with pytest.raises(FieldFileError, match=msg) as info:
+            load_field(bad)
+        assert str(bad) in str(info.value)
+
+
 def test_sds_prompts_follow_the_camera(template, standin, tmp_path):
     cfg = tiny_cfg(**{"pretrain.steps": 0, "sds_steps": 6, "geometry.enabled": False})
     tr = Stage1Trainer(cfg, tmp_path, template=template, guidance_models=standin, progress=False)

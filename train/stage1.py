@@ -10,7 +10,7 @@ Run directory:
                               checkpoint_every steps and at the end (atomic rename)
     snapshots/step_XXXXXX.png render | opacity (| skeleton) at snapshot_every
     log.jsonl                 one JSON object per logged step
-    field.pt                  the final field weights + its constructor arguments (for Stage II / export)
+    field.pt                  the final field + occupancy grid (dwg.train.nerf.load_field reads it)
 
 Resuming restores everything the next step depends on, so step k of a resumed run reproduces step k
 of an uninterrupted one. A step whose loss or gradients are not finite is skipped (no update) and
@@ -173,12 +173,10 @@ class Stage1Trainer:
         self.step, self.bad_steps, self.consecutive_bad = ck["step"], ck["bad_steps"], ck["consecutive_bad"]
 
     def save_field(self) -> Path:
-        path = self.out / "field.pt"
-        tmp = path.with_suffix(".tmp")
-        torch.save({"kwargs": field_kwargs(self.cfg), "state_dict": self.field.state_dict(),
-                    "grid": self.grid.state_dict()}, tmp)
-        os.replace(tmp, path)
-        return path
+        from dwg.train.nerf.io import save_field
+
+        return save_field(self.out / "field.pt", self.field, field_kwargs(self.cfg), self.grid, to_dict(self.cfg),
+                          self.step)
 
     # ---- one step ------------------------------------------------------------------------------
     def render(self, cam: Camera, background=None, jitter=True) -> dict:
