@@ -22,10 +22,13 @@ Conventions and constants (REFERENCE 6; the Inria rasterizer the paper's authors
   alpha-weighted camera z, not normalised: divide by A for the expected depth).
 
 ``splat_reference`` is the readable vectorised-numpy oracle; ``splat`` is the fast path: a numba
-per-Gaussian projection (the same float64 formulas, written as scalars), one stable numpy depth sort
-per frame, numba tile binning and per-tile compositing (parallel over tiles, heaviest first; a
-pixel leaves its row's live bitmask when its transmittance is spent, so later splats skip it; JIT
-cached on disk, so only the first run on a machine pays the compile).
+per-Gaussian projection (the same float64 formulas, written as scalars), one depth sort per frame
+(numpy's SIMD quicksort, ties put back in input order), numba tile binning and per-tile
+compositing (parallel over tiles, heaviest first; a pixel leaves its row's live bitmask when its
+transmittance is spent, so later splats skip it; JIT cached on disk, so only the first run on a
+machine pays the compile). The fast path bins a splat only into the getRect tiles that hold a pixel
+centre of its alpha >= 1/255 box: the tiles it drops are ones where every pixel would skip the
+splat, so the image is the getRect image bit for bit, with ~20% fewer (tile, splat) pairs.
 """
 from __future__ import annotations
 
@@ -295,8 +298,8 @@ _ALPHA_MAX = np.float32(ALPHA_MAX)
 _ALPHA_MIN = np.float32(ALPHA_MIN)
 _T_MIN = np.float32(T_MIN)
 # Columns of the per-splat parameter rows handed to the compositor (front-to-back order).
-_U, _V, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _EX, _EY = range(12)
-_NPARAM = 12
+_U, _V, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _EX, _EY, _RE = range(13)
+_NPARAM = 13
 
 
 @dataclass
@@ -381,7 +384,6 @@ def _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, hei
         if x1 <= x0 or y1 <= y0:
             continue
         radii[g] = int(rad)
-        rects[0, g], rects[1, g], rects[2, g], rects[3, g] = x0, x1, y0, y1
         o = opacities[g]
         # Outside this ellipse o exp(power) < 1/255; the margins keep rounding from dropping a pixel.
         reach = 2.0 * (np.log(255.0 * max(o, ALPHA_MIN)) + 1e-3)
@@ -397,6 +399,20 @@ def _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, hei
         params[g, _Z] = pz
         params[g, _EX] = np.sqrt(reach * cxx) * (1 + 1e-4) + 1e-3
         params[g, _EY] = np.sqrt(reach * cyy) * (1 + 1e-4) + 1e-3
+        params[g, _RE] = reach * (1 + 1e-3)
+        # Bin only the getRect tiles that hold a pixel centre of the alpha >= 1/255 box, computed
+        # in float32 exactly as the compositor computes its pixel box: the tiles dropped are the
+        # ones it would skip anyway, so the image is unchanged and the tile lists get shorter.
+        u32, v32 = params[g, _U], params[g, _V]
+        ex32, ey32 = params[g, _EX], params[g, _EY]
+        ra = int(np.ceil(v32 - ey32 - _F0_5))
+        rb = int(np.floor(v32 + ey32 - _F0_5))
+        ca = int(np.ceil(u32 - ex32 - _F0_5))
+        cb = int(np.floor(u32 + ex32 - _F0_5))
+        rects[0, g] = max(x0, ca // TILE)
+        rects[1, g] = max(rects[0, g], min(x1, cb // TILE + 1))
+        rects[2, g] = max(y0, ra // TILE)
+        rects[3, g] = max(rects[2, g], min(y1, rb // TILE + 1))
 
 
 def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, height,
@@ -421,8 +437,40 @@ def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, h
                     params, rects, radii, depth)
     # A splat whose peak alpha (its opacity) is under 1/255 is skipped at every pixel: drop it here.
     live = np.where(opacities.astype(np.float32) >= _ALPHA_MIN, radii, 0)
-    order = depth_order(depth, live)
+    order = _depth_order_fast(depth, live)
     return Prepared(params, rects, order, radii, background.astype(np.float32), width, height)
+
+
+def _depth_order_fast(depths: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """``depth_order`` by numpy's SIMD quicksort (6x faster than its stable sort on 1e5 floats).
+
+    The quicksort may permute runs of exactly equal depths (common: float32 means seen along an
+    axis), so each run is then put back into input order, which is the stable sort's result.
+    """
+    vis = np.flatnonzero(radii > 0)
+    z = depths[vis]
+    idx = np.argsort(z)
+    _restore_tie_order(z[idx], idx)
+    return vis[idx]
+
+
+@numba.njit(cache=True)
+def _restore_tie_order(zs, idx):
+    """Sort ``idx`` ascending within each run of equal ``zs`` (sorted), in place (runs are short)."""
+    n = zs.size
+    a = 0
+    while a < n:
+        b = a + 1
+        while b < n and zs[b] == zs[a]:
+            b += 1
+        for i in range(a + 1, b):  # insertion sort of idx[a:b]
+            x = idx[i]
+            j = i - 1
+            while j >= a and idx[j] > x:
+                idx[j + 1] = idx[j]
+                j -= 1
+            idx[j + 1] = x
+        a = b
 
 
 @numba.njit(cache=True)
@@ -473,6 +521,10 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
     for i in range(i1 - i0):
         rows[i] = (1 << (j1 - j0)) - 1
     active = (i1 - i0) * (j1 - j0)
+    # Bounding bits of what is still live: rows holding a live pixel and the union of live
+    # columns; a splat whose box misses them costs one test (a body's inner tiles fill up early).
+    live_rows = (1 << (i1 - i0)) - 1
+    live_cols = rows[0]
     for s in range(offsets[t], offsets[t + 1]):
         k = ids[s]
         # Scalars in locals: the stores into acc/trans could alias params for the compiler.
@@ -488,8 +540,14 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
         if ra > rb or ca > cb:
             continue
         span = (full >> (TILE - 1 - cb)) & ~((1 << ca) - 1)
-        for i in range(ra, rb + 1):
-            r = i - i0
+        rspan = live_rows & (full >> (TILE - 1 - (rb - i0))) & ~((1 << (ra - i0)) - 1)
+        if rspan == 0 or (live_cols & span) == 0:
+            continue
+        stopped = False
+        while rspan != 0:
+            r = lowbit[rspan]
+            rspan &= rspan - 1
+            i = i0 + r
             m = rows[r] & span
             if m == 0:
                 continue
@@ -508,6 +566,7 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
                 if t_next < _T_MIN:
                     rows[r] &= ~(1 << c)
                     active -= 1
+                    stopped = True
                     continue
                 w = alpha * trans[p]
                 acc[p, 0] += cr * w
@@ -515,8 +574,15 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
                 acc[p, 2] += cb_ * w
                 acc[p, 3] += cz * w
                 trans[p] = t_next
-        if active == 0:
-            break
+        if stopped:
+            if active == 0:
+                break
+            live_rows = 0
+            live_cols = 0
+            for q in range(i1 - i0):
+                live_cols |= rows[q]
+                if rows[q] != 0:
+                    live_rows |= 1 << q
     for i in range(i0, i1):
         for j in range(j0, j1):
             p = (i - i0) * TILE + (j - j0)

@@ -4,6 +4,7 @@ All three are checked against each other at float32 (1e-4 per channel) and again
 float64 per-pixel evaluation of REFERENCE 6 written independently here (full matrices, Inria's
 getRect with C truncation, a plain per-pixel front-to-back loop).
 """
+import copy
 import importlib.util
 import math
 from pathlib import Path
@@ -327,3 +328,28 @@ def test_gsplat_backend_requested_without_it_is_a_clear_error():
     a = rasterize(*scene, CAM.viewmat, CAM.K, CAM.width, CAM.height, backend="auto")["rgb"]
     b = rasterize(*scene, CAM.viewmat, CAM.K, CAM.width, CAM.height, backend="torch")["rgb"]
     assert torch.equal(a, b)
+
+
+def test_opacity_aware_binning_drops_pairs_not_pixels():
+    """The fast path bins a splat only into getRect tiles its alpha >= 1/255 box reaches: fewer
+    (tile, splat) pairs than Inria's getRect binning, and bit for bit the same image."""
+    from dwg.runtime.splatting import (bin_splats, check_inputs, composite_splats, prepare_splats,
+                                       project_gaussians, tile_rects)
+
+    cam = spherical_camera(2.4, 20.0, 85.0, 55.0, width=160, height=160)
+    scene = bench.avatar_scene(20_000, seed=4)
+    scene[3][::3] = np.float32(0.02)  # faint splats: their 1/255 ellipse is much smaller than 3 sigma
+    prep = prepare_splats(*scene, cam.viewmat, cam.K, 160, 160)
+    offsets, ids = bin_splats(prep)
+    args = check_inputs(*scene, cam.viewmat, cam.K, 160, 160)
+    proj = project_gaussians(*args[:9], sh_degree=args[10])
+    np.testing.assert_array_equal(prep.radii, proj.radii)
+    inria = copy.copy(prep)
+    inria.rects = np.stack(tile_rects(proj.means2d, proj.radii, 160, 160))
+    offsets_i, ids_i = bin_splats(inria)
+    assert ids.size < 0.85 * ids_i.size, (ids.size, ids_i.size)
+    img, dep = composite_splats(prep, offsets, ids)
+    img_i, dep_i = composite_splats(inria, offsets_i, ids_i)
+    assert (img[..., 3] > 0.5).mean() > 0.1  # a real image
+    np.testing.assert_array_equal(img, img_i)
+    np.testing.assert_array_equal(dep, dep_i)
