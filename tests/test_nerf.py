@@ -197,3 +197,19 @@ def test_fused_composite_matches_autograd_of_the_torch_formulation():
     assert float(res[0][1].max()) > 0.99 and float(res[0][3].abs().max()) > 1e-3  # opaque rays and live gradients
     for a, b in zip(*res):
         torch.testing.assert_close(b, a, atol=1e-6, rtol=1e-5)
+
+
+def test_partial_occupancy_update_visits_a_fraction_and_keeps_the_rest():
+    occ = OccupancyGrid(resolution=16, bound=2.0)
+    occ.density.fill_(5.0)
+    occ.density[:2048] = 0.0  # half the cells start empty, so the occupied half is 2048 cells
+    occ.occupied.copy_(occ.density > 1.0)
+    occ.update(lambda p: torch.zeros(p.shape[0]), decay=0.5, threshold=10.0,
+               generator=torch.Generator().manual_seed(0), fraction=0.1)
+    visited = occ.density[2048:] == 2.5  # occupied cells that were refreshed decayed to 5 * 0.5
+    kept = occ.density[2048:] == 5.0
+    assert bool((visited | kept).all())
+    # ~410 uniform draws (half land in the occupied half) + ~410 draws among the occupied, minus repeats.
+    assert 350 < int(visited.sum()) < 650, int(visited.sum())
+    # Threshold = mean cache (~2.2) < 2.5: refreshed and kept cells stay occupied, the empty half stays empty.
+    assert bool(occ.occupied[2048:].all()) and not bool(occ.occupied[:2048].any())

@@ -47,6 +47,10 @@ class MarchConfig:
     # Every cell counts as occupied until this step (Instant-NGP's initial state), so template
     # pretraining sees, and empties, the whole cube before the grid starts culling samples.
     warmup_steps: int = 256
+    # The first full_updates updates visit every cell; later ones a random update_fraction of the cells
+    # plus as many occupied ones (Instant-NGP), so a 128^3 refresh stops costing 2M field queries.
+    full_updates: int = 16
+    update_fraction: float = 0.25
     max_steps: int = 1024
     near: float = 0.1
     max_samples_per_chunk: int = 2**22

@@ -238,7 +238,8 @@ class Stage1Trainer:
         m = cfg.march
         if step >= m.warmup_steps and (step - m.warmup_steps) % m.update_every == 0:
             self.field.eval()
-            self.grid.update(lambda x: self.field.query(x)[0], m.decay, m.density_threshold, self.gen)
+            frac = 1.0 if int(self.grid.updates) < m.full_updates else m.update_fraction
+            self.grid.update(lambda x: self.field.query(x)[0], m.decay, m.density_threshold, self.gen, fraction=frac)
             self.field.train()
         pretrain = step < cfg.pretrain.steps
         res = cfg.pretrain.resolution if pretrain else cfg.resolution_at(step - cfg.pretrain.steps)

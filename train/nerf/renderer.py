@@ -49,23 +49,36 @@ class OccupancyGrid(nn.Module):
 
     @torch.no_grad()
     def update(self, density_fn: Callable[[torch.Tensor], torch.Tensor], decay: float = 0.95,
-               threshold: float = 10.0, generator: torch.Generator | None = None, chunk: int = 2**18):
-        """Decay the cache, refresh it with the density at one jittered point per cell, re-threshold.
+               threshold: float = 10.0, generator: torch.Generator | None = None, chunk: int = 2**18,
+               fraction: float = 1.0):
+        """Refresh the cache with the density at one jittered point per chosen cell, then re-threshold.
 
-        A cell is occupied when its cached density exceeds min(mean cached density, threshold), as in
-        Instant-NGP: the mean keeps a freshly initialised (low-density) field from marking all empty.
+        fraction = 1 visits every cell. fraction < 1 (Instant-NGP after its first 256 steps) visits
+        fraction * res^3 cells drawn uniformly plus as many drawn from the occupied ones; the others keep
+        their cached value. A visited cell's cache becomes max(cache * decay, fresh density). A cell is
+        occupied when its cache exceeds min(mean cache, threshold), as in Instant-NGP: the mean keeps a
+        freshly initialised (low-density) field from marking all empty.
         """
         r = self.resolution
         dev = self.density.device
         cell = 2.0 * self.bound / r
-        fresh = torch.empty_like(self.density)
-        for start in range(0, r**3, chunk):
-            idx = torch.arange(start, min(start + chunk, r**3), device=dev)
+        if fraction >= 1.0:
+            cells = torch.arange(r**3, device=dev)
+        else:
+            m = max(1, int(fraction * r**3))
+            cells = torch.randint(0, r**3, (m,), generator=generator, device=dev)
+            occ = torch.nonzero(self.occupied).squeeze(1)
+            if occ.numel():
+                cells = torch.cat([cells, occ[torch.randint(0, occ.numel(), (m,), generator=generator, device=dev)]])
+            cells = torch.unique(cells)
+        fresh = torch.empty(cells.numel(), device=dev)
+        for start in range(0, cells.numel(), chunk):
+            idx = cells[start:start + chunk]
             ijk = torch.stack([idx // (r * r), (idx // r) % r, idx % r], dim=-1).float()
             jit = torch.rand(ijk.shape, generator=generator, device=dev)
             pts = -self.bound + (ijk + jit) * cell
             fresh[start:start + idx.numel()] = density_fn(pts).float().reshape(-1)
-        self.density.copy_(torch.maximum(self.density * decay, fresh))
+        self.density[cells] = torch.maximum(self.density[cells] * decay, fresh)
         thresh = min(float(self.density.mean()), float(threshold))
         self.occupied.copy_(self.density > thresh)
         self.updates += 1
