@@ -290,6 +290,7 @@ def splat_reference(means, quats, scales, opacities, colors, viewmat, K, width, 
 # Fast path: numpy projection, one depth sort, numba binning and per-tile compositing.
 # ---------------------------------------------------------------------------------------------
 import numba  # noqa: E402  (kept next to the kernels it serves)
+from numba.cpython.unsafe.numbers import trailing_zeros  # noqa: E402
 
 _F0_5 = np.float32(0.5)
 _F1 = np.float32(1.0)
@@ -502,12 +503,10 @@ def bin_splats(prep: Prepared):
     return _bin_tiles(prep.rects, prep.order, gx, gx * gy)
 
 
-# Index of the lowest set bit of a 16-bit row mask (entry 0 unused).
-_LOWBIT = np.array([(m & -m).bit_length() - 1 for m in range(1 << TILE)], np.int8)
 
 
 @numba.njit(cache=True)
-def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, lowbit, image, depth):
+def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, image, depth):
     """Composite one 16x16 tile front to back (a plain function: the parallel loop only calls it)."""
     full = (1 << TILE) - 1
     i0 = (t // grid_x) * TILE
@@ -532,6 +531,8 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
         qa, qb, qc = params[k, _CA], params[k, _CB], params[k, _CC]
         cr, cg, cb_, cz = params[k, _R], params[k, _G], params[k, _B], params[k, _Z]
         ex, ey = params[k, _EX], params[k, _EY]
+        # power below this gives alpha < 1/255 (with a margin): skip the exp for those pixels.
+        low = _FM0_5 * params[k, _RE]
         # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, within the tile.
         ra = max(i0, int(np.ceil(v - ey - _F0_5)))
         rb = min(i1 - 1, int(np.floor(v + ey - _F0_5)))
@@ -545,7 +546,7 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
             continue
         stopped = False
         while rspan != 0:
-            r = lowbit[rspan]
+            r = trailing_zeros(rspan)
             rspan &= rspan - 1
             i = i0 + r
             m = rows[r] & span
@@ -553,10 +554,12 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
                 continue
             dy = v - (np.float32(i) + _F0_5)
             while m != 0:
-                c = lowbit[m]
+                c = trailing_zeros(m)
                 m &= m - 1
                 dx = u - (np.float32(j0 + c) + _F0_5)
                 power = _FM0_5 * (qa * dx * dx + qc * dy * dy) - qb * dx * dy
+                if power < low:
+                    continue
                 alpha = min(_ALPHA_MAX, op * np.exp(power))
                 # Branch-free skip (mispredictions cost more than the exp): a skipped splat gets
                 # alpha 0, which leaves T, the colour and the depth exactly unchanged below.
@@ -593,11 +596,10 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
 
 
 @numba.njit(parallel=True, cache=True)
-def _composite_tiles(offsets, ids, params, tiles, grid_x, width, height, background, lowbit,
-                     image, depth):
+def _composite_tiles(offsets, ids, params, tiles, grid_x, width, height, background, image, depth):
     for q in numba.prange(tiles.size):
-        _composite_tile(tiles[q], offsets, ids, params, grid_x, width, height, background, lowbit,
-                        image, depth)
+        _composite_tile(tiles[q], offsets, ids, params, grid_x, width, height, background, image,
+                        depth)
 
 
 def composite_splats(prep: Prepared, offsets, ids, chunk: int = 2):
@@ -612,7 +614,7 @@ def composite_splats(prep: Prepared, offsets, ids, chunk: int = 2):
     old = numba.set_parallel_chunksize(chunk)
     try:
         _composite_tiles(offsets, ids, prep.params, tiles, gx, prep.width, prep.height,
-                         prep.background, _LOWBIT, image, depth)
+                         prep.background, image, depth)
     finally:
         numba.set_parallel_chunksize(old)
     return image, depth
