@@ -477,19 +477,25 @@ def _restore_tie_order(zs, idx):
 @numba.njit(cache=True)
 def _bin_tiles(rects, order, grid_x, n_tiles):
     """Per-tile lists of splat rows, concatenated; each list keeps the ``order`` (depth) order."""
-    x0, x1, y0, y1 = rects[0], rects[1], rects[2], rects[3]
+    n = order.size
+    # Tile ranges gathered once in depth order, so both passes below read them in sequence.
+    r = np.empty((n, 4), np.int32)
+    for q in range(n):
+        k = order[q]
+        r[q, 0], r[q, 1], r[q, 2], r[q, 3] = rects[0, k], rects[1, k], rects[2, k], rects[3, k]
     offsets = np.zeros(n_tiles + 1, np.int64)
-    for k in order:
-        for ty in range(y0[k], y1[k]):
-            for tx in range(x0[k], x1[k]):
+    for q in range(n):
+        for ty in range(r[q, 2], r[q, 3]):
+            for tx in range(r[q, 0], r[q, 1]):
                 offsets[ty * grid_x + tx + 1] += 1
     for t in range(n_tiles):
         offsets[t + 1] += offsets[t]
     cursor = offsets[:-1].copy()
     ids = np.empty(offsets[n_tiles], np.int32)
-    for k in order:
-        for ty in range(y0[k], y1[k]):
-            for tx in range(x0[k], x1[k]):
+    for q in range(n):
+        k = order[q]
+        for ty in range(r[q, 2], r[q, 3]):
+            for tx in range(r[q, 0], r[q, 1]):
                 t = ty * grid_x + tx
                 ids[cursor[t]] = k
                 cursor[t] += 1
