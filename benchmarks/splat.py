@@ -77,11 +77,9 @@ def _best(fn, repeats):
     return min(times), out
 
 
-def bench_fast(scene, viewmat, K, size, repeats):
+def _fast_frames(scene, viewmat, K, size, repeats):
     from dwg.runtime.splatting import bin_splats, composite_splats, prepare_splats
 
-    warm = prepare_splats(*scene, viewmat, K, size, size)  # JIT (or cache load) outside the timings
-    composite_splats(warm, *bin_splats(warm))
     stages = {"project": [], "bin/sort": [], "composite": [], "total": [], "cpu": []}
     for _ in range(repeats):
         c0 = time.process_time()
@@ -95,8 +93,29 @@ def bench_fast(scene, viewmat, K, size, repeats):
         c3 = time.process_time()
         for k, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0, c3 - c0)):
             stages[k].append(v)
+    return stages
+
+
+def bench_fast(scene, viewmat, K, size, repeats):
+    import numba
+
+    from dwg.runtime.splatting import bin_splats, composite_splats, prepare_splats
+
+    warm = prepare_splats(*scene, viewmat, K, size, size)  # JIT (or cache load) outside the timings
+    composite_splats(warm, *bin_splats(warm))
+    threads = numba.get_num_threads()
+    # One thread first: its CPU time per frame is the load-independent figure (others share the cores).
+    numba.set_num_threads(1)
+    try:
+        one = _fast_frames(scene, viewmat, K, size, repeats)
+    finally:
+        numba.set_num_threads(threads)
+    stages = _fast_frames(scene, viewmat, K, size, repeats)
     # Per stage, the median over repeats (the machine is shared); fps from the median total.
-    return {k: float(np.median(v)) for k, v in stages.items()}
+    out = {k: float(np.median(v)) for k, v in stages.items()}
+    out["cpu1"] = float(np.min(one["cpu"]))
+    out["fps_mt"] = 1.0 / float(np.min(stages["total"]))
+    return out
 
 
 def bench_reference(scene, viewmat, K, size, repeats):
@@ -106,8 +125,12 @@ def bench_reference(scene, viewmat, K, size, repeats):
     t_proj, _ = _best(lambda: project_gaussians(*args[:9], sh_degree=args[10]), repeats)
     t_total, _ = _best(lambda: splat_reference(*scene, viewmat, K, size, size), repeats)
     # The reference bins inside its tile loop (a mask per tile), so bin/sort is part of composite.
+    c0 = time.process_time()
+    splat_reference(*scene, viewmat, K, size, size)
+    cpu = time.process_time() - c0
+    # numpy runs this on one thread (bar BLAS in the per-tile matmuls): cpu1 is its process CPU time.
     return {"project": t_proj, "bin/sort": float("nan"), "composite": t_total - t_proj, "total": t_total,
-            "cpu": float("nan")}
+            "cpu": cpu, "cpu1": cpu, "fps_mt": 1.0 / t_total}
 
 
 def bench_torch(scene, viewmat, K, size, repeats):
@@ -132,7 +155,20 @@ def bench_torch(scene, viewmat, K, size, repeats):
             c3 = time.process_time()
             for k, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0, c3 - c0)):
                 stages[k].append(v)
-    return {k: float(np.median(v)) for k, v in stages.items()}
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            c0 = time.process_time()
+            m2, con, dep, rad, rgb = project(ts[0], ts[1], ts[2], ts[4], vm, Kt, size, size)
+            tid, sid = bin_tiles(m2, dep, rad, size, size, ts[3] >= ALPHA_MIN)
+            composite(m2, con, ts[3], rgb, dep, tid, sid, size, size, bg)
+            cpu1 = time.process_time() - c0
+        finally:
+            torch.set_num_threads(threads)
+    out = {k: float(np.median(v)) for k, v in stages.items()}
+    out["cpu1"] = cpu1
+    out["fps_mt"] = 1.0 / float(np.min(stages["total"]))
+    return out
 
 
 def main(argv=None):
@@ -157,8 +193,10 @@ def main(argv=None):
           f"SH degree: {args.sh_degree}")
     print("times in ms (wall, median of --repeats for fast/torch); cpu ms = process CPU time per frame "
           "(all threads): on a shared machine 1000 * threads / cpu ms is the fps it would get alone")
+    print("1T cpu = CPU ms per frame on one thread (fast: min over --repeats; the load-independent "
+          "figure); fps MT = best wall fps with all threads")
     header = (f"{'path':<10} {'size':>5} {'N':>7} {'fps':>7} {'project':>9} {'bin/sort':>9} {'composite':>10} "
-              f"{'total':>9} {'cpu ms':>8}")
+              f"{'total':>9} {'cpu ms':>8} {'1T cpu':>8} {'fps MT':>7}")
     print(header)
     print("-" * len(header))
     for size in args.sizes:
@@ -176,7 +214,8 @@ def main(argv=None):
                 ms = {k: (f"{1e3 * v:.1f}" if v == v else ("in comp." if k == "bin/sort" else "-"))
                       for k, v in r.items()}
                 print(f"{name:<10} {size:>5} {n:>7} {1 / r['total']:>7.2f} {ms['project']:>9} "
-                      f"{ms['bin/sort']:>9} {ms['composite']:>10} {ms['total']:>9} {ms['cpu']:>8}", flush=True)
+                      f"{ms['bin/sort']:>9} {ms['composite']:>10} {ms['total']:>9} {ms['cpu']:>8} "
+                      f"{ms['cpu1']:>8} {r['fps_mt']:>7.2f}", flush=True)
 
 
 if __name__ == "__main__":
