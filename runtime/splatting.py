@@ -28,7 +28,9 @@ compositing (parallel over tiles, heaviest first; a pixel leaves its row's live 
 transmittance is spent, so later splats skip it; JIT cached on disk, so only the first run on a
 machine pays the compile). The fast path bins a splat only into the getRect tiles that hold a pixel
 centre of its alpha >= 1/255 box: the tiles it drops are ones where every pixel would skip the
-splat, so the image is the getRect image bit for bit, with ~20% fewer (tile, splat) pairs.
+splat, so the image is the getRect image bit for bit, with ~20% fewer (tile, splat) pairs. In
+a tile, a pixel whose quadratic form already puts alpha under 1/255 skips the exp, and a splat
+that misses the rows and columns still compositing costs one test.
 """
 from __future__ import annotations
 
@@ -307,10 +309,11 @@ _NPARAM = 13
 class Prepared:
     """Projected splats in front-to-back order, ready for binning.
 
-    params (N, 12) float32 rows (u, v, conic a b c, opacity, r g b, z, x/y half-extent of the
-    alpha >= 1/255 ellipse); rects (4, N) int64 tile ranges
-    x0 x1 y0 y1; order (M,) the drawn Gaussians front to back (rows are not moved: the tile lists
-    index them); radii (N,) int32; background (3,) float32.
+    params (N, 13) float32 rows (u, v, conic a b c, opacity, r g b, z, x/y half-extent of the
+    alpha >= 1/255 ellipse, its bound on d^T conic d with margins); rects (4, N) int64 tile ranges
+    x0 x1 y0 y1 (getRect cut to that ellipse's box); order (M,) the drawn Gaussians front to back
+    (rows are not moved: the tile lists index them); radii (N,) int32 (Inria's); background (3,)
+    float32.
     """
 
     params: np.ndarray
