@@ -45,7 +45,7 @@ def main():
     ap.add_argument("--sizes", type=int, nargs="+", default=[64, 128])
     ap.add_argument("--models", nargs="+", default=["standin"], choices=["standin", "sd15"])
     ap.add_argument("--preset", default="smoke")
-    ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=6, help="steps per phase (the first is dropped)")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -81,14 +81,15 @@ def main():
                     if dev.type == "cuda":
                         torch.cuda.synchronize()
                     times[ph].append(time.perf_counter() - t0)
-                # Drop the first step of each phase (occupancy update, lazy model set-up).
-                med = {k: sorted(v[1:] or v)[len(v[1:] or v) // 2] for k, v in times.items()}
-                rows.append((kind, size, med["pretrain"], med["sds"]))
+                # Drop the first step of each phase (occupancy update, lazy model set-up); report the median
+                # and the best (the best is what a shared machine's contention distorts least).
+                stat = {k: (sorted(v[1:] or v)[len(v[1:] or v) // 2], min(v[1:] or v)) for k, v in times.items()}
+                rows.append((kind, size, *stat["pretrain"], *stat["sds"]))
     print(f"device: {dev} ({torch.cuda.get_device_name() if dev.type == 'cuda' else f'{args.threads} CPU threads'}), "
           f"preset {args.preset}")
-    print(f"{'guidance':>8} {'size':>5} {'pretrain s/step':>16} {'sds s/step':>11}")
-    for kind, size, p, s in rows:
-        print(f"{kind:>8} {size:>5} {p:>16.3f} {s:>11.3f}")
+    print(f"{'guidance':>8} {'size':>5} {'pretrain s/step (median, best)':>31} {'sds s/step (median, best)':>26}")
+    for kind, size, p, pb, s, sb in rows:
+        print(f"{kind:>8} {size:>5} {p:>20.3f} {pb:>10.3f} {s:>15.3f} {sb:>10.3f}")
 
 
 if __name__ == "__main__":
