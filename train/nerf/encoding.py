@@ -1,4 +1,5 @@
-"""Multiresolution hash grid encoding (Instant-NGP), vectorised over levels in pure torch.
+"""Multiresolution hash grid encoding (Instant-NGP): a torch formulation vectorised over levels, and on CPU
+fused numba kernels (``_hashgrid_cpu``) for points that need no gradient, which is what ray samples are.
 
 Conventions (REFERENCE 1):
 - Input points live in the scene cube [-bound, bound]^3; they are mapped to u = (x + bound) / (2 bound)
@@ -12,8 +13,8 @@ Conventions (REFERENCE 1):
 - Features are trilinearly interpolated from the 8 surrounding vertices and the levels concatenated,
   level 0 first: output (N, L * F).
 
-Only ops with ONNX equivalents at opset 18 are used (floor, mul, BitwiseXor, BitwiseAnd, Where, Gather), so the
-module exports with torch.onnx.export(dynamo=True).
+The torch formulation uses only ops with ONNX equivalents at opset 18 (floor, mul, BitwiseXor, BitwiseAnd,
+Where, Gather), so the module exports with torch.onnx.export(dynamo=True); export tracing always takes it.
 """
 from __future__ import annotations
 

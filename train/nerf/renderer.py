@@ -1,4 +1,8 @@
-"""Occupancy grid, ray marching and volume rendering (Instant-NGP style, pure torch, CPU and CUDA).
+"""Occupancy grid, ray marching and volume rendering (Instant-NGP style, CPU and CUDA).
+
+On CUDA marching and compositing are torch ops over a dense (rays, steps) layout; on CPU numba kernels
+(``_hashgrid_cpu``) march each ray through occupied cells only and composite with an analytic backward.
+Both give the same samples and values (tests compare them).
 
 Conventions:
 - Rays: origins (N, 3) and unit directions (N, 3) in world metres, so t and depth are distances.
