@@ -11,7 +11,7 @@ from dwg.train.body import BodyModelError, load_body_model, skin_points
 from dwg.train.body.loader import DATA_DIR
 from dwg.train.body.model import batch_rodrigues, dynamic_contour_bins, neck_chain
 
-smplx = pytest.importorskip("smplx")  # dev extra; `make test` installs it
+import smplx  # dev extra, the oracle; `make test` installs it (a missing one must fail, not skip)
 
 FREEBODY = DATA_DIR / "freebody.npz"  # package data: these tests must run, never skip
 

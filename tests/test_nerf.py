@@ -125,7 +125,7 @@ def test_rays_missing_the_cube_render_background():
 
 
 def test_field_exports_to_onnx_and_matches(tmp_path):
-    onnx = pytest.importorskip("onnx")  # noqa: F841 (export extra; installed in dev)
+    import onnx  # noqa: F401 (export extra; a missing one must fail here, not skip)
     import onnxruntime as ort
 
     torch.manual_seed(0)

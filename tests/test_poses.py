@@ -98,7 +98,7 @@ def test_rotation_conversions_against_scipy():
 
 
 def test_vposer_checkpoint_layout(tmp_path):
-    torch = pytest.importorskip("torch")
+    import torch
     with pytest.raises(poses.PoseError, match="snapshots"):
         poses.VPoserSampler(tmp_path)
     g = torch.Generator().manual_seed(0)
@@ -143,14 +143,14 @@ def test_curriculum_phases():
     canonical = np.mean([np.count_nonzero(s.body_pose) == 4 for s in third])
     assert 0.4 < canonical < 0.6
     assert all(s.expression.any() and not np.allclose(s.left_hand_pose, body.hands_mean["left"]) for s in third)
-    torch = pytest.importorskip("torch")
+    import torch
     kw = third[0].to_torch()
     assert kw["body_pose"].shape == (1, 63) and kw["body_pose"].dtype == torch.float32
 
 
 def test_limit_signs_on_the_free_body():
     """The sign conventions written next to the limits, checked by posing the body."""
-    torch = pytest.importorskip("torch")
+    import torch
     from dwg.train.body import load_body_model
 
     model = load_body_model()
