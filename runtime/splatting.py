@@ -75,37 +75,46 @@ class Projected:
     colors: np.ndarray
 
 
-def _as_finite(name: str, x, shape_desc: str, ndim: int | tuple[int, ...]) -> np.ndarray:
-    a = np.asarray(x, dtype=np.float64)
+def _as_finite(name: str, x, shape_desc: str, ndim: int | tuple[int, ...], lazy: bool = False) -> np.ndarray:
+    # lazy: float32/float64 arrays are kept as they are and not scanned for NaN here (the fast
+    # path's projection kernel reads them into float64 and counts the non-finite ones itself).
+    if lazy and isinstance(x, np.ndarray) and x.dtype in (np.float32, np.float64):
+        a = x
+    else:
+        a = np.asarray(x, dtype=np.float64)
+        lazy = False
     ndims = (ndim,) if isinstance(ndim, int) else ndim
     if a.ndim not in ndims:
         raise SplatInputError(f"splat: {name} must have shape {shape_desc}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not lazy and not np.all(np.isfinite(a)):
         raise SplatInputError(f"splat: {name} contains NaN or inf; remove or fix those Gaussians")
     return a
 
 
 def check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, height,
-                 background=None, sh_degree=None):
+                 background=None, sh_degree=None, lazy=False):
     """Validate and convert the splatting arguments to float64 arrays.
 
     Returns (means, quats, scales, opacities, colors, viewmat, K, width, height, background,
     sh_degree) with sh_degree None for RGB colours. Raises SplatInputError naming the argument.
+    ``lazy`` (the fast path): float32/float64 per-Gaussian arrays (colours only when RGB) are
+    returned as they are, with their shapes checked but not their values.
     """
-    means = _as_finite("means", means, "(N, 3)", 2)
+    means = _as_finite("means", means, "(N, 3)", 2, lazy)
     n = means.shape[0]
     if means.shape[1] != 3:
         raise SplatInputError(f"splat: means must have shape (N, 3), got {means.shape}")
-    quats = _as_finite("quats", quats, "(N, 4) wxyz", 2)
+    quats = _as_finite("quats", quats, "(N, 4) wxyz", 2, lazy)
     if quats.shape != (n, 4):
         raise SplatInputError(f"splat: quats must have shape ({n}, 4) wxyz, got {quats.shape}")
-    scales = _as_finite("scales", scales, "(N, 3) linear", 2)
+    scales = _as_finite("scales", scales, "(N, 3) linear", 2, lazy)
     if scales.shape != (n, 3):
         raise SplatInputError(f"splat: scales must have shape ({n}, 3) (linear, not log), got {scales.shape}")
-    opacities = _as_finite("opacities", opacities, "(N,)", 1)
+    opacities = _as_finite("opacities", opacities, "(N,)", 1, lazy)
     if opacities.shape != (n,):
         raise SplatInputError(f"splat: opacities must have shape ({n},), got {opacities.shape}")
-    colors = _as_finite("colors", colors, "(N, 3) RGB or (N, K, 3) SH", (2, 3))
+    colors = _as_finite("colors", colors, "(N, 3) RGB or (N, K, 3) SH", (2, 3),
+                        lazy and np.ndim(colors) == 2)
     if colors.shape[0] != n or colors.shape[-1] != 3:
         raise SplatInputError(f"splat: colors must have shape ({n}, 3) or ({n}, K, 3), got {colors.shape}")
     if colors.ndim == 3:
@@ -293,6 +302,24 @@ def splat_reference(means, quats, scales, opacities, colors, viewmat, K, width, 
 # ---------------------------------------------------------------------------------------------
 import numba  # noqa: E402  (kept next to the kernels it serves)
 from numba.cpython.unsafe.numbers import trailing_zeros  # noqa: E402
+from numba.core import cgutils, types  # noqa: E402
+from numba.extending import intrinsic  # noqa: E402
+
+
+@intrinsic
+def _fetch_add(typingctx, counter, index, value):
+    """``counter[index] += value`` as one atomic instruction; returns the old value (int64)."""
+    if not (isinstance(counter, types.Array) and counter.dtype == types.int64):
+        return None
+
+    def codegen(context, builder, signature, args):
+        ary, i, v = args
+        aryty = signature.args[0]
+        ptr = cgutils.get_item_pointer(context, builder, aryty,
+                                       context.make_array(aryty)(context, builder, ary), [i])
+        return builder.atomic_rmw("add", ptr, v, "monotonic")
+
+    return types.int64(counter, types.intp, types.int64), codegen
 
 _F0_5 = np.float32(0.5)
 _F1 = np.float32(1.0)
@@ -310,7 +337,7 @@ class Prepared:
     """Projected splats in front-to-back order, ready for binning.
 
     params (N, 13) float32 rows (u, v, conic a b c, opacity, r g b, z, x/y half-extent of the
-    alpha >= 1/255 ellipse, its bound on d^T conic d with margins); rects (4, N) int64 tile ranges
+    alpha >= 1/255 ellipse, its bound on d^T conic d with margins); rects (4, N) int32 tile ranges
     x0 x1 y0 y1 (getRect cut to that ellipse's box); order (M,) the drawn Gaussians front to back
     (rows are not moved: the tile lists index them); radii (N,) int32 (Inria's); background (3,)
     float32.
@@ -327,17 +354,35 @@ class Prepared:
 
 @numba.njit(parallel=True, cache=True)
 def _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, height,
-                    params, rects, radii, depth):
-    """Per-Gaussian EWA projection, the scalar twin of ``project_gaussians`` (float64 maths)."""
+                    params, rects, radii, depth, drawn):
+    """Per-Gaussian EWA projection, the scalar twin of ``project_gaussians`` (float64 maths).
+
+    The inputs may be float32 or float64 (each value is read into float64, exactly as a cast of
+    the array would). Returns the number of Gaussians with a NaN or inf among their inputs;
+    drawn (N,) says which ones the compositor can see (on screen, opacity >= 1/255 in float32).
+    """
     gx = (width + TILE - 1) // TILE
     gy = (height + TILE - 1) // TILE
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     limx = FOV_CLAMP * width / (2 * fx)
     limy = FOV_CLAMP * height / (2 * fy)
     V = viewmat
+    bad = 0
     for g in numba.prange(means.shape[0]):
         radii[g] = 0
-        mx, my, mz = means[g, 0], means[g, 1], means[g, 2]
+        drawn[g] = False
+        mx, my, mz = np.float64(means[g, 0]), np.float64(means[g, 1]), np.float64(means[g, 2])
+        qw, qx, qy, qz = (np.float64(quats[g, 0]), np.float64(quats[g, 1]), np.float64(quats[g, 2]),
+                          np.float64(quats[g, 3]))
+        s0, s1, s2 = np.float64(scales[g, 0]), np.float64(scales[g, 1]), np.float64(scales[g, 2])
+        o = np.float64(opacities[g])
+        cr, cg, cb = np.float64(rgb[g, 0]), np.float64(rgb[g, 1]), np.float64(rgb[g, 2])
+        # x * 0 is 0 for every finite x and NaN for NaN or inf: one test for all 14 inputs.
+        if (mx * 0 + my * 0 + mz * 0 + qw * 0 + qx * 0 + qy * 0 + qz * 0 + s0 * 0 + s1 * 0
+                + s2 * 0 + o * 0 + cr * 0 + cg * 0 + cb * 0) != 0:
+            bad += 1
+            depth[g] = 0.0
+            continue
         px = V[0, 0] * mx + V[0, 1] * my + V[0, 2] * mz + V[0, 3]
         py = V[1, 0] * mx + V[1, 1] * my + V[1, 2] * mz + V[1, 3]
         pz = V[2, 0] * mx + V[2, 1] * my + V[2, 2] * mz + V[2, 3]
@@ -348,7 +393,6 @@ def _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, hei
         v = fy * py / pz + cy
         tx = min(limx, max(-limx, px / pz))
         ty = min(limy, max(-limy, py / pz))
-        qw, qx, qy, qz = quats[g, 0], quats[g, 1], quats[g, 2], quats[g, 3]
         qn = np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         if qn > 0:
             qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
@@ -365,7 +409,6 @@ def _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, hei
         w10 = fy / pz * (V[1, 0] - ty * V[2, 0])
         w11 = fy / pz * (V[1, 1] - ty * V[2, 1])
         w12 = fy / pz * (V[1, 2] - ty * V[2, 2])
-        s0, s1, s2 = scales[g, 0], scales[g, 1], scales[g, 2]
         a00 = (w00 * r00 + w01 * r10 + w02 * r20) * s0
         a01 = (w00 * r01 + w01 * r11 + w02 * r21) * s1
         a02 = (w00 * r02 + w01 * r12 + w02 * r22) * s2
@@ -388,7 +431,7 @@ def _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, hei
         if x1 <= x0 or y1 <= y0:
             continue
         radii[g] = int(rad)
-        o = opacities[g]
+        drawn[g] = np.float32(o) >= _ALPHA_MIN
         # Outside this ellipse o exp(power) < 1/255; the margins keep rounding from dropping a pixel.
         reach = 2.0 * (np.log(255.0 * max(o, ALPHA_MIN)) + 1e-3)
         params[g, _U] = u
@@ -397,9 +440,9 @@ def _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, hei
         params[g, _CB] = -cxy / det
         params[g, _CC] = cxx / det
         params[g, _OP] = o
-        params[g, _R] = rgb[g, 0]
-        params[g, _G] = rgb[g, 1]
-        params[g, _B] = rgb[g, 2]
+        params[g, _R] = cr
+        params[g, _G] = cg
+        params[g, _B] = cb
         params[g, _Z] = pz
         params[g, _EX] = np.sqrt(reach * cxx) * (1 + 1e-4) + 1e-3
         params[g, _EY] = np.sqrt(reach * cyy) * (1 + 1e-4) + 1e-3
@@ -417,41 +460,45 @@ def _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, hei
         rects[1, g] = max(rects[0, g], min(x1, cb // TILE + 1))
         rects[2, g] = max(y0, ra // TILE)
         rects[3, g] = max(rects[2, g], min(y1, rb // TILE + 1))
+    return bad
 
 
 def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, height,
                    background=None, sh_degree=None) -> Prepared:
     """Stage 1 of ``splat``: check, project (numba, per Gaussian) and depth-sort once per frame."""
+    args = (means, quats, scales, opacities, colors, viewmat, K, width, height, background, sh_degree)
+    # Shapes here; the values of the per-Gaussian arrays are checked by the parallel kernel.
     (means, quats, scales, opacities, colors, viewmat, K, width, height, background,
-     sh_degree) = check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, height,
-                               background, sh_degree)
+     sh_degree) = check_inputs(*args, lazy=True)
     if colors.ndim == 3:
         centre = -viewmat[:3, :3].T @ viewmat[:3, 3]
         d = means - centre
-        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-        rgb = np.maximum(eval_sh(colors, d, sh_degree) + 0.5, 0.0)
+        with np.errstate(invalid="ignore"):  # NaN means are reported below, by name
+            d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+            rgb = np.maximum(eval_sh(colors, d, sh_degree) + 0.5, 0.0)
     else:
         rgb = colors
     n = means.shape[0]
     params = np.empty((n, _NPARAM), np.float32)
-    rects = np.empty((4, n), np.int64)
+    rects = np.empty((4, n), np.int32)
     radii = np.empty(n, np.int32)
     depth = np.empty(n, np.float64)
-    _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, height,
-                    params, rects, radii, depth)
-    # A splat whose peak alpha (its opacity) is under 1/255 is skipped at every pixel: drop it here.
-    live = np.where(opacities.astype(np.float32) >= _ALPHA_MIN, radii, 0)
-    order = _depth_order_fast(depth, live)
+    drawn = np.empty(n, np.bool_)
+    if _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, height,
+                       params, rects, radii, depth, drawn):
+        check_inputs(*args)  # raises, naming the array that holds the NaN or inf
+    # drawn leaves out splats whose peak alpha (their opacity) is under 1/255: skipped everywhere.
+    order = _depth_order_fast(depth, drawn)
     return Prepared(params, rects, order, radii, background.astype(np.float32), width, height)
 
 
-def _depth_order_fast(depths: np.ndarray, radii: np.ndarray) -> np.ndarray:
+def _depth_order_fast(depths: np.ndarray, drawn: np.ndarray) -> np.ndarray:
     """``depth_order`` by numpy's SIMD quicksort (6x faster than its stable sort on 1e5 floats).
 
     The quicksort may permute runs of exactly equal depths (common: float32 means seen along an
     axis), so each run is then put back into input order, which is the stable sort's result.
     """
-    vis = np.flatnonzero(radii > 0)
+    vis = np.flatnonzero(drawn)
     z = depths[vis]
     idx = np.argsort(z)
     _restore_tie_order(z[idx], idx)
@@ -477,31 +524,43 @@ def _restore_tie_order(zs, idx):
         a = b
 
 
-@numba.njit(cache=True)
-def _bin_tiles(rects, order, grid_x, n_tiles):
-    """Per-tile lists of splat rows, concatenated; each list keeps the ``order`` (depth) order."""
+@numba.njit(parallel=True, cache=True)
+def _bin_tiles(rects, order, grid_x, n_tiles, n_threads):
+    """Per-tile lists of splat rows, concatenated; each list keeps the ``order`` (depth) order.
+
+    Each thread counts, then fills, the pairs of one contiguous slice of ``order``; a slice's
+    entries go after those of the slices before it in every tile, so the lists are the serial
+    ones whatever the thread count.
+    """
     n = order.size
     # Tile ranges gathered once in depth order, so both passes below read them in sequence.
     r = np.empty((n, 4), np.int32)
-    for q in range(n):
+    for q in numba.prange(n):
         k = order[q]
         r[q, 0], r[q, 1], r[q, 2], r[q, 3] = rects[0, k], rects[1, k], rects[2, k], rects[3, k]
+    counts = np.zeros((n_threads, n_tiles), np.int64)
+    for th in numba.prange(n_threads):
+        for q in range(n * th // n_threads, n * (th + 1) // n_threads):
+            for ty in range(r[q, 2], r[q, 3]):
+                for tx in range(r[q, 0], r[q, 1]):
+                    counts[th, ty * grid_x + tx] += 1
     offsets = np.zeros(n_tiles + 1, np.int64)
-    for q in range(n):
-        for ty in range(r[q, 2], r[q, 3]):
-            for tx in range(r[q, 0], r[q, 1]):
-                offsets[ty * grid_x + tx + 1] += 1
+    cursor = np.empty((n_threads, n_tiles), np.int64)
     for t in range(n_tiles):
-        offsets[t + 1] += offsets[t]
-    cursor = offsets[:-1].copy()
+        c = offsets[t]
+        for th in range(n_threads):
+            cursor[th, t] = c
+            c += counts[th, t]
+        offsets[t + 1] = c
     ids = np.empty(offsets[n_tiles], np.int32)
-    for q in range(n):
-        k = order[q]
-        for ty in range(r[q, 2], r[q, 3]):
-            for tx in range(r[q, 0], r[q, 1]):
-                t = ty * grid_x + tx
-                ids[cursor[t]] = k
-                cursor[t] += 1
+    for th in numba.prange(n_threads):
+        for q in range(n * th // n_threads, n * (th + 1) // n_threads):
+            k = order[q]
+            for ty in range(r[q, 2], r[q, 3]):
+                for tx in range(r[q, 0], r[q, 1]):
+                    t = ty * grid_x + tx
+                    ids[cursor[th, t]] = k
+                    cursor[th, t] += 1
     return offsets, ids
 
 
@@ -509,7 +568,7 @@ def bin_splats(prep: Prepared):
     """Stage 2 of ``splat``: (offsets (T+1,), ids (P,)) tile lists in front-to-back order."""
     gx = (prep.width + TILE - 1) // TILE
     gy = (prep.height + TILE - 1) // TILE
-    return _bin_tiles(prep.rects, prep.order, gx, gx * gy)
+    return _bin_tiles(prep.rects, prep.order, gx, gx * gy, numba.get_num_threads())
 
 
 
@@ -605,27 +664,30 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
 
 
 @numba.njit(parallel=True, cache=True)
-def _composite_tiles(offsets, ids, params, tiles, grid_x, width, height, background, image, depth):
-    for q in numba.prange(tiles.size):
-        _composite_tile(tiles[q], offsets, ids, params, grid_x, width, height, background, image,
-                        depth)
+def _composite_tiles(offsets, ids, params, tiles, grid_x, width, height, background, image, depth,
+                     counter, n_threads):
+    # One loop body per thread, each taking the next tile from a shared atomic counter: numba's
+    # prange splits its range statically into one block per thread, and tile costs differ by
+    # orders of magnitude (background vs torso), so a static split leaves one core idle.
+    for _ in numba.prange(n_threads):
+        while True:
+            q = _fetch_add(counter, 0, 1)
+            if q >= tiles.size:
+                break
+            _composite_tile(tiles[q], offsets, ids, params, grid_x, width, height, background,
+                            image, depth)
 
 
-def composite_splats(prep: Prepared, offsets, ids, chunk: int = 2):
+def composite_splats(prep: Prepared, offsets, ids):
     """Stage 3 of ``splat``: (rgba (H, W, 4), depth (H, W)) float32."""
     gx = (prep.width + TILE - 1) // TILE
-    image = np.zeros((prep.height, prep.width, 4), np.float32)
-    image[..., :3] = prep.background
-    depth = np.zeros((prep.height, prep.width), np.float32)
-    counts = np.diff(offsets)
-    # Heaviest tiles first, handed out in small chunks, so both cores stay busy on a body.
-    tiles = np.flatnonzero(counts)[np.argsort(-counts[counts > 0], kind="stable")].astype(np.int64)
-    old = numba.set_parallel_chunksize(chunk)
-    try:
-        _composite_tiles(offsets, ids, prep.params, tiles, gx, prep.width, prep.height,
-                         prep.background, image, depth)
-    finally:
-        numba.set_parallel_chunksize(old)
+    image = np.empty((prep.height, prep.width, 4), np.float32)
+    depth = np.empty((prep.height, prep.width), np.float32)
+    # Heaviest tiles first (empty ones last: they only write the background), so the tile a
+    # thread takes last is short and both cores finish together.
+    tiles = np.argsort(-np.diff(offsets), kind="stable")
+    _composite_tiles(offsets, ids, prep.params, tiles, gx, prep.width, prep.height,
+                     prep.background, image, depth, np.zeros(1, np.int64), numba.get_num_threads())
     return image, depth
 
 

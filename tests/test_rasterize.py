@@ -353,3 +353,20 @@ def test_opacity_aware_binning_drops_pairs_not_pixels():
     assert (img[..., 3] > 0.5).mean() > 0.1  # a real image
     np.testing.assert_array_equal(img, img_i)
     np.testing.assert_array_equal(dep, dep_i)
+
+
+@pytest.mark.parametrize("field", ["means", "quats", "scales", "opacities", "colors", "sh"])
+def test_fast_path_finds_inf_in_float32_and_sh_inputs(field):
+    """The fast path checks the per-Gaussian values inside its projection kernel (float32 kept as
+    it is): an inf anywhere, even on a Gaussian behind the camera, is still named."""
+    scene = [np.asarray(a, np.float32).copy() for a in random_scene(6, CAM, seed=1)]
+    args = dict(zip(["means", "quats", "scales", "opacities", "colors"], scene))
+    args["means"][4] = (0.0, 0.0, -5.0)  # behind the camera: culled, but its values are checked
+    if field == "sh":
+        args["colors"] = np.zeros((6, 4, 3), np.float32)
+        args["colors"][4, 2, 1] = np.nan
+        field = "colors"
+    else:
+        args[field].reshape(6, -1)[4, -1] = -np.inf
+    with pytest.raises(SplatInputError, match=field):
+        splat(viewmat=CAM.viewmat, K=CAM.K, width=CAM.width, height=CAM.height, **args)
