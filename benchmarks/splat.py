@@ -115,6 +115,9 @@ def bench_fast(scene, viewmat, K, size, repeats):
     out = {k: float(np.median(v)) for k, v in stages.items()}
     out["cpu1"] = float(np.min(one["cpu"]))
     out["fps_mt"] = 1.0 / float(np.min(stages["total"]))
+    # Per stage, the best wall time on one thread and on all: their ratio is the stage's scaling.
+    out["scaling"] = {k: (float(np.min(one[k])), float(np.min(stages[k])))
+                      for k in ("project", "bin/sort", "composite", "total")}
     return out
 
 
@@ -188,6 +191,7 @@ def main(argv=None):
         torch = None
 
     import numba
+    threads = numba.get_num_threads()
     print(f"CPU cores: {os.cpu_count()}, numba threads: {numba.get_num_threads()}, torch threads: "
           f"{torch.get_num_threads() if torch else 'n/a'}, load average {os.getloadavg()[0]:.1f}; "
           f"SH degree: {args.sh_degree}")
@@ -212,10 +216,14 @@ def main(argv=None):
                     continue
                 r = fn(scene, viewmat, K, size, args.repeats if name == "fast" else 1)
                 ms = {k: (f"{1e3 * v:.1f}" if v == v else ("in comp." if k == "bin/sort" else "-"))
-                      for k, v in r.items()}
+                      for k, v in r.items() if k != "scaling"}
                 print(f"{name:<10} {size:>5} {n:>7} {1 / r['total']:>7.2f} {ms['project']:>9} "
                       f"{ms['bin/sort']:>9} {ms['composite']:>10} {ms['total']:>9} {ms['cpu']:>8} "
                       f"{ms['cpu1']:>8} {r['fps_mt']:>7.2f}", flush=True)
+                if "scaling" in r:
+                    print(f"{'':<10} {'':>5} {'':>7} best ms 1 thread -> {threads} threads: " + ", ".join(
+                        f"{k} {1e3 * a:.1f} -> {1e3 * b:.1f} ({a / b:.2f}x)"
+                        for k, (a, b) in r["scaling"].items()), flush=True)
 
 
 if __name__ == "__main__":
