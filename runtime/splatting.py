@@ -493,35 +493,54 @@ def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, h
 
 
 def _depth_order_fast(depths: np.ndarray, drawn: np.ndarray) -> np.ndarray:
-    """``depth_order`` by numpy's SIMD quicksort (6x faster than its stable sort on 1e5 floats).
+    """``depth_order`` of the ``drawn`` splats, by one numpy SIMD sort of packed uint64 keys.
 
-    The quicksort may permute runs of exactly equal depths (common: float32 means seen along an
-    axis), so each run is then put back into input order, which is the stable sort's result.
+    A key is the depth's float64 bit pattern (monotonic for positive floats) with its low
+    ``shift`` bits replaced by the Gaussian's index, so sorting the keys orders by truncated depth,
+    then by index; the rare runs of equal truncated depth are then put in full-depth order by a
+    stable insertion sort, which gives the stable float64 argsort's order exactly.
     """
-    vis = np.flatnonzero(drawn)
-    z = depths[vis]
-    idx = np.argsort(z)
-    _restore_tie_order(z[idx], idx)
-    return vis[idx]
+    shift = max(1, int(depths.size - 1).bit_length())
+    keys, m = _depth_keys(depths, drawn, np.uint64(shift))
+    keys.sort()
+    return _keys_to_order(keys, m, depths, np.uint64(shift))
+
+
+@numba.njit(parallel=True, cache=True)
+def _depth_keys(depths, drawn, shift):
+    bits = depths.view(np.uint64)
+    keys = np.empty(depths.size, np.uint64)
+    m = 0
+    for g in numba.prange(depths.size):
+        if drawn[g]:  # drawn depths are > NEAR > 0
+            keys[g] = ((bits[g] >> shift) << shift) | np.uint64(g)
+            m += 1
+        else:
+            keys[g] = np.uint64(0xFFFFFFFFFFFFFFFF)  # sorts after every drawn key
+    return keys, m
 
 
 @numba.njit(cache=True)
-def _restore_tie_order(zs, idx):
-    """Sort ``idx`` ascending within each run of equal ``zs`` (sorted), in place (runs are short)."""
-    n = zs.size
+def _keys_to_order(keys, m, depths, shift):
+    mask = (np.uint64(1) << shift) - np.uint64(1)
+    order = np.empty(m, np.int64)
+    for q in range(m):
+        order[q] = keys[q] & mask
     a = 0
-    while a < n:
+    while a < m:
         b = a + 1
-        while b < n and zs[b] == zs[a]:
+        while b < m and (keys[b] >> shift) == (keys[a] >> shift):
             b += 1
-        for i in range(a + 1, b):  # insertion sort of idx[a:b]
-            x = idx[i]
+        for i in range(a + 1, b):  # stable insertion sort of order[a:b] by depth (runs are short)
+            x = order[i]
+            zx = depths[x]
             j = i - 1
-            while j >= a and idx[j] > x:
-                idx[j + 1] = idx[j]
+            while j >= a and depths[order[j]] > zx:
+                order[j + 1] = order[j]
                 j -= 1
-            idx[j + 1] = x
+            order[j + 1] = x
         a = b
+    return order
 
 
 @numba.njit(parallel=True, cache=True)

@@ -370,3 +370,18 @@ def test_fast_path_finds_inf_in_float32_and_sh_inputs(field):
         args[field].reshape(6, -1)[4, -1] = -np.inf
     with pytest.raises(SplatInputError, match=field):
         splat(viewmat=CAM.viewmat, K=CAM.K, width=CAM.width, height=CAM.height, **args)
+
+
+def test_fast_depth_order_is_the_stable_argsort():
+    """The packed-key sort (depth bits with the index in the low bits, then a fix-up of runs
+    whose truncated depths tie) gives the stable float64 order: exact ties, ties in the low
+    mantissa bits only, and hidden splats."""
+    from dwg.runtime.splatting import _depth_order_fast, depth_order
+
+    rng = np.random.default_rng(7)
+    for n in (0, 1, 2, 777, 5000):
+        for depths in (rng.uniform(0.3, 5.0, n), np.round(rng.uniform(0.3, 5.0, n), 1),
+                       2.0 + rng.integers(0, 6, n) * 4.440892098500626e-16):
+            drawn = rng.random(n) < 0.8
+            expect = depth_order(depths, drawn.astype(np.int32))
+            np.testing.assert_array_equal(_depth_order_fast(depths, drawn), expect)
