@@ -21,10 +21,12 @@ Conventions and constants (REFERENCE 6; the Inria rasterizer the paper's authors
 - RGB = sum c_i a_i T_i + T_final * background; A = 1 - T_final; depth = sum z_i a_i T_i (the
   alpha-weighted camera z, not normalised: divide by A for the expected depth).
 
-``splat_reference`` is the readable vectorised-numpy oracle; ``splat`` is the fast path: a numba
-per-Gaussian projection (the same float64 formulas, written as scalars), one depth sort per frame
-(numpy's SIMD quicksort, ties put back in input order), numba tile binning and per-tile
-compositing (parallel over tiles, heaviest first; a pixel leaves its row's live bitmask when its
+``splat_reference`` is the readable vectorised-numpy oracle; ``splat`` is the fast path: a parallel
+numba per-Gaussian projection (the same float64 formulas, written as scalars; it also counts NaN and
+inf inputs), one depth sort per frame (numpy's SIMD sort of packed depth|index keys, equal to the
+stable argsort), numba tile binning (parallel over slices of the depth order) and per-tile
+compositing (each thread takes the next tile, heaviest first, from an atomic counter, since tile
+costs differ by orders of magnitude; a pixel leaves its row's live bitmask when its
 transmittance is spent, so later splats skip it; JIT cached on disk, so only the first run on a
 machine pays the compile). The fast path bins a splat only into the getRect tiles that hold a pixel
 centre of its alpha >= 1/255 box: the tiles it drops are ones where every pixel would skip the
@@ -298,7 +300,7 @@ def splat_reference(means, quats, scales, opacities, colors, viewmat, K, width, 
 
 
 # ---------------------------------------------------------------------------------------------
-# Fast path: numpy projection, one depth sort, numba binning and per-tile compositing.
+# Fast path: numba projection, one depth sort, numba binning and per-tile compositing.
 # ---------------------------------------------------------------------------------------------
 import numba  # noqa: E402  (kept next to the kernels it serves)
 from numba.cpython.unsafe.numbers import trailing_zeros  # noqa: E402
