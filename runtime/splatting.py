@@ -699,6 +699,43 @@ def _composite_tiles(offsets, ids, params, tiles, grid_x, width, height, backgro
                             image, depth)
 
 
+@numba.njit(parallel=True, cache=True)
+def _tile_coherent(rects, order, params, ids, grid_x, n_tiles, n_threads):
+    """(params2, ids2): the drawn rows regrouped by the tile of their rect's corner, ids remapped.
+
+    The tile lists visit splats spread over the whole input order, so the compositor's reads of
+    their rows would miss the cache; regrouped, one tile's splats sit in a few compact blocks.
+    Only storage moves: each list keeps its splats and their depth order, so the image is the same.
+    """
+    m = order.size
+    slot = np.empty(params.shape[0], np.int32)
+    # A counting sort by corner tile, stable in depth order, per thread slice as in _bin_tiles.
+    counts = np.zeros((n_threads, n_tiles), np.int64)
+    for th in numba.prange(n_threads):
+        for q in range(m * th // n_threads, m * (th + 1) // n_threads):
+            k = order[q]
+            # A rect can be empty past the screen's edge (no list holds it): any slot will do.
+            counts[th, min(n_tiles - 1, rects[2, k] * grid_x + rects[0, k])] += 1
+    c = 0
+    for t in range(n_tiles):
+        for th in range(n_threads):
+            c, counts[th, t] = c + counts[th, t], c
+    params2 = np.empty((m, params.shape[1]), params.dtype)
+    for th in numba.prange(n_threads):
+        for q in range(m * th // n_threads, m * (th + 1) // n_threads):
+            k = order[q]
+            t = min(n_tiles - 1, rects[2, k] * grid_x + rects[0, k])
+            j = counts[th, t]
+            counts[th, t] = j + 1
+            slot[k] = j
+            for f in range(params.shape[1]):
+                params2[j, f] = params[k, f]
+    ids2 = np.empty(ids.size, np.int32)
+    for s in numba.prange(ids.size):
+        ids2[s] = slot[ids[s]]
+    return params2, ids2
+
+
 def composite_splats(prep: Prepared, offsets, ids):
     """Stage 3 of ``splat``: (rgba (H, W, 4), depth (H, W)) float32."""
     gx = (prep.width + TILE - 1) // TILE
@@ -707,7 +744,9 @@ def composite_splats(prep: Prepared, offsets, ids):
     # Heaviest tiles first (empty ones last: they only write the background), so the tile a
     # thread takes last is short and both cores finish together.
     tiles = np.argsort(-np.diff(offsets), kind="stable")
-    _composite_tiles(offsets, ids, prep.params, tiles, gx, prep.width, prep.height,
+    params, ids = _tile_coherent(prep.rects, prep.order, prep.params, ids, gx, offsets.size - 1,
+                                 numba.get_num_threads())
+    _composite_tiles(offsets, ids, params, tiles, gx, prep.width, prep.height,
                      prep.background, image, depth, np.zeros(1, np.int64), numba.get_num_threads())
     return image, depth
 
