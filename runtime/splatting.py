@@ -26,7 +26,8 @@ numba per-Gaussian projection (the same float64 formulas, written as scalars; it
 inf inputs), one depth sort per frame (numpy's SIMD sort of packed depth|index keys, equal to the
 stable argsort), numba tile binning (parallel over slices of the depth order) and per-tile
 compositing (each thread takes the next tile, heaviest first, from an atomic counter, since tile
-costs differ by orders of magnitude; a pixel leaves its row's live bitmask when its
+costs differ by orders of magnitude; it reads the splats' rows regrouped by screen tile, not in
+input order, so they stay in cache; a pixel leaves its row's live bitmask when its
 transmittance is spent, so later splats skip it; JIT cached on disk, so only the first run on a
 machine pays the compile). The fast path bins a splat only into the getRect tiles that hold a pixel
 centre of its alpha >= 1/255 box: the tiles it drops are ones where every pixel would skip the
