@@ -16,6 +16,8 @@ from typing import Dict, Tuple
 import numpy as np
 
 from dwg.runtime import skeleton
+from dwg.runtime.avatar import quat_from_rotmat
+from dwg.runtime.motion import quat_to_axis_angle
 
 NUM_BODY = 21  # body_pose joints (SMPL-X joints 1..21)
 PI = np.pi
@@ -263,30 +265,8 @@ def six_d_to_matrix(six: np.ndarray) -> np.ndarray:
 
 def matrix_to_axis_angle(R: np.ndarray) -> np.ndarray:
     """(...,3,3) rotations -> (...,3) axis-angle with angle in [0, pi], through a unit quaternion
-    (stable near 0 and pi)."""
-    m = R.reshape(-1, 3, 3)
-    tr = np.trace(m, axis1=1, axis2=2)
-    q = np.empty((len(m), 4))  # w, x, y, z
-    diag = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], 1)
-    k = diag.argmax(1)
-    for i, row in enumerate(m):
-        if k[i] == 0:
-            s = 2.0 * np.sqrt(max(1.0 + tr[i], 1e-300))
-            q[i] = [0.25 * s, (row[2, 1] - row[1, 2]) / s, (row[0, 2] - row[2, 0]) / s, (row[1, 0] - row[0, 1]) / s]
-        else:
-            a = k[i] - 1
-            b, c = (a + 1) % 3, (a + 2) % 3
-            s = 2.0 * np.sqrt(max(1.0 + row[a, a] - row[b, b] - row[c, c], 1e-300))
-            v = np.empty(3)
-            v[a] = 0.25 * s
-            v[b] = (row[b, a] + row[a, b]) / s
-            v[c] = (row[c, a] + row[a, c]) / s
-            q[i] = [(row[c, b] - row[b, c]) / s, *v]
-    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-    sin_half = np.linalg.norm(q[:, 1:], axis=1)
-    angle = 2.0 * np.arctan2(sin_half, q[:, 0])
-    scale = np.where(sin_half > 1e-12, angle / np.maximum(sin_half, 1e-300), 2.0)
-    return (q[:, 1:] * scale[:, None]).reshape(R.shape[:-2] + (3,))
+    (stable near 0 and pi); the runtime's conversions, so training and playback share one."""
+    return quat_to_axis_angle(quat_from_rotmat(R))
 
 
 def body_pose_sampler(vposer_dir=None, device="cpu"):
