@@ -170,8 +170,6 @@ PRESETS: dict[str, dict] = {
 
 def _coerce(value, tp, key: str):
     origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        raise ConfigError(f"{key}: is a section; set its fields as {key}.<field>")
     if tp is bool:
         if isinstance(value, bool):
             return value
@@ -222,7 +220,10 @@ def apply_overrides(cfg, overrides: dict, source: str = "override"):
         name = parts[-1]
         if not dataclasses.is_dataclass(obj) or name not in {f.name for f in dataclasses.fields(obj)}:
             raise ConfigError(f"{source}: unknown config key {key!r}")
-        setattr(obj, name, _coerce(value, _hints(type(obj))[name], f"{source}: {key}"))
+        tp = _hints(type(obj))[name]
+        if dataclasses.is_dataclass(tp):
+            raise ConfigError(f"{source}: {key!r} is a section; set its fields as {key}.<field>")
+        setattr(obj, name, _coerce(value, tp, f"{source}: {key}"))
     if hasattr(cfg, "camera"):
         cfg.camera.__post_init__()
     return cfg
@@ -244,9 +245,15 @@ def load_yaml(path) -> dict:
 
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
-    except (OSError, yaml.YAMLError) as exc:
-        raise ConfigError(f"{path}: cannot read the config ({type(exc).__name__}); fix the YAML") from exc
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the config file ({exc.strerror}); check the --config path") from exc
+    try:
+        data = yaml.safe_load(text) or {}
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}: not valid YAML{where}; fix the file") from exc
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: the top level must be a mapping of config keys")
     return data
