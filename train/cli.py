@@ -44,6 +44,9 @@ def main(argv=None) -> int:
         if args.smplx is not None:
             overrides["body_model"] = args.smplx
         cfg = build_stage1_config(args.preset, yaml_path, overrides)
+        if not cfg.prompt and args.resume:
+            raise ConfigError(f"{out}: no run to resume there (no config.yaml with a prompt); "
+                              f"check --out or drop --resume")
         if not cfg.prompt:
             raise ConfigError("--prompt: a text prompt is required (or --set prompt=...)")
         summary = train_stage1(cfg, out, resume=args.resume, progress=not args.no_progress)

@@ -287,11 +287,11 @@ class Stage1Trainer:
     def run(self, resume: bool = False, stop_at: int | None = None) -> dict:
         """Train until the configured end (or step ``stop_at``); returns a summary."""
         cfg = self.cfg
-        self.out.mkdir(parents=True, exist_ok=True)
         if resume:
             if not self.checkpoint_path.exists():
                 raise FileNotFoundError(f"{self.checkpoint_path}: no checkpoint to resume; drop --resume")
             self.load_checkpoint()
+        self.out.mkdir(parents=True, exist_ok=True)
         save_yaml(cfg, self.out / "config.yaml")
         end = cfg.total_steps if stop_at is None else min(stop_at, cfg.total_steps)
         bar = None
