@@ -196,9 +196,10 @@ def make_hash_grid(backend: str = "torch", **kwargs) -> nn.Module:
     if backend in ("tcnn", "auto") and torch.cuda.is_available():
         try:
             return TcnnHashGridEncoding(**kwargs)
-        except ImportError:
+        except ImportError as exc:
             if backend == "tcnn":
-                raise
+                raise ValueError("grid backend 'tcnn': tinycudann is not installed; install tiny-cuda-nn's "
+                                 "torch bindings or set nerf.grid_backend=torch") from exc
     elif backend == "tcnn":
         raise ValueError("grid backend 'tcnn' needs CUDA; set nerf.grid_backend=torch")
     return HashGridEncoding(**kwargs)
