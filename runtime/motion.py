@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import os
 import zipfile
+import zlib
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -88,12 +89,20 @@ def _fail(path, fld, msg, fix):
     return MotionError(f"{path}: {fld}: {msg}; {fix}")
 
 
-def _array(path, data, key, width, F=None):
+# What reading one member of a damaged or foreign npz raises (zlib.error: a corrupt deflate stream).
+_READ_ERRORS = (ValueError, OSError, zipfile.BadZipFile, EOFError, KeyError, zlib.error)
+
+
+def _read(path, data, key):
     try:
-        a = np.asarray(data[key])
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError, KeyError) as e:
+        return np.asarray(data[key])
+    except _READ_ERRORS as e:
         raise _fail(path, key, f"cannot be read ({str(e).splitlines()[0] if str(e) else type(e).__name__})",
                     "re-save the motion with numpy") from None
+
+
+def _array(path, data, key, width, F=None):
+    a = _read(path, data, key)
     if a.dtype.kind not in "fiu":
         raise _fail(path, key, f"expected numbers, got dtype {a.dtype}", "store float arrays")
     if a.ndim == 3 and a.shape[2] == 3 and width is not None and a.shape[1] * 3 == width:
@@ -185,7 +194,7 @@ def _read_npz(path, data, fps):
         raise _fail(path, "poses", f"no SMPL-X pose keys (found {sorted(keys)[:8]})",
                     "pass an AMASS npz (poses, trans), or one with global_orient/body_pose/...")
     if rate_keys:
-        rate = _fps(path, data[rate_keys[0]], rate_keys[0])
+        rate = _fps(path, _read(path, data, rate_keys[0]), rate_keys[0])
     elif fps is not None:
         rate = _fps(path, fps, "--fps")
     else:
@@ -194,7 +203,7 @@ def _read_npz(path, data, fps):
     if "betas" in keys:  # informative only: a bad one is dropped rather than refused
         try:
             b = np.asarray(data["betas"])
-        except (ValueError, OSError, zipfile.BadZipFile, EOFError):
+        except _READ_ERRORS:
             b = np.zeros(0)
         if b.dtype.kind in "fiu" and b.size and np.isfinite(b).all():
             betas = (b if b.ndim <= 1 else b.reshape(b.shape[0], -1)[0]).reshape(-1)
@@ -234,14 +243,14 @@ def load_motion(path, fps: float | None = None) -> Motion:
     except ValueError as e:
         msg = "pickled objects are not read" if "pickle" in str(e).lower() else "not a numpy .npz/.npy file"
         raise MotionError(f"{path}: file: {msg}; pass an AMASS .npz or Motion-X .npy motion") from None
-    except (OSError, EOFError, zipfile.BadZipFile, KeyError, RuntimeError) as e:
+    except (OSError, EOFError, zipfile.BadZipFile, KeyError, RuntimeError, zlib.error) as e:
         raise MotionError(f"{path}: file: unreadable ({type(e).__name__}); pass an AMASS .npz or Motion-X .npy") from None
     if isinstance(data, np.ndarray):
         return _read_motionx(path, data, fps)
     with data:
         try:
             return _read_npz(path, data, fps)
-        except (zipfile.BadZipFile, EOFError, OSError) as e:
+        except (zipfile.BadZipFile, EOFError, OSError, zlib.error) as e:
             raise MotionError(f"{path}: file: truncated or corrupt archive ({type(e).__name__}); "
                               "re-save the motion") from None
 

@@ -117,3 +117,18 @@ def test_fuzz_motion_reader(tmp_path, spec, data):
         assert "fuzz.npz" in str(e)
     else:
         assert m.num_frames > 0 and np.isfinite(m.body_pose).all() and m.fps > 0
+
+
+def test_object_rate_and_corrupt_deflate_are_one_line_errors(tmp_path, amass):
+    # An object-typed member (numpy refuses it without pickle) and a damaged deflate stream
+    # surface as other exception types (ValueError from the member read, zlib.error).
+    np.savez(tmp_path / "obj_rate.npz", **dict(amass, mocap_frame_rate=np.array(["x"], dtype=object)))
+    np.savez_compressed(tmp_path / "c.npz", **amass)
+    blob = bytearray((tmp_path / "c.npz").read_bytes())
+    start = blob.index(b"poses.npy") + 200  # inside the compressed poses member
+    blob[start:start + 100] = bytes(b ^ 0x55 for b in blob[start:start + 100])
+    (tmp_path / "corrupt.npz").write_bytes(bytes(blob))
+    for name, field in (("obj_rate.npz", "mocap_frame_rate"), ("corrupt.npz", "poses")):
+        with pytest.raises(MotionError, match=f"{name}: {field}: cannot be read") as e:
+            load_motion(tmp_path / name)
+        assert "\n" not in str(e.value)
