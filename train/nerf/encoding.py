@@ -1,5 +1,5 @@
 """Multiresolution hash grid encoding (Instant-NGP): a torch formulation vectorised over levels, and on CPU
-fused numba kernels (``_hashgrid_cpu``) for points that need no gradient, which is what ray samples are.
+fused numba kernels (``_cpu_kernels``) for points that need no gradient, which is what ray samples are.
 
 Conventions (REFERENCE 1):
 - Input points live in the scene cube [-bound, bound]^3; they are mapped to u = (x + bound) / (2 bound)
@@ -87,7 +87,7 @@ class HashGridEncoding(nn.Module):
         """x (N, 3) world points -> (N, L * F) features, in the embeddings' dtype.
 
         On CPU, for float32 tables and points that need no gradient (ray samples), this runs the fused
-        numba kernels of ``_hashgrid_cpu``; otherwise (CUDA, gradients w.r.t. x, export tracing) the
+        numba kernels of ``_cpu_kernels``; otherwise (CUDA, gradients w.r.t. x, export tracing) the
         torch formulation below. Both compute the same formula.
         """
         if self.cpu_kernel and _use_cpu_kernel(x, self.embeddings):
@@ -141,7 +141,7 @@ class _HashGridCPU(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, emb, enc):
-        from . import _hashgrid_cpu as k
+        from . import _cpu_kernels as k
 
         xs = np.ascontiguousarray(x.detach().float().numpy())
         out = k.hashgrid_forward(xs, emb.detach().numpy(), *enc._np, enc.bound)
@@ -150,7 +150,7 @@ class _HashGridCPU(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad):
-        from . import _hashgrid_cpu as k
+        from . import _cpu_kernels as k
 
         enc = ctx.enc
         g = k.hashgrid_backward(ctx.x, np.ascontiguousarray(grad.float().numpy()), ctx.rows, *enc._np, enc.bound)

@@ -1,7 +1,7 @@
 """Occupancy grid, ray marching and volume rendering (Instant-NGP style, CPU and CUDA).
 
 On CUDA marching and compositing are torch ops over a dense (rays, steps) layout; on CPU numba kernels
-(``_hashgrid_cpu``) march each ray through occupied cells only and composite with an analytic backward.
+(``_cpu_kernels``) march each ray through occupied cells only and composite with an analytic backward.
 Both give the same samples and values (tests compare them).
 
 Conventions:
@@ -143,7 +143,7 @@ def march_rays(rays_o, rays_d, bound: float = 2.0, near: float = 0.1, max_steps:
 def _march_cpu(rays_o, rays_d, t_in, t_out, offset, dt, num_steps, occupancy, bound) -> dict:
     """The same samples as the dense formulation, from a two-pass numba marcher: each ray steps through
     its span and keeps only steps in occupied cells, so nothing of size rays x steps is allocated."""
-    from ._hashgrid_cpu import march_count, march_fill
+    from ._cpu_kernels import march_count, march_fill
 
     def np32(x):
         return np.ascontiguousarray(x.detach().float().numpy())
@@ -200,7 +200,7 @@ def composite(density, colour, samples: dict, num_rays: int, background=None, fu
 class _CompositeCPU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, sigma, colour, t, starts, ends, dt):
-        from ._hashgrid_cpu import composite_forward
+        from ._cpu_kernels import composite_forward
 
         a = [np.ascontiguousarray(x.detach().numpy()) for x in (sigma, colour, t, starts, ends)]
         w, op, depth, rgb = composite_forward(*a, float(dt))
@@ -209,7 +209,7 @@ class _CompositeCPU(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g_w, g_op, g_depth, g_rgb):
-        from ._hashgrid_cpu import composite_backward
+        from ._cpu_kernels import composite_backward
 
         # The weights output is for inspection (its gradient is not propagated).
         n = ctx.arrays[3].shape[0]

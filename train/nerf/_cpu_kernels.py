@@ -1,4 +1,5 @@
-"""CPU kernels for the hash grid (numba): fused lookup + trilinear interpolation, and its scatter-add.
+"""CPU kernels of the NeRF (numba): the hash grid's fused lookup + trilinear interpolation and its
+scatter-add, the occupied-cells-only ray marcher (count, fill) and the compositor with its analytic backward.
 
 The torch formulation in ``encoding.py`` materialises (N, L, 8) int64 indices, weights and gathered
 features, and autograd's embedding backward sorts ~N * L * 8 rows: on CPU that is ~40 us per point at
