@@ -50,8 +50,14 @@ class Mp4Writer(_Sink):
         if width % 2 or height % 2:
             raise VideoError(f"{self.path}: size: H.264 needs an even width and height, got {width}x{height}; "
                              "pass an even --size")
+        if os.path.isdir(self.path):
+            raise VideoError(f"{self.path}: output path: is a folder; name the .mp4 file to write")
         out_dir = _check_dir(self.path, "output path")
-        fd, self._tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".mp4", dir=out_dir)
+        try:  # os.access can say yes where creating a file still fails (e.g. /proc, a read-only mount)
+            fd, self._tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".mp4", dir=out_dir)
+        except OSError as e:
+            raise VideoError(f"{self.path}: output path: cannot create a file in {out_dir} ({e.strerror}); "
+                             "choose another path") from None
         os.close(fd)
         self.frames = 0
         try:
@@ -100,7 +106,11 @@ class PngWriter(_Sink):
         if os.path.exists(self.path) and (not os.path.isdir(self.path) or os.listdir(self.path)):
             raise VideoError(f"{self.path}: --png-dir: exists and is not an empty folder; choose a new folder")
         out_dir = _check_dir(self.path.rstrip("/") or self.path, "--png-dir")
-        self._tmp = tempfile.mkdtemp(prefix=".tmp-png-", dir=out_dir)
+        try:
+            self._tmp = tempfile.mkdtemp(prefix=".tmp-png-", dir=out_dir)
+        except OSError as e:
+            raise VideoError(f"{self.path}: --png-dir: cannot create a folder in {out_dir} ({e.strerror}); "
+                             "choose another path") from None
         self.frames = 0
 
     def write(self, frame: np.ndarray) -> None:

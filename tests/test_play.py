@@ -81,6 +81,7 @@ def _bad_cases(tmp_path):
         "foreign.usdz": ([str(tmp_path / "foreign.usdz"), motion], "foreign.usdz"),
         "missing.npz": ([avatar, str(tmp_path / "missing.npz")], "does not exist"),
         "unwritable": ([avatar, motion, "-o", str(tmp_path / "no" / "such" / "o.mp4")], "does not exist"),
+        "output is a folder": ([avatar, motion, "-o", str(tmp_path / "out")], "is a folder"),
         "odd size": ([avatar, motion, "--size", "33"], "--size"),
         "bad fps": ([avatar, motion, "--fps", "0"], "--fps"),
         "bad background": ([avatar, motion, "--background", "notacolour"], "--background"),
