@@ -38,9 +38,6 @@ def default_dtype(device: torch.device | str) -> torch.dtype:
 def load_guidance_models(sd_model: str, controlnet_model: str, device="cpu", dtype: torch.dtype | None = None,
                          local_files_only: bool = False) -> GuidanceModels:
     """from_pretrained every component; all networks frozen (requires_grad False) and in eval mode."""
-    from diffusers import AutoencoderKL, ControlNetModel, DDPMScheduler, UNet2DConditionModel
-    from transformers import CLIPTextModel, CLIPTokenizer
-
     device = torch.device(device)
     dtype = dtype or default_dtype(device)
     with _quiet():
