@@ -52,6 +52,7 @@ def write_sample(folder=None) -> tuple[str, str]:
 def main(argv=None) -> int:
     from dwg.train.body import BodyModelError, load_body_model
     from dwg.usd import AssetError, write_avatar
+    from dwg.usd.asset import check_output_path
     args = build_parser().parse_args(argv)
     try:
         if args.sample:
@@ -62,10 +63,11 @@ def main(argv=None) -> int:
             raise AssetError("-o/--output: give the .usdz path to write")
         if args.gaussians < 2:
             raise AssetError(f"--gaussians: {args.gaussians} must be at least 2")
-        if args.ply:  # checked up front so a bad --ply leaves no .usdz behind either
-            out_dir = os.path.dirname(os.path.abspath(args.ply))
-            if not os.path.isdir(out_dir) or not os.access(out_dir, os.W_OK):
-                raise AssetError(f"{args.ply}: --ply: folder {out_dir} is not writable; choose another path")
+        # Checked before the template is built (tens of seconds), and --ply so that a bad one
+        # leaves no .usdz behind either.
+        check_output_path(args.output, "-o/--output")
+        if args.ply:
+            check_output_path(args.ply, "--ply")
         from dwg.export.ply import write_ply
         from dwg.export.template import template_avatar
         model = load_body_model(getattr(args, "smplx", None), num_expression=10)

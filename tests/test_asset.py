@@ -126,6 +126,10 @@ def test_write_is_atomic_and_refuses_unwritable_paths(tmp_path):
     asset = make_asset()
     with pytest.raises(AssetError, match="not writable"):
         write_avatar(asset, tmp_path / "missing" / "a.usdz")
+    (tmp_path / "dir.usdz").mkdir()
+    with pytest.raises(AssetError, match="is a folder"):
+        write_avatar(asset, tmp_path / "dir.usdz")
+    (tmp_path / "dir.usdz").rmdir()
     bad = make_asset()
     bad.free_positions = bad.free_positions.copy()
     bad.free_positions[3, 1] = np.nan

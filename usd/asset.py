@@ -360,16 +360,26 @@ def _build_stage(asset: AvatarAsset, layer_path: str, graph_paths: dict):
     stage.GetRootLayer().Save()
 
 
+def check_output_path(path, fld: str = "output path") -> str:
+    """The folder a file at ``path`` would be written into; AssetError if it cannot be (cheap, so
+    callers run it before expensive work)."""
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        raise AssetError(f"{path}: {fld}: is a folder; name the file to write")
+    out_dir = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(out_dir) or not os.access(out_dir, os.W_OK):
+        raise AssetError(f"{path}: {fld}: folder {out_dir} does not exist or is not writable; "
+                         "choose a writable location")
+    return out_dir
+
+
 def write_avatar(asset: AvatarAsset, path) -> None:
     """Write ``asset`` as a .usdz package at ``path`` (atomically: temp name, then rename)."""
     from pxr import Sdf
 
     path = os.fspath(path)
     validate(asset, path)
-    out_dir = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(out_dir) or not os.access(out_dir, os.W_OK):
-        raise AssetError(f"{path}: output path: folder {out_dir} does not exist or is not writable; "
-                         "choose a writable location")
+    out_dir = check_output_path(path)
     with tempfile.TemporaryDirectory(prefix="dwg-usd-") as tmp:
         graph_paths = {}
         for name in GRAPH_NAMES:
@@ -379,7 +389,11 @@ def write_avatar(asset: AvatarAsset, path) -> None:
                 f.write(bytes(asset.graphs[name]))
             graph_paths[name] = rel
         _build_stage(asset, os.path.join(tmp, STAGE_NAME), graph_paths)
-        fd, tmp_out = tempfile.mkstemp(prefix=".tmp-", suffix=".usdz", dir=out_dir)
+        try:  # os.access can say yes where creating a file still fails (e.g. /proc, a read-only mount)
+            fd, tmp_out = tempfile.mkstemp(prefix=".tmp-", suffix=".usdz", dir=out_dir)
+        except OSError as e:
+            raise AssetError(f"{path}: output path: cannot create a file in {out_dir} ({e.strerror}); "
+                             "choose a writable location") from None
         os.close(fd)
         try:
             w = Sdf.ZipFileWriter.CreateNew(tmp_out)
