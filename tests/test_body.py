@@ -200,7 +200,7 @@ def test_folder_layouts_env_var_and_meta(tmp_path, monkeypatch, synthetic):
     with pytest.raises(BodyModelError, match="vert_segmentation.json"):
         model.parts
     monkeypatch.setenv("DWG_SMPLX_DIR", str(tmp_path / "nowhere"))
-    with pytest.raises(BodyModelError, match="nowhere"):
+    with pytest.raises(BodyModelError, match="DWG_SMPLX_DIR=.*nowhere"):
         load_body_model()
 
 

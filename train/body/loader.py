@@ -221,12 +221,18 @@ def load_body_model(path=None, device="cpu", num_betas: int = 10, num_expression
     if not 0 <= num_expression <= MAX_EXPRESSION:
         raise BodyModelError(f"num_expression={num_expression}: SMPL-X has at most {MAX_EXPRESSION} "
                              f"expression coefficients")
+    from_env = path is None and bool(os.environ.get(ENV_VAR, "").strip())
     if path is None:
         path = default_body_path()
-        if not os.environ.get(ENV_VAR, "").strip() and not path.is_file():
+        if not from_env and not path.is_file():
             raise BodyModelError(f"{path}: the built-in free body is missing (files {', '.join(FREEBODY_FILES)}); "
                                  f"reinstall dwg, or point {ENV_VAR} or --smplx at SMPL-X: {EXPECTED}")
-    files = find_body_files(path)
+    try:
+        files = find_body_files(path)
+    except BodyModelError as e:
+        if from_env:  # say where the path came from, or the user hunts for a flag they never passed
+            raise BodyModelError(f"{ENV_VAR}={path} (environment): {e}; fix or unset {ENV_VAR}") from None
+        raise
     arrays, meta = read_model_arrays(files.model)
     b_slice, e_slice, b_max, e_max = shape_layout(arrays["shapedirs"].shape[-1])
     parts, parts_error = None, ""
