@@ -3,8 +3,9 @@
     python benchmarks/train_step.py --sizes 64 128 --models standin            # CPU-sized
     python benchmarks/train_step.py --sizes 64 128 256 512 --models standin sd15 --preset paper   # GPU box
 
-"standin" is the tiny offline stack; "sd15" builds UNet + ControlNet from SD 1.5's real configs with
-random weights (the real cost, no download) plus the stand-in's VAE/text encoder at 512.
+"standin" is the tiny offline stack; "sd15" builds UNet, ControlNet, VAE and CLIP text encoder at SD 1.5's
+real sizes with random weights (the real cost, no download; guidance at 512), keeping only the stand-in's
+tokenizer and scheduler.
 """
 import argparse
 import tempfile
