@@ -10,6 +10,8 @@ import tempfile
 
 import numpy as np
 
+from dwg.usd.asset import publish
+
 
 def write_ply(path, positions, quats, scales, opacities, sh) -> None:
     """positions (N,3), quats (N,4) wxyz, scales (N,3) linear, opacities (N,) linear, sh (N,K,3).
@@ -33,7 +35,7 @@ def write_ply(path, positions, quats, scales, opacities, sh) -> None:
         with os.fdopen(fd, "wb") as f:
             f.write(header.encode("ascii"))
             f.write(data.tobytes())
-        os.replace(tmp, path)
+        publish(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -14,6 +14,8 @@ from fractions import Fraction
 
 import numpy as np
 
+from dwg.usd.asset import publish
+
 
 class VideoError(ValueError):
     """The output cannot be written (the message names the path and the fix)."""
@@ -84,10 +86,7 @@ class Mp4Writer(_Sink):
         for packet in self._stream.encode():
             self._container.mux(packet)
         self._container.close()
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(self._tmp, 0o666 & ~umask)  # mkstemp makes 0600
-        os.replace(self._tmp, self.path)
+        publish(self._tmp, self.path)
 
     def abort(self) -> None:
         try:

@@ -360,6 +360,14 @@ def _build_stage(asset: AvatarAsset, layer_path: str, graph_paths: dict):
     stage.GetRootLayer().Save()
 
 
+def publish(tmp: str, path: str) -> None:
+    """Rename a finished temporary file onto ``path`` with ordinary permissions (mkstemp makes 0600)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    os.replace(tmp, path)
+
+
 def check_output_path(path, fld: str = "output path") -> str:
     """The folder a file at ``path`` would be written into; AssetError if it cannot be (cheap, so
     callers run it before expensive work)."""
@@ -401,10 +409,7 @@ def write_avatar(asset: AvatarAsset, path) -> None:
             for rel in graph_paths.values():
                 w.AddFile(os.path.join(tmp, rel), rel)
             w.Save()
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp_out, 0o666 & ~umask)  # mkstemp makes 0600; give the file ordinary permissions
-            os.replace(tmp_out, path)
+            publish(tmp_out, path)
         except BaseException:
             if os.path.exists(tmp_out):
                 os.unlink(tmp_out)
