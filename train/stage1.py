@@ -32,7 +32,7 @@ from dwg.train.cameras import landmarks_from_body18, sample_camera, view_prompt
 from dwg.train.config import Stage1Config, save_yaml, to_dict
 from dwg.train.nerf.field import NGPField
 from dwg.train.nerf.geometry import PartSurfaceSampler, local_geometry_loss
-from dwg.train.nerf.renderer import OccupancyGrid, camera_rays, render_rays
+from dwg.train.nerf.renderer import OccupancyGrid, render_camera
 from dwg.train.template import Template
 
 
@@ -180,13 +180,10 @@ class Stage1Trainer:
 
     # ---- one step ------------------------------------------------------------------------------
     def render(self, cam: Camera, background=None, jitter=True) -> dict:
-        o, d = camera_rays(cam, self.device)
         m = self.cfg.march
-        out = render_rays(self.field.query, o, d, self.cfg.nerf.bound, m.near, m.max_steps, self.grid, jitter,
-                          self.gen, background, m.max_samples_per_chunk)
-        h, w = cam.height, cam.width
-        return {"rgb": out["rgb"].reshape(h, w, 3), "opacity": out["opacity"].reshape(h, w),
-                "depth": out["depth"].reshape(h, w), "samples": out["samples"]}
+        return render_camera(self.field.query, cam, self.device, bound=self.cfg.nerf.bound, near=m.near,
+                             max_steps=m.max_steps, occupancy=self.grid, jitter=jitter, generator=self.gen,
+                             background=background, max_samples_per_chunk=m.max_samples_per_chunk)
 
     def _background(self):
         bg = self.cfg.background
