@@ -431,28 +431,33 @@ def _package_entry(path, fld, asset_path, names):
     return p
 
 
-def _open_package(path):
+def _open_package(path) -> dict:
+    """Check the package's layout; return its entries other than the stage (name -> bytes)."""
     try:
         zf = zipfile.ZipFile(path)
-        bad = zf.testzip()
     except FileNotFoundError:
         raise AssetError(f"{path}: file: does not exist; pass the path of an avatar .usdz") from None
     except IsADirectoryError:
         raise AssetError(f"{path}: file: is a folder; pass the path of an avatar .usdz") from None
     except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError) as e:
         raise AssetError(f"{path}: file: not a .usdz package ({e}); pass an avatar written by dwg-export") from None
-    if bad is not None:
-        raise AssetError(f"{path}: {bad}: corrupt package entry; re-export the avatar")
-    names = zf.namelist()
-    if not names or names[0] != STAGE_NAME:
-        raise AssetError(f"{path}: {STAGE_NAME}: the package does not start with the avatar stage; "
-                         "pass an avatar written by dwg-export")
-    if any(i.compress_type != zipfile.ZIP_STORED for i in zf.infolist()):
-        raise AssetError(f"{path}: file: usdz entries must be stored uncompressed; re-export the avatar")
-    head = zf.read(STAGE_NAME)[:8]
-    if head != b"PXR-USDC":
-        raise AssetError(f"{path}: {STAGE_NAME}: not a USD crate file; re-export the avatar")
-    return zf, names
+    with zf:
+        names = zf.namelist()
+        if not names or names[0] != STAGE_NAME:
+            raise AssetError(f"{path}: {STAGE_NAME}: the package does not start with the avatar stage; "
+                             "pass an avatar written by dwg-export")
+        # Before testzip: only stored entries are read, so no decompressor error can escape.
+        if any(i.compress_type != zipfile.ZIP_STORED for i in zf.infolist()):
+            raise AssetError(f"{path}: file: usdz entries must be stored uncompressed; re-export the avatar")
+        try:
+            bad = zf.testzip()
+        except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
+            raise AssetError(f"{path}: file: not a .usdz package ({e}); pass an avatar written by dwg-export") from None
+        if bad is not None:
+            raise AssetError(f"{path}: {bad}: corrupt package entry; re-export the avatar")
+        if zf.read(STAGE_NAME)[:8] != b"PXR-USDC":
+            raise AssetError(f"{path}: {STAGE_NAME}: not a USD crate file; re-export the avatar")
+        return {n: zf.read(n) for n in names[1:]}
 
 
 def read_avatar(path) -> AvatarAsset:
@@ -460,7 +465,7 @@ def read_avatar(path) -> AvatarAsset:
     from pxr import Tf, Usd, UsdGeom, UsdSkel
 
     path = os.fspath(path)
-    zf, names = _open_package(path)
+    entries = _open_package(path)
     try:
         stage = Usd.Stage.Open(path, Usd.Stage.LoadAll)
     except Tf.ErrorException as e:
@@ -505,8 +510,7 @@ def read_avatar(path) -> AvatarAsset:
     graphs = {}
     for name in GRAPH_NAMES:
         ap = get(rp, f"dwg:graphs:{name}")
-        entry = _package_entry(path, f"dwg:graphs:{name}", ap.path, names)
-        graphs[name] = zf.read(entry)
+        graphs[name] = entries[_package_entry(path, f"dwg:graphs:{name}", ap.path, entries)]
 
     skel = UsdSkel.Skeleton(prim(f"{ROOT_PATH}/Skeleton", "Skeleton"))
     jpaths = list(skel.GetJointsAttr().Get() or [])
