@@ -143,6 +143,8 @@ class Avatar:
         self._canon_free = (asset.free_positions.astype(np.float32), asset.free_orientations.astype(np.float32),
                             asset.free_scales.astype(np.float32))
         self._bound_scales = asset.bound_scales.astype(np.float32)
+        # Canonical box of the free Gaussians (lo, hi) (3,) each: the cameras frame it every frame.
+        self.bounds = (asset.free_positions.min(0), asset.free_positions.max(0))
         self.timings = {"deformation": 0.0, "skinning": 0.0, "splat": 0.0}
 
     @classmethod
@@ -208,7 +210,7 @@ class Avatar:
 
     def front_camera(self, size: int, fovy_deg: float = 30.0) -> Camera:
         """A camera on +Z looking at the canonical body's centre, framing its height."""
-        lo, hi = self.asset.free_positions.min(0), self.asset.free_positions.max(0)
+        lo, hi = self.bounds
         centre = 0.5 * (lo + hi)
         dist = 0.6 * (hi[1] - lo[1]) / np.tan(np.radians(fovy_deg) / 2) + 0.5
         return Camera(look_at(centre + np.array([0.0, 0.0, dist]), centre), intrinsics(fovy_deg, size, size), size, size)

@@ -71,10 +71,9 @@ def make_camera(kind: str, frame: int, n_frames: int, avatar, size: int, joints:
     """front: fixed on +Z at the canonical body; orbit: one turn over the clip; follow: front view
     that tracks the pelvis (joint 0) sideways and in depth."""
     base = avatar.front_camera(size, fovy)
-    centre = -base.R.T @ base.t
-    lo, hi = avatar.asset.free_positions.min(0), avatar.asset.free_positions.max(0)
+    lo, hi = avatar.bounds
     target = 0.5 * (lo + hi)
-    dist = float(np.linalg.norm(centre - target))
+    dist = float(np.linalg.norm(base.centre - target))
     K = intrinsics(fovy, size, size)
     if kind == "front":
         return base
