@@ -170,9 +170,8 @@ def validate(asset: AvatarAsset, path="<avatar>") -> None:
         raise _err(path, "Skeleton.bindTransforms", "last row must be (0, 0, 0, 1)", fix)
     kp = arr("keypoints", (None, 3), "f")
     K = asset.free_joint_indices.shape[1] if asset.free_joint_indices.ndim == 2 else None
-    for pre, n in (("keypoint", kp.shape[0]),):
-        arr(f"{pre}_joint_indices", (n, K), "iu")
-        arr(f"{pre}_joint_weights", (n, K), "f")
+    arr("keypoint_joint_indices", (kp.shape[0], K), "iu")
+    arr("keypoint_joint_weights", (kp.shape[0], K), "f")
     C = (int(asset.sh_degree) + 1) ** 2
     if not 0 <= int(asset.sh_degree) <= 3:
         raise _err(path, "radiance:sphericalHarmonicsDegree", f"must be 0..3, got {asset.sh_degree}", fix)
@@ -223,11 +222,10 @@ def validate(asset: AvatarAsset, path="<avatar>") -> None:
     M = asset.num_bound
     arr("bound_triangles", (M,), "iu")
     arr("bound_barycentrics", (M, 3), "f")
-    _, tris = asset.part_triangles()
+    pts, tris = asset.part_triangles()
     if M and (asset.bound_triangles.min() < 0 or asset.bound_triangles.max() >= tris.shape[0]):
         raise _err(path, "BoundGaussians.dwg:triangles", f"triangle index outside 0..{tris.shape[0] - 1}", fix)
     if M:
-        pts, _ = asset.part_triangles()
         canon = np.einsum("mk,mkc->mc", asset.bound_barycentrics, pts[tris[asset.bound_triangles]])
         if np.abs(canon - asset.bound_positions).max() > 1e-4:
             raise _err(path, "BoundGaussians.positions", "do not lie at their barycentrics on the part meshes", fix)
