@@ -122,11 +122,13 @@ def main():
         run_clip(avatar_path, motion_path, 2, 64)  # numba JIT cache and onnxruntime warm-up
         print(f"dwg-play at {a.size}x{a.size}, {a.frames} frames, threads={a.threads or 'default'} "
               f"(sample: {asset.num_free} free + {asset.num_bound} bound Gaussians)")
-        fig = os.path.join(tmp, "png")
-        wall, st = run_clip(avatar_path, motion_path, a.frames, a.size, a.threads, png=fig)
+        wall, st = run_clip(avatar_path, motion_path, a.frames, a.size, a.threads)
         report(f"sample ({asset.num_free + asset.num_bound} Gaussians)", wall, st)
         wall, st = run_clip(big, motion_path, a.frames, a.size, a.threads)
         report("100k Gaussians", wall, st)
+        # The README frame from its own, untimed run: PNG writes would count as encode time above.
+        fig = os.path.join(tmp, "png")
+        run_clip(avatar_path, motion_path, min(46, a.frames), a.size, a.threads, png=fig)
         os.makedirs(os.path.join(ROOT, "benchmarks", "figures"), exist_ok=True)
         import shutil
         shutil.copy(os.path.join(fig, f"frame_{min(45, a.frames - 1):06d}.png"),
