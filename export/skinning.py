@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import functools
 import io
+import logging
 import warnings
 
 import numpy as np
@@ -202,12 +203,20 @@ def skinning_inputs(asset, params: dict | None = None, frames: int = 2) -> dict:
 
 def _export(module, args, input_names, output_names, dynamic_shapes) -> bytes:
     buf = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        prog = torch.onnx.export(module, tuple(args), dynamo=True, opset_version=OPSET, input_names=list(input_names),
-                                 output_names=list(output_names), dynamic_shapes=dynamic_shapes,
-                                 external_data=False, verbose=False, optimize=True)
-    prog.save(buf, external_data=False) if hasattr(prog, "save") else None
+    # The exporter logs a "torchvision is not installed" line per torchvision op it would register:
+    # noise on dwg-export's stderr, where bad input is meant to be the one line.
+    registration = logging.getLogger("torch.onnx._internal.exporter._registration")
+    level = registration.level
+    registration.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            prog = torch.onnx.export(module, tuple(args), dynamo=True, opset_version=OPSET,
+                                     input_names=list(input_names), output_names=list(output_names),
+                                     dynamic_shapes=dynamic_shapes, external_data=False, verbose=False, optimize=True)
+    finally:
+        registration.setLevel(level)
+    prog.save(buf, external_data=False)
     return buf.getvalue()
 
 
