@@ -132,7 +132,12 @@ def test_resume_reproduces_the_next_step(template, standin, tmp_path):
     part = tmp_path / "part"
     Stage1Trainer(cfg, part, template=template, guidance_models=standin, progress=False).run(stop_at=4)
     assert sorted(_losses(part)) == [0, 1, 2, 3]
+    # A run killed after its checkpoint logged steps that the resumed run does again: they must not repeat.
+    with open(part / "log.jsonl", "a") as log:
+        log.write(json.dumps({"step": 4, "loss": -1.0}) + "\n")
     Stage1Trainer(cfg, part, template=template, guidance_models=standin, progress=False).run(resume=True)
+    steps = [json.loads(r)["step"] for r in (part / "log.jsonl").read_text().splitlines()]
+    assert steps == sorted(set(steps)) == list(range(6))
     a, b = _losses(full), _losses(part)
     assert len(a) == 6 and b[4] == a[4] and b[5] == a[5]  # step 4 is SDS (3 pretrain steps)
     assert (full / "field.pt").exists() and (full / "config.yaml").exists()

@@ -281,6 +281,17 @@ class Stage1Trainer:
         d.mkdir(parents=True, exist_ok=True)
         _write_png(d / f"step_{record['step']:06d}.png", np.concatenate(tiles, axis=1))
 
+    def _drop_log_after_checkpoint(self):
+        """Steps logged after the checkpoint will run again: keep only the records before it."""
+        path = self.out / "log.jsonl"
+        if not path.exists():
+            return
+        with open(path, encoding="utf-8") as f:
+            kept = [line for line in f if line.strip() and json.loads(line)["step"] < self.step]
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text("".join(kept), encoding="utf-8")
+        os.replace(tmp, path)
+
     def run(self, resume: bool = False, stop_at: int | None = None) -> dict:
         """Train until the configured end (or step ``stop_at``); returns a summary."""
         cfg = self.cfg
@@ -288,6 +299,7 @@ class Stage1Trainer:
             if not self.checkpoint_path.exists():
                 raise FileNotFoundError(f"{self.checkpoint_path}: no checkpoint to resume; drop --resume")
             self.load_checkpoint()
+            self._drop_log_after_checkpoint()
         self.out.mkdir(parents=True, exist_ok=True)
         save_yaml(cfg, self.out / "config.yaml")
         end = cfg.total_steps if stop_at is None else min(stop_at, cfg.total_steps)
