@@ -44,6 +44,8 @@ def test_sds_gradient_is_finite_and_nonzero(models):
     assert torch.isfinite(g).all() and g.abs().sum() > 0
     assert out["grad_norm"] > 0 and np.isfinite(out["grad_norm"])
     assert 20 <= int(out["t"]) <= 980
+    # t ~ U{20..980}: 0.02..0.98 of the scheduler's 1000 training steps, both ends included.
+    assert models.scheduler.config.num_train_timesteps == 1000 and (sds.t_min, sds.t_max) == (20, 980)
 
 
 def test_sds_follows_the_cfg_formula(models):
