@@ -123,13 +123,17 @@ def play(args, out=sys.stderr) -> dict:
         raise PlayError(f"--fps: {args.fps} must be a positive number")
     if args.chunk <= 0:
         raise PlayError(f"--chunk: {args.chunk} must be positive")
+    if args.max_frames is not None and args.max_frames <= 0:
+        raise PlayError(f"--max-frames: {args.max_frames} must be a positive number of frames")
+    if args.threads is not None and args.threads <= 0:
+        raise PlayError(f"--threads: {args.threads} must be a positive number of threads (or leave it out)")
     timings = {"motion parse": 0.0, "skinning": 0.0, "deformation": 0.0, "splat": 0.0, "encode": 0.0}
     t = time.perf_counter()
     motion = resample(load_motion(args.motion, fps=args.motion_fps), args.fps)
     timings["motion parse"] = time.perf_counter() - t
     colour, image = parse_background(args.background, args.size)
     avatar = Avatar.load(args.avatar, threads=args.threads)
-    n = motion.num_frames if args.max_frames is None else min(motion.num_frames, max(1, args.max_frames))
+    n = motion.num_frames if args.max_frames is None else min(motion.num_frames, args.max_frames)
 
     sinks = []
     try:

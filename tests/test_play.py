@@ -84,6 +84,8 @@ def _bad_cases(tmp_path):
         "output is a folder": ([avatar, motion, "-o", str(tmp_path / "out")], "is a folder"),
         "odd size": ([avatar, motion, "--size", "33"], "--size"),
         "bad fps": ([avatar, motion, "--fps", "0"], "--fps"),
+        "zero max frames": ([avatar, motion, "--max-frames", "0"], "--max-frames"),
+        "zero threads": ([avatar, motion, "--threads", "0"], "--threads"),
         "bad background": ([avatar, motion, "--background", "notacolour"], "--background"),
     }, out
 
