@@ -93,8 +93,8 @@ def test_regressed_joints_sit_on_the_skeleton(model, joints):
         hand = np.nonzero(np.argmax(model["weights"], 1) >= 25)[0]
         tip = model["v_template"][hand, 0].max() if sx > 0 else -model["v_template"][hand, 0].min()
         assert sx * arm[2, 0] < tip < sx * arm[2, 0] + 0.25, "hands end the arms"
-    v = model["v_template"]
-    assert 1.6 < np.ptp(v[:, 1]) < 1.85
+    height = np.ptp(model["v_template"][:, 1])
+    assert 1.6 < height < 1.85, f"an adult's height in metres, got {height:.3f}"
 
 
 def test_hard_coded_vertex_ids_sit_on_matching_anatomy(model, joints):
