@@ -94,7 +94,7 @@ def test_regressed_joints_sit_on_the_skeleton(model, joints):
         tip = model["v_template"][hand, 0].max() if sx > 0 else -model["v_template"][hand, 0].min()
         assert sx * arm[2, 0] < tip < sx * arm[2, 0] + 0.25, "hands end the arms"
     height = np.ptp(model["v_template"][:, 1])
-    assert 1.6 < height < 1.85, f"an adult's height in metres, got {height:.3f}"
+    assert height > 1.6 and height < 1.85, f"an adult's height in metres, got {height:.3f}"
 
 
 def test_hard_coded_vertex_ids_sit_on_matching_anatomy(model, joints):
