@@ -46,6 +46,14 @@ def _cell(x, bound, r):
     return lo, p - lo
 
 
+@numba.njit(inline="always")
+def _trilinear_corner(c, x0, y0, z0, fx, fy, fz, r, hashed, size, pow2, offset):
+    """Weight and table row of corner c (bits: x, y, z) of the cell at (x0, y0, z0)."""
+    dx, dy, dz = c & 1, (c >> 1) & 1, (c >> 2) & 1
+    w = (fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy) * (fz if dz else 1.0 - fz)
+    return w, offset + _corner(x0 + dx, y0 + dy, z0 + dz, r, hashed, size, size - 1, pow2)
+
+
 @numba.njit(parallel=True, cache=True)
 def hashgrid_forward(x, emb, resolutions, hashed, sizes, offsets, bound):
     """x (N, 3) float32, emb (R, F) float32 -> (N, L * F) float32.
@@ -72,9 +80,7 @@ def hashgrid_forward(x, emb, resolutions, hashed, sizes, offsets, bound):
             a0 = np.float32(0.0)
             a1 = np.float32(0.0)
             for c in range(8):
-                dx, dy, dz = c & 1, (c >> 1) & 1, (c >> 2) & 1
-                w = (fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy) * (fz if dz else 1.0 - fz)
-                row = off + _corner(x0 + dx, y0 + dy, z0 + dz, r, hsh, size, size - 1, pow2)
+                w, row = _trilinear_corner(c, x0, y0, z0, fx, fy, fz, r, hsh, size, pow2, off)
                 if nf == 2:  # the paper's width: accumulate in registers, one store per feature
                     a0 += w * emb[row, 0]
                     a1 += w * emb[row, 1]
@@ -109,9 +115,7 @@ def hashgrid_backward(x, grad_out, num_rows, resolutions, hashed, sizes, offsets
             g0 = grad_out[i, lv * nf]
             g1 = grad_out[i, lv * nf + 1] if nf > 1 else np.float32(0.0)
             for c in range(8):
-                dx, dy, dz = c & 1, (c >> 1) & 1, (c >> 2) & 1
-                w = (fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy) * (fz if dz else 1.0 - fz)
-                row = off + _corner(x0 + dx, y0 + dy, z0 + dz, r, hsh, size, size - 1, pow2)
+                w, row = _trilinear_corner(c, x0, y0, z0, fx, fy, fz, r, hsh, size, pow2, off)
                 if nf == 2:
                     grad[row, 0] += w * g0
                     grad[row, 1] += w * g1
