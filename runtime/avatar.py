@@ -17,7 +17,8 @@ import numpy as np
 
 from dwg.runtime.cameras import Camera, intrinsics, look_at
 from dwg.runtime.motion import PARAM_SIZES
-from dwg.runtime.splatting import quat_to_rotmat, splat
+from dwg.runtime.rotations import quat_from_rotmat, quat_to_rotmat, triangle_frames
+from dwg.runtime.splatting import splat
 from dwg.usd import AssetError, AvatarAsset, read_avatar
 
 PARAM_INPUTS = tuple(n for n, _ in PARAM_SIZES) + ("expression", "transl")
@@ -29,31 +30,6 @@ SKINNING_OUTPUTS = ("posed_free_positions", "posed_free_rotations", "posed_bound
                     "posed_bound_rotations", "joints")
 NRDEFORM_INPUTS = ("positions", "body_pose")
 NRDEFORM_OUTPUTS = ("position_offsets", "scale_offsets", "rotation_offsets")
-
-
-def quat_from_rotmat(m: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotations -> unit wxyz quaternions (the numpy twin of the graph's construction)."""
-    m = np.asarray(m, np.float64)
-    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
-    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
-    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    t = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
-    cands = np.stack([
-        np.stack([t[..., 0], m21 - m12, m02 - m20, m10 - m01], -1),
-        np.stack([m21 - m12, t[..., 1], m10 + m01, m02 + m20], -1),
-        np.stack([m02 - m20, m10 + m01, t[..., 2], m21 + m12], -1),
-        np.stack([m10 - m01, m02 + m20, m21 + m12, t[..., 3]], -1)], -2)
-    q = np.take_along_axis(cands, np.argmax(t, -1)[..., None, None], -2)[..., 0, :]
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
-def triangle_frames(corners: np.ndarray) -> np.ndarray:
-    """(..., 3 corners, 3) -> (..., 3, 3) frames, columns e1 (along v0->v1), e2, normal."""
-    a, b = corners[..., 1, :] - corners[..., 0, :], corners[..., 2, :] - corners[..., 0, :]
-    e1 = a / np.maximum(np.sqrt((a * a).sum(-1, keepdims=True)), 1e-20)
-    n = np.cross(a, b)
-    n = n / np.maximum(np.sqrt((n * n).sum(-1, keepdims=True)), 1e-20)
-    return np.stack([e1, np.cross(n, e1), n], -1)
 
 
 def _dense(idx: np.ndarray, w: np.ndarray, J: int) -> np.ndarray:

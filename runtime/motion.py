@@ -30,6 +30,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from dwg.runtime.rotations import axis_angle_to_quat, quat_to_axis_angle, slerp
+
 # name, width (numbers per frame); the order the skinning graph takes them.
 PARAM_SIZES = (
     ("global_orient", 3), ("body_pose", 63), ("jaw_pose", 3), ("leye_pose", 3), ("reye_pose", 3),
@@ -255,39 +257,7 @@ def load_motion(path, fps: float | None = None) -> Motion:
                               "re-save the motion") from None
 
 
-# --------------------------------------------------------------------------- rotations
-
-
-def axis_angle_to_quat(v: np.ndarray) -> np.ndarray:
-    """(..., 3) axis-angle -> (..., 4) unit quaternions wxyz."""
-    angle = np.linalg.norm(v, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    # sin(t/2)/t -> 1/2 as t -> 0
-    k = np.where(angle > 1e-8, np.sin(half) / np.maximum(angle, 1e-12), 0.5 - angle**2 / 48.0)
-    return np.concatenate([np.cos(half), v * k], axis=-1)
-
-
-def quat_to_axis_angle(q: np.ndarray) -> np.ndarray:
-    """(..., 4) unit quaternions wxyz -> (..., 3) axis-angle with angle in [0, pi]."""
-    q = np.where(q[..., :1] < 0, -q, q)
-    s = np.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
-    angle = 2.0 * np.arctan2(s, q[..., :1])
-    k = np.where(s > 1e-8, angle / np.maximum(s, 1e-12), 2.0 / np.maximum(q[..., :1], 1e-12))
-    return q[..., 1:] * k
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Shortest-arc slerp between unit quaternions (..., 4); t broadcasts as (..., 1)."""
-    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
-    q1 = np.where(dot < 0, -q1, q1)
-    dot = np.abs(dot).clip(max=1.0)
-    theta = np.arccos(dot)
-    s = np.sin(theta)
-    near = s < 1e-6
-    w0 = np.where(near, 1.0 - t, np.sin((1.0 - t) * theta) / np.where(near, 1.0, s))
-    w1 = np.where(near, t, np.sin(t * theta) / np.where(near, 1.0, s))
-    q = w0 * q0 + w1 * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+# --------------------------------------------------------------------------- resampling
 
 
 def resample(motion: Motion, fps: float) -> Motion:

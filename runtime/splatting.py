@@ -41,6 +41,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dwg.runtime.rotations import quat_to_rotmat
+
 TILE = 16
 BLUR = 0.3
 NEAR = 0.2
@@ -174,18 +176,6 @@ def eval_sh(coeffs: np.ndarray, dirs: np.ndarray, degree: int) -> np.ndarray:
             + SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy) * coeffs[:, 12]
             + SH_C3[4] * x * (4 * zz - xx - yy) * coeffs[:, 13] + SH_C3[5] * z * (xx - yy) * coeffs[:, 14]
             + SH_C3[6] * x * (xx - 3 * yy) * coeffs[:, 15])
-
-
-def quat_to_rotmat(quats: np.ndarray) -> np.ndarray:
-    """(N, 4) wxyz, any norm -> (N, 3, 3) rotation matrices (a zero quaternion gives identity)."""
-    norm = np.linalg.norm(quats, axis=1, keepdims=True)
-    q = np.where(norm > 0, quats / np.where(norm > 0, norm, 1.0), np.array([1.0, 0.0, 0.0, 0.0]))
-    w, x, y, z = q.T
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], axis=1).reshape(-1, 3, 3)
 
 
 def project_gaussians(means, quats, scales, opacities, colors, viewmat, K, width, height,

@@ -4,8 +4,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dwg.runtime.motion import (Motion, MotionError, axis_angle_to_quat, load_motion, make_sample_motion,
-                                quat_to_axis_angle, resample, slerp)
+from dwg.runtime.motion import Motion, MotionError, load_motion, make_sample_motion, resample
+from dwg.runtime.rotations import axis_angle_to_quat, quat_to_axis_angle, slerp
 
 
 @pytest.fixture

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from dwg.runtime import skeleton
+from dwg.runtime import rotations, skeleton
 from dwg.train import poses
 
 PI = np.pi
@@ -89,10 +89,10 @@ def test_rotation_conversions_against_scipy():
     v[:50] *= PI / np.linalg.norm(v[:50], axis=1, keepdims=True) * (1 - rng.uniform(0, 1e-6, (50, 1)))
     v[50:60] *= 1e-9
     R = Rotation.from_rotvec(v).as_matrix()
-    got = poses.matrix_to_axis_angle(R)
+    got = rotations.matrix_to_axis_angle(R)
     np.testing.assert_allclose(Rotation.from_rotvec(got).as_matrix(), R, atol=1e-9)
     assert np.linalg.norm(got, axis=1).max() <= PI + 1e-9
-    M = poses.six_d_to_matrix(rng.normal(size=(10, 3, 2)))
+    M = rotations.six_d_to_matrix(rng.normal(size=(10, 3, 2)))
     np.testing.assert_allclose(M @ np.swapaxes(M, 1, 2), np.broadcast_to(np.eye(3), (10, 3, 3)), atol=1e-12)
     np.testing.assert_allclose(np.linalg.det(M), 1.0)
 

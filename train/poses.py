@@ -16,8 +16,7 @@ from typing import Dict, Tuple
 import numpy as np
 
 from dwg.runtime import skeleton
-from dwg.runtime.avatar import quat_from_rotmat
-from dwg.runtime.motion import quat_to_axis_angle
+from dwg.runtime.rotations import matrix_to_axis_angle, six_d_to_matrix
 
 NUM_BODY = 21  # body_pose joints (SMPL-X joints 1..21)
 PI = np.pi
@@ -251,22 +250,6 @@ class VPoserSampler:
 
     def sample(self, rng: np.random.Generator) -> np.ndarray:
         return self.decode(rng.standard_normal((1, self.LATENT)))[0]
-
-
-def six_d_to_matrix(six: np.ndarray) -> np.ndarray:
-    """(...,3,2): two columns -> (...,3,3) rotation whose first two columns are their Gram-Schmidt
-    orthonormalisation and the third their cross product."""
-    a, b = six[..., 0], six[..., 1]
-    c0 = a / np.linalg.norm(a, axis=-1, keepdims=True)
-    b = b - (c0 * b).sum(-1, keepdims=True) * c0
-    c1 = b / np.linalg.norm(b, axis=-1, keepdims=True)
-    return np.stack([c0, c1, np.cross(c0, c1)], axis=-1)
-
-
-def matrix_to_axis_angle(R: np.ndarray) -> np.ndarray:
-    """(...,3,3) rotations -> (...,3) axis-angle with angle in [0, pi], through a unit quaternion
-    (stable near 0 and pi); the runtime's conversions, so training and playback share one."""
-    return quat_to_axis_angle(quat_from_rotmat(R))
 
 
 def body_pose_sampler(vposer_dir=None, device="cpu"):
