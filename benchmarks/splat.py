@@ -1,8 +1,8 @@
 """Benchmark the Gaussian rasterisation twins on an avatar-like scene (CPU).
 
 One run prints, side by side, frames per second and milliseconds per stage (project, bin/sort,
-composite) for the numba splatter (``dwg.runtime.splat``), the numpy reference
-(``dwg.runtime.splat_reference``) and the torch rasteriser (``dwg.train.render.rasterize``, forward
+composite) for the numba splatter (``dwg.runtime.splat.splat``), the numpy reference
+(``dwg.runtime.splat.splat_reference``) and the torch rasteriser (``dwg.train.render.rasterize``, forward
 only, CPU), at each image size and Gaussian count. The scene is Gaussians on the surface of an
 ellipsoid-union body (1.9 m tall) with scales 0.005-0.02 m, seen from 2.4 m with a 55 degree fov.
 
@@ -78,7 +78,7 @@ def _best(fn, repeats):
 
 
 def _fast_frames(scene, viewmat, K, size, repeats):
-    from dwg.runtime.splatting import bin_splats, composite_splats, prepare_splats
+    from dwg.runtime.splat import bin_splats, composite_splats, prepare_splats
 
     stages = {"project": [], "bin/sort": [], "composite": [], "total": [], "cpu": []}
     for _ in range(repeats):
@@ -99,7 +99,7 @@ def _fast_frames(scene, viewmat, K, size, repeats):
 def bench_fast(scene, viewmat, K, size, repeats):
     import numba
 
-    from dwg.runtime.splatting import bin_splats, composite_splats, prepare_splats
+    from dwg.runtime.splat import bin_splats, composite_splats, prepare_splats
 
     warm = prepare_splats(*scene, viewmat, K, size, size)  # JIT (or cache load) outside the timings
     composite_splats(warm, *bin_splats(warm))
@@ -122,7 +122,8 @@ def bench_fast(scene, viewmat, K, size, repeats):
 
 
 def bench_reference(scene, viewmat, K, size, repeats):
-    from dwg.runtime.splatting import check_inputs, project_gaussians, splat_reference
+    from dwg.runtime.splat import check_inputs, splat_reference
+    from dwg.runtime.splat._reference import project_gaussians
 
     args = check_inputs(*scene, viewmat, K, size, size)
     t_proj, _ = _best(lambda: project_gaussians(*args[:9], sh_degree=args[10]), repeats)

@@ -22,7 +22,7 @@ import torch
 
 from dwg.runtime.rotations import quat_from_rotmat, triangle_frames
 from dwg.runtime.skeleton import SMPLX_JOINT_NAMES, SMPLX_PARENTS
-from dwg.runtime.splatting import SH_C0
+from dwg.runtime.splat import SH_C0
 from dwg.usd import FREE_INFLUENCES, AvatarAsset, PartMesh
 
 BOUND_BARYCENTRICS = np.array([[2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3],

@@ -18,7 +18,7 @@ import numpy as np
 from dwg.runtime.cameras import Camera, intrinsics, look_at
 from dwg.runtime.motion import PARAM_SIZES
 from dwg.runtime.rotations import quat_from_rotmat, quat_to_rotmat, triangle_frames
-from dwg.runtime.splatting import splat
+from dwg.runtime.splat import splat
 from dwg.usd import AssetError, AvatarAsset, read_avatar
 
 PARAM_INPUTS = tuple(n for n, _ in PARAM_SIZES) + ("expression", "transl")

@@ -6,8 +6,8 @@ Conventions (the same ones the Gaussian rasterisers take):
 - ``viewmat`` (4, 4) maps world to camera with OpenCV axes: x right, y down, z forward.
 - ``K`` (3, 3) pinhole intrinsics; pixel (row i, column j) has its centre at
   (u, v) = (j + 0.5, i + 0.5), so with cx = W / 2 the principal point sits on the
-  corner between the four central pixels (REFERENCE 6).
-- Spherical placement (REFERENCE 3): polar elevation ``th`` (0 = straight overhead,
+  corner between the four central pixels (the Inria 3DGS rasteriser's pixel grid).
+- Spherical placement (the DreamWaltz-G authors' camera sampling): polar elevation ``th`` (0 = straight overhead,
   90 = horizontal, 180 = from below) and azimuth ``ph`` (0 = on +Z, looking at the
   body's front; 90 = on +X, looking at the body's left side), camera at
   (r sin th sin ph, r cos th, r sin th cos ph) + target.
@@ -155,6 +155,7 @@ def spherical_camera(radius: float, azimuth_deg: float, elevation_deg: float, fo
 
 def orbit_cameras(n: int = 60, radius: float = 2.4, elevation_deg: float = 80.0, fovy_deg: float = 55.0,
                   target=(0.0, 0.0, 0.0), width: int = 512, height: int = 512) -> list[Camera]:
-    """``n`` cameras evenly spaced in azimuth from 0 (front), the evaluation orbit of REFERENCE 3."""
+    """``n`` cameras evenly spaced in azimuth from 0 (front), the authors' evaluation orbit
+    (radius 2.4 m, elevation 80, fov 55, 60 frames)."""
     return [spherical_camera(radius, 360.0 * k / n, elevation_deg, fovy_deg, target, width, height)
             for k in range(n)]

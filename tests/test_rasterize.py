@@ -1,20 +1,23 @@
 """The Gaussian rasterisation twins: torch rasteriser, numpy reference and numba splatter.
 
 All three are checked against each other at float32 (1e-4 per channel) and against a brute-force
-float64 per-pixel evaluation of REFERENCE 6 written independently here (full matrices, Inria's
-getRect with C truncation, a plain per-pixel front-to-back loop).
+float64 per-pixel evaluation of the Inria 3DGS rasteriser's conventions (the one the paper's
+authors trained with) written independently here (full matrices, Inria's getRect with C
+truncation, a plain per-pixel front-to-back loop).
 """
 import copy
 import importlib.util
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from dwg.runtime import SplatInputError, splat, splat_reference
 from dwg.runtime.cameras import spherical_camera
+from dwg.runtime.splat import SplatInputError, splat, splat_reference
 from dwg.train.render import RasterizeError, rasterize
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -333,8 +336,8 @@ def test_gsplat_backend_requested_without_it_is_a_clear_error():
 def test_opacity_aware_binning_drops_pairs_not_pixels():
     """The fast path bins a splat only into getRect tiles its alpha >= 1/255 box reaches: fewer
     (tile, splat) pairs than Inria's getRect binning, and bit for bit the same image."""
-    from dwg.runtime.splatting import (bin_splats, check_inputs, composite_splats, prepare_splats,
-                                       project_gaussians, tile_rects)
+    from dwg.runtime.splat import bin_splats, check_inputs, composite_splats, prepare_splats
+    from dwg.runtime.splat._reference import project_gaussians, tile_rects
 
     cam = spherical_camera(2.4, 20.0, 85.0, 55.0, width=160, height=160)
     scene = bench.avatar_scene(20_000, seed=4)
@@ -376,7 +379,8 @@ def test_fast_depth_order_is_the_stable_argsort():
     """The packed-key sort (depth bits with the index in the low bits, then a fix-up of runs
     whose truncated depths tie) gives the stable float64 order: exact ties, ties in the low
     mantissa bits only, and hidden splats."""
-    from dwg.runtime.splatting import _depth_order_fast, depth_order
+    from dwg.runtime.splat._kernels import _depth_order_fast
+    from dwg.runtime.splat._reference import depth_order
 
     rng = np.random.default_rng(7)
     for n in (0, 1, 2, 777, 5000):
@@ -385,3 +389,30 @@ def test_fast_depth_order_is_the_stable_argsort():
             drawn = rng.random(n) < 0.8
             expect = depth_order(depths, drawn.astype(np.int32))
             np.testing.assert_array_equal(_depth_order_fast(depths, drawn), expect)
+
+
+def _loaded_after(code: str) -> dict:
+    """Which of numba / onnxruntime a fresh interpreter holds after running ``code``."""
+    probe = code + "\nimport sys\nprint(*('numba' in sys.modules, 'onnxruntime' in sys.modules))"
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    numba_in, ort_in = res.stdout.split()
+    return {"numba": numba_in == "True", "onnxruntime": ort_in == "True"}
+
+
+def test_trainer_and_conventions_do_not_load_numba():
+    # The torch rasteriser reads only the conventions; numba comes with the CPU fast path alone.
+    assert _loaded_after("import dwg.train.render") == {"numba": False, "onnxruntime": False}
+    assert _loaded_after("import dwg.runtime.splat")["numba"] is False
+    assert _loaded_after("import dwg.runtime.cameras") == {"numba": False, "onnxruntime": False}
+    # The probe sees numba when it is there: the kernels module and a fast render load it.
+    assert _loaded_after("import dwg.runtime.splat._kernels")["numba"] is True
+    assert _loaded_after("from dwg.runtime.splat import bin_splats")["numba"] is True
+
+
+def test_splat_package_is_not_shadowed_by_a_function():
+    import dwg.runtime
+    import dwg.runtime.splat as package
+    from dwg.runtime import splat as same
+
+    assert same is package and callable(package.splat) and package.splat is splat
+    assert dwg.runtime.splat_reference is splat_reference and dwg.runtime.SplatInputError is SplatInputError

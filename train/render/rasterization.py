@@ -1,10 +1,11 @@
 """Differentiable 3D Gaussian rasterisation in pure torch: the trainer's twin of ``dwg.runtime.splat``.
 
-Same conventions and constants as ``dwg.runtime.splatting`` (REFERENCE 6, the Inria rasterizer):
-pixel centres (j + 0.5, i + 0.5), OpenCV ``viewmat`` world->camera, 0.3 blur, EWA Jacobian clamped
+Same conventions and constants as ``dwg.runtime.splat`` (those of the Inria 3DGS rasteriser that the
+paper's authors trained with): pixel centres (j + 0.5, i + 0.5), OpenCV ``viewmat`` world->camera, 0.3 blur, EWA Jacobian clamped
 at 1.3 tan(fov/2), radius ceil(3 sqrt(lambda_max)), near 0.2, alpha clamp 0.99, 1/255 skip, stop
 before T < 1e-4, colour max(0, 0.5 + SH) from the camera centre. Those constants live in the
-runtime module and are imported here, so the twins cannot drift apart.
+numpy-only ``dwg.runtime.splat._conventions`` and are imported here, so the twins cannot drift
+apart (and importing the trainer does not load numba).
 
 Algorithm (three stages, mirrored by the runtime):
 
@@ -28,8 +29,8 @@ import importlib.util
 import torch
 from torch.utils.checkpoint import checkpoint
 
-from dwg.runtime.splatting import (ALPHA_MAX, ALPHA_MIN, BLUR, FOV_CLAMP, NEAR, T_MIN, TILE,
-                                   SplatInputError, eval_sh)
+from dwg.runtime.splat._checks import SplatInputError
+from dwg.runtime.splat._conventions import ALPHA_MAX, ALPHA_MIN, BLUR, FOV_CLAMP, NEAR, T_MIN, TILE, eval_sh
 
 __all__ = ["rasterize", "project", "bin_tiles", "composite", "RasterizeError"]
 

@@ -1,302 +1,32 @@
-"""3D Gaussian splatting on the CPU (numpy + numba): the runtime twin of ``dwg.train.render.rasterize``.
+"""The fast path of ``dwg.runtime.splat.splat``: numba projection, one depth sort, numba tile
+binning and per-tile compositing. The only module of the package that imports numba.
 
-Conventions and constants (REFERENCE 6; the Inria rasterizer the paper's authors trained with):
-
-- ``means`` (N, 3) world positions; ``quats`` (N, 4) wxyz, normalised here; ``scales`` (N, 3)
-  linear standard deviations; ``opacities`` (N,) in [0, 1]; ``colors`` (N, 3) RGB, or (N, K, 3)
-  spherical-harmonic coefficients (DC first, K = (d + 1)^2, Inria's basis order) evaluated along
-  the unit direction from the camera centre to the mean, colour = max(0, 0.5 + SH).
-- ``viewmat`` (4, 4) world -> camera, OpenCV axes (x right, y down, z forward); ``K`` (3, 3).
-  Pixel (row i, column j) is evaluated at its centre (j + 0.5, i + 0.5); the mean projects to
-  (fx x / z + cx, fy y / z + cy).
-- 3D covariance R S S^T R^T; 2D covariance J W Sigma W^T J^T + 0.3 I, with the EWA Jacobian
-  evaluated at x/z, y/z clamped to +-1.3 tan(fov/2) (tan(fovx/2) = W / (2 fx)). Gaussians with
-  camera z <= 0.2 (compared in float64) or a singular 2D covariance are culled (radius 0).
-- Screen radius ceil(3 sqrt(lambda_max)) with lambda_max = mid + sqrt(max(0.1, mid^2 - det))
-  (Inria's guard); a Gaussian is binned into every 16x16 tile that Inria's ``getRect`` gives for
-  that radius, and inside a tile it is evaluated at every pixel (so binning is part of the image).
-- alpha = min(0.99, o exp(-0.5 d^T Sigma'^-1 d)); splats with alpha < 1/255 are skipped; front to
-  back in camera-z order (stable: ties keep input order); a pixel stops before the splat that would
-  take its transmittance T below 1e-4.
-- RGB = sum c_i a_i T_i + T_final * background; A = 1 - T_final; depth = sum z_i a_i T_i (the
-  alpha-weighted camera z, not normalised: divide by A for the expected depth).
-
-``splat_reference`` is the readable vectorised-numpy oracle; ``splat`` is the fast path: a parallel
-numba per-Gaussian projection (the same float64 formulas, written as scalars; it also counts NaN and
-inf inputs), one depth sort per frame (numpy's SIMD sort of packed depth|index keys, equal to the
-stable argsort), numba tile binning (parallel over slices of the depth order) and per-tile
-compositing (each thread takes the next tile, heaviest first, from an atomic counter, since tile
-costs differ by orders of magnitude; it reads the splats' rows regrouped by screen tile, not in
-input order, so they stay in cache; a pixel leaves its row's live bitmask when its
-transmittance is spent, so later splats skip it; JIT cached on disk, so only the first run on a
-machine pays the compile). The fast path bins a splat only into the getRect tiles that hold a pixel
-centre of its alpha >= 1/255 box: the tiles it drops are ones where every pixel would skip the
-splat, so the image is the getRect image bit for bit, with ~20% fewer (tile, splat) pairs. In
-a tile, a pixel whose quadratic form already puts alpha under 1/255 skips the exp, and a splat
-that misses the rows and columns still compositing costs one test.
+A parallel numba per-Gaussian projection (the same float64 formulas as the reference, written as
+scalars; it also counts NaN and inf inputs), one depth sort per frame (numpy's SIMD sort of packed
+depth|index keys, equal to the stable argsort), numba tile binning (parallel over slices of the
+depth order) and per-tile compositing (each thread takes the next tile, heaviest first, from an
+atomic counter, since tile costs differ by orders of magnitude; it reads the splats' rows regrouped
+by screen tile, not in input order, so they stay in cache; a pixel leaves its row's live bitmask
+when its transmittance is spent, so later splats skip it; JIT cached on disk, so only the first run
+on a machine pays the compile). The fast path bins a splat only into the getRect tiles that hold a
+pixel centre of its alpha >= 1/255 box: the tiles it drops are ones where every pixel would skip
+the splat, so the image is the getRect image bit for bit, with fewer (tile, splat) pairs. In a
+tile, a pixel whose quadratic form already puts alpha under 1/255 skips the exp, and a splat that
+misses the rows and columns still compositing costs one test.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
+from numba.core import cgutils, types
+from numba.cpython.unsafe.numbers import trailing_zeros
+from numba.extending import intrinsic
 
-from dwg.runtime.rotations import quat_to_rotmat
-
-TILE = 16
-BLUR = 0.3
-NEAR = 0.2
-ALPHA_MAX = 0.99
-ALPHA_MIN = 1.0 / 255.0
-T_MIN = 1e-4
-FOV_CLAMP = 1.3
-
-SH_C0 = 0.28209479177387814
-SH_C1 = 0.4886025119029199
-SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
-         0.5462742152960396)
-SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
-         -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
-
-
-class SplatInputError(ValueError):
-    """A splatting argument is malformed (the message names the argument and the fix)."""
-
-
-@dataclass
-class Projected:
-    """Per-Gaussian screen-space quantities (float64), culled ones have ``radii == 0``.
-
-    means2d (N, 2) pixel coordinates (u, v); conics (N, 3) upper triangle (a, b, c) of the inverse
-    2D covariance; cov2d (N, 3) the 2D covariance (xx, xy, yy) including the blur; depths (N,)
-    camera z; radii (N,) int32 screen radius in pixels; colors (N, 3) RGB after SH evaluation.
-    """
-
-    means2d: np.ndarray
-    conics: np.ndarray
-    cov2d: np.ndarray
-    depths: np.ndarray
-    radii: np.ndarray
-    colors: np.ndarray
-
-
-def _as_finite(name: str, x, shape_desc: str, ndim: int | tuple[int, ...], lazy: bool = False) -> np.ndarray:
-    # lazy: float32/float64 arrays are kept as they are and not scanned for NaN here (the fast
-    # path's projection kernel reads them into float64 and counts the non-finite ones itself).
-    if lazy and isinstance(x, np.ndarray) and x.dtype in (np.float32, np.float64):
-        a = x
-    else:
-        a = np.asarray(x, dtype=np.float64)
-        lazy = False
-    ndims = (ndim,) if isinstance(ndim, int) else ndim
-    if a.ndim not in ndims:
-        raise SplatInputError(f"splat: {name} must have shape {shape_desc}, got {a.shape}")
-    if not lazy and not np.all(np.isfinite(a)):
-        raise SplatInputError(f"splat: {name} contains NaN or inf; remove or fix those Gaussians")
-    return a
-
-
-def check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, height,
-                 background=None, sh_degree=None, lazy=False):
-    """Validate and convert the splatting arguments to float64 arrays.
-
-    Returns (means, quats, scales, opacities, colors, viewmat, K, width, height, background,
-    sh_degree) with sh_degree None for RGB colours. Raises SplatInputError naming the argument.
-    ``lazy`` (the fast path): float32/float64 per-Gaussian arrays (colours only when RGB) are
-    returned as they are, with their shapes checked but not their values.
-    """
-    means = _as_finite("means", means, "(N, 3)", 2, lazy)
-    n = means.shape[0]
-    if means.shape[1] != 3:
-        raise SplatInputError(f"splat: means must have shape (N, 3), got {means.shape}")
-    quats = _as_finite("quats", quats, "(N, 4) wxyz", 2, lazy)
-    if quats.shape != (n, 4):
-        raise SplatInputError(f"splat: quats must have shape ({n}, 4) wxyz, got {quats.shape}")
-    scales = _as_finite("scales", scales, "(N, 3) linear", 2, lazy)
-    if scales.shape != (n, 3):
-        raise SplatInputError(f"splat: scales must have shape ({n}, 3) (linear, not log), got {scales.shape}")
-    opacities = _as_finite("opacities", opacities, "(N,)", 1, lazy)
-    if opacities.shape != (n,):
-        raise SplatInputError(f"splat: opacities must have shape ({n},), got {opacities.shape}")
-    colors = _as_finite("colors", colors, "(N, 3) RGB or (N, K, 3) SH", (2, 3),
-                        lazy and np.ndim(colors) == 2)
-    if colors.shape[0] != n or colors.shape[-1] != 3:
-        raise SplatInputError(f"splat: colors must have shape ({n}, 3) or ({n}, K, 3), got {colors.shape}")
-    if colors.ndim == 3:
-        k = colors.shape[1]
-        if sh_degree is None:
-            sh_degree = int(round(np.sqrt(k))) - 1
-            if (sh_degree + 1) ** 2 != k:
-                raise SplatInputError(f"splat: colors has K={k} SH coefficients, not a square; pass sh_degree")
-        sh_degree = int(sh_degree)
-        if not 0 <= sh_degree <= 3 or (sh_degree + 1) ** 2 > k:
-            raise SplatInputError(f"splat: sh_degree={sh_degree} needs 0..3 and (d+1)^2 <= K={k}")
-    elif sh_degree is not None:
-        raise SplatInputError("splat: sh_degree given but colors is (N, 3) RGB; pass (N, K, 3) SH coefficients")
-    viewmat = _as_finite("viewmat", viewmat, "(4, 4)", 2)
-    if viewmat.shape != (4, 4):
-        raise SplatInputError(f"splat: viewmat must have shape (4, 4) world->camera, got {viewmat.shape}")
-    K = _as_finite("K", K, "(3, 3)", 2)
-    if K.shape != (3, 3):
-        raise SplatInputError(f"splat: K must have shape (3, 3), got {K.shape}")
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise SplatInputError(f"splat: K focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
-    width, height = int(width), int(height)
-    if width <= 0 or height <= 0:
-        raise SplatInputError(f"splat: width/height must be positive, got {width}x{height}")
-    if background is None:
-        background = np.zeros(3)
-    else:
-        background = _as_finite("background", background, "(3,)", 1)
-        if background.shape != (3,):
-            raise SplatInputError(f"splat: background must have shape (3,), got {background.shape}")
-    return means, quats, scales, opacities, colors, viewmat, K, width, height, background, sh_degree
-
-
-def eval_sh(coeffs: np.ndarray, dirs: np.ndarray, degree: int) -> np.ndarray:
-    """Real SH of ``degree`` (0..3) at unit ``dirs`` (N, 3): sum_k coeffs[:, k] Y_k, (N, 3).
-
-    Basis order and signs are Inria's (and gsplat's); ``coeffs`` (N, K, 3) with K >= (degree+1)^2.
-    """
-    out = SH_C0 * coeffs[:, 0]
-    if degree < 1:
-        return out
-    x, y, z = (dirs[:, i:i + 1] for i in range(3))
-    out = out - SH_C1 * y * coeffs[:, 1] + SH_C1 * z * coeffs[:, 2] - SH_C1 * x * coeffs[:, 3]
-    if degree < 2:
-        return out
-    xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
-    out = (out + SH_C2[0] * xy * coeffs[:, 4] + SH_C2[1] * yz * coeffs[:, 5]
-           + SH_C2[2] * (2 * zz - xx - yy) * coeffs[:, 6] + SH_C2[3] * xz * coeffs[:, 7]
-           + SH_C2[4] * (xx - yy) * coeffs[:, 8])
-    if degree < 3:
-        return out
-    return (out + SH_C3[0] * y * (3 * xx - yy) * coeffs[:, 9] + SH_C3[1] * xy * z * coeffs[:, 10]
-            + SH_C3[2] * y * (4 * zz - xx - yy) * coeffs[:, 11]
-            + SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy) * coeffs[:, 12]
-            + SH_C3[4] * x * (4 * zz - xx - yy) * coeffs[:, 13] + SH_C3[5] * z * (xx - yy) * coeffs[:, 14]
-            + SH_C3[6] * x * (xx - 3 * yy) * coeffs[:, 15])
-
-
-def project_gaussians(means, quats, scales, opacities, colors, viewmat, K, width, height,
-                      sh_degree=None) -> Projected:
-    """EWA projection of checked float64 inputs (see the module docstring for the formulas)."""
-    Rw, tw = viewmat[:3, :3], viewmat[:3, 3]
-    p = means @ Rw.T + tw
-    z = p[:, 2]
-    in_front = z > NEAR
-    zs = np.where(in_front, z, 1.0)
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    u = fx * p[:, 0] / zs + cx
-    v = fy * p[:, 1] / zs + cy
-    limx, limy = FOV_CLAMP * width / (2 * fx), FOV_CLAMP * height / (2 * fy)
-    tx = np.clip(p[:, 0] / zs, -limx, limx)
-    ty = np.clip(p[:, 1] / zs, -limy, limy)
-    # Rows of J W: J = [[fx/z, 0, -fx tx/z], [0, fy/z, -fy ty/z]] (tx = clamped x/z).
-    j0 = (fx / zs)[:, None] * (Rw[0][None] - tx[:, None] * Rw[2][None])
-    j1 = (fy / zs)[:, None] * (Rw[1][None] - ty[:, None] * Rw[2][None])
-    M = quat_to_rotmat(quats) * scales[:, None, :]  # R S: covariance = M M^T
-    a0 = np.einsum("ni,nij->nj", j0, M)
-    a1 = np.einsum("ni,nij->nj", j1, M)
-    cxx = np.einsum("ni,ni->n", a0, a0) + BLUR
-    cxy = np.einsum("ni,ni->n", a0, a1)
-    cyy = np.einsum("ni,ni->n", a1, a1) + BLUR
-    det = cxx * cyy - cxy * cxy
-    ok = in_front & (det > 0)
-    dets = np.where(ok, det, 1.0)
-    conics = np.stack([cyy / dets, -cxy / dets, cxx / dets], axis=1)
-    mid = 0.5 * (cxx + cyy)
-    lam = mid + np.sqrt(np.maximum(0.1, mid * mid - det))
-    radii = np.where(ok, np.ceil(3.0 * np.sqrt(lam)), 0).astype(np.int32)
-    means2d = np.stack([u, v], axis=1)
-    x0, x1, y0, y1 = tile_rects(means2d, radii, width, height)
-    radii = np.where((x1 > x0) & (y1 > y0), radii, 0).astype(np.int32)
-    if colors.ndim == 3:
-        centre = -Rw.T @ tw
-        d = means - centre
-        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-        rgb = np.maximum(eval_sh(colors, d, sh_degree) + 0.5, 0.0)
-    else:
-        rgb = colors
-    return Projected(means2d, conics, np.stack([cxx, cxy, cyy], axis=1), z, radii, rgb)
-
-
-def tile_rects(means2d: np.ndarray, radii: np.ndarray, width: int, height: int):
-    """Tile ranges [x0, x1) x [y0, y1) per Gaussian, as Inria's getRect (its pixel grid is ours - 0.5)."""
-    gx, gy = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
-    r = radii.astype(np.float64)
-    px, py = means2d[:, 0] - 0.5, means2d[:, 1] - 0.5
-    x0 = np.clip(np.floor((px - r) / TILE), 0, gx).astype(np.int64)
-    x1 = np.clip(np.floor((px + r + TILE - 1) / TILE), 0, gx).astype(np.int64)
-    y0 = np.clip(np.floor((py - r) / TILE), 0, gy).astype(np.int64)
-    y1 = np.clip(np.floor((py + r + TILE - 1) / TILE), 0, gy).astype(np.int64)
-    return x0, x1, y0, y1
-
-
-def depth_order(depths: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """Indices of visible Gaussians front to back (stable: equal depths keep input order)."""
-    vis = np.flatnonzero(radii > 0)
-    return vis[np.argsort(depths[vis], kind="stable")]
-
-
-def splat_reference(means, quats, scales, opacities, colors, viewmat, K, width, height,
-                    background=None, sh_degree=None, return_depth=False):
-    """Readable vectorised-numpy splatting (the oracle for ``splat`` and the torch rasteriser).
-
-    Same arguments and result as ``splat``: float32 RGBA (H, W, 4), and depth (H, W) when asked.
-    """
-    (means, quats, scales, opacities, colors, viewmat, K, width, height, background,
-     sh_degree) = check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, height,
-                               background, sh_degree)
-    f32 = np.float32
-    proj = project_gaussians(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree)
-    order = depth_order(proj.depths, proj.radii)
-    x0, x1, y0, y1 = (r[order] for r in tile_rects(proj.means2d, proj.radii, width, height))
-    mean2d = proj.means2d[order].astype(f32)
-    conic = proj.conics[order].astype(f32)
-    opac = opacities[order].astype(f32)
-    rgb = proj.colors[order].astype(f32)
-    z = proj.depths[order].astype(f32)
-    bg = background.astype(f32)
-
-    image = np.zeros((height, width, 4), f32)
-    depth = np.zeros((height, width), f32)
-    for ty in range((height + TILE - 1) // TILE):
-        for tx in range((width + TILE - 1) // TILE):
-            i0, j0 = ty * TILE, tx * TILE
-            i1, j1 = min(i0 + TILE, height), min(j0 + TILE, width)
-            ii, jj = np.meshgrid(np.arange(i0, i1), np.arange(j0, j1), indexing="ij")
-            pix = np.stack([jj.ravel() + f32(0.5), ii.ravel() + f32(0.5)], axis=1).astype(f32)
-            ids = np.flatnonzero((x0 <= tx) & (tx < x1) & (y0 <= ty) & (ty < y1))  # keeps depth order
-            if ids.size == 0:
-                image[i0:i1, j0:j1, :3] = bg
-                continue
-            d = mean2d[ids][None] - pix[:, None]  # (P, L, 2)
-            a, b, c = conic[ids, 0], conic[ids, 1], conic[ids, 2]
-            power = f32(-0.5) * (a * d[..., 0] ** 2 + c * d[..., 1] ** 2) - b * d[..., 0] * d[..., 1]
-            alpha = np.minimum(f32(ALPHA_MAX), opac[ids] * np.exp(power))
-            alpha[(power > 0) | (alpha < f32(ALPHA_MIN))] = 0  # skipped splats leave T unchanged
-            t_after = np.cumprod(f32(1) - alpha, axis=1)
-            # T is non-increasing, so "stop before the splat that takes T below 1e-4" keeps a prefix.
-            keep = t_after >= f32(T_MIN)
-            t_before = np.concatenate([np.ones_like(t_after[:, :1]), t_after[:, :-1]], axis=1)
-            w = np.where(keep, alpha * t_before, f32(0))
-            t_final = np.where(keep, t_after, f32(1)).min(axis=1)
-            out = w @ rgb[ids] + t_final[:, None] * bg
-            shape = (i1 - i0, j1 - j0)
-            image[i0:i1, j0:j1, :3] = out.reshape(*shape, 3)
-            image[i0:i1, j0:j1, 3] = (f32(1) - t_final).reshape(shape)
-            depth[i0:i1, j0:j1] = (w @ z[ids]).reshape(shape)
-    return (image, depth) if return_depth else image
-
-
-# ---------------------------------------------------------------------------------------------
-# Fast path: numba projection, one depth sort, numba binning and per-tile compositing.
-# ---------------------------------------------------------------------------------------------
-import numba  # noqa: E402  (kept next to the kernels it serves)
-from numba.cpython.unsafe.numbers import trailing_zeros  # noqa: E402
-from numba.core import cgutils, types  # noqa: E402
-from numba.extending import intrinsic  # noqa: E402
+from dwg.runtime.splat._checks import check_inputs
+from dwg.runtime.splat._conventions import (ALPHA_MAX, ALPHA_MIN, BLUR, FOV_CLAMP, NEAR, T_MIN, TILE,
+                                            eval_sh)
 
 
 @intrinsic
@@ -740,19 +470,3 @@ def composite_splats(prep: Prepared, offsets, ids):
     _composite_tiles(offsets, ids, params, tiles, gx, prep.width, prep.height,
                      prep.background, image, depth, np.zeros(1, np.int64), numba.get_num_threads())
     return image, depth
-
-
-def splat(means, quats, scales, opacities, colors, viewmat, K, width, height,
-          background=None, sh_degree=None, return_depth=False):
-    """Render 3D Gaussians on the CPU (conventions and constants in the module docstring).
-
-    means (N, 3), quats (N, 4) wxyz, scales (N, 3) linear, opacities (N,), colors (N, 3) RGB or
-    (N, K, 3) SH with ``sh_degree`` (default: from K), viewmat (4, 4) world->camera OpenCV,
-    K (3, 3), background (3,) (default black). Returns float32 RGBA (H, W, 4), plus the
-    alpha-weighted depth (H, W) when ``return_depth``. Raises SplatInputError on bad input.
-    """
-    prep = prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, height,
-                          background, sh_degree)
-    offsets, ids = bin_splats(prep)
-    image, depth = composite_splats(prep, offsets, ids)
-    return (image, depth) if return_depth else image
