@@ -88,7 +88,7 @@ def _smplx_pose(model_path, body_pose=None, jaw=None, expression=None):
 
 def poses():
     """(label, body_pose (21,3)) pairs: rest, A-pose, arms raised, a knee bent."""
-    from dwg.runtime.skeleton import SMPLX_JOINT_NAMES as N
+    from dwg.runtime.smplx_tables import SMPLX_JOINT_NAMES as N
 
     def bp(**rot):
         p = np.zeros((21, 3))
@@ -110,7 +110,7 @@ def main(argv=None):
     ap.add_argument("--model", type=Path, default=DEFAULT_MODEL)
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
-    from dwg.runtime.skeleton import LANDMARK_START, NUM_OUTPUTS, EXTRA_JOINT_VERTEX_IDS
+    from dwg.runtime.smplx_tables import LANDMARK_START, NUM_OUTPUTS, EXTRA_JOINT_VERTEX_IDS
 
     tiles = []
     label_font = cv2.FONT_HERSHEY_SIMPLEX

@@ -21,7 +21,8 @@ from skeleton import body_scene  # noqa: E402  (benchmarks/skeleton.py, same fol
 
 from dwg.runtime.cameras import spherical_camera  # noqa: E402
 from dwg.train.cameras import view_prompt  # noqa: E402
-from dwg.train.skeleton import OcclusionCuller, skeleton_image  # noqa: E402
+from dwg.train.occlusion import OcclusionCuller  # noqa: E402
+from dwg.train.openpose import skeleton_image  # noqa: E402
 
 VIEWS = ((0.0, "front"), (90.0, "left side"), (180.0, "back"), (270.0, "right side"))
 

@@ -14,7 +14,8 @@ import time
 import numpy as np
 
 from dwg.runtime.cameras import orbit_cameras
-from dwg.train.skeleton import OcclusionCuller, draw_openpose, project_keypoints
+from dwg.train.occlusion import OcclusionCuller
+from dwg.train.openpose import draw_openpose, project_keypoints
 
 
 def body_scene(body_pose: np.ndarray | None = None):

@@ -34,7 +34,7 @@ def write_sample(folder=None) -> tuple[str, str]:
     """Build the player's sample avatar (free body, SAMPLE_GAUSSIANS) and sample motion into ``folder``."""
     from importlib import resources
 
-    from dwg.export.template import template_avatar
+    from dwg.export.template_avatar import template_avatar
     from dwg.runtime.motion import make_sample_motion
     from dwg.runtime.play import SAMPLE_AVATAR, SAMPLE_MOTION
     from dwg.train.body import load_body_model
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
         if args.ply:
             check_output_path(args.ply, "--ply")
         from dwg.export.ply import write_ply
-        from dwg.export.template import template_avatar
+        from dwg.export.template_avatar import template_avatar
         model = load_body_model(getattr(args, "smplx", None), num_expression=10)
         asset = template_avatar(model, num_free=args.gaussians, seed=args.seed, prompt=args.prompt)
         write_avatar(asset, args.output)

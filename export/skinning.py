@@ -45,7 +45,7 @@ from torch import nn
 
 from dwg.runtime.avatar import NRDEFORM_INPUTS, NRDEFORM_OUTPUTS, SKINNING_INPUTS, SKINNING_OUTPUTS
 from dwg.runtime.motion import PARAM_SIZES
-from dwg.runtime.skeleton import SMPLX_PARENTS
+from dwg.runtime.smplx_tables import SMPLX_PARENTS
 
 OPSET = 18
 

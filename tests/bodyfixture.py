@@ -13,9 +13,9 @@ from typing import Optional
 
 import numpy as np
 
-from dwg.runtime import skeleton
+from dwg.runtime import smplx_tables
 
-J = skeleton.NUM_JOINTS
+J = smplx_tables.NUM_JOINTS
 SYNTHETIC_META = {"name": "synthetic", "source": "tests/bodyfixture.py (random)", "is_smplx": False}
 
 # Contiguous vertex ranges used as parts, so some local triangles fall fully inside them.
@@ -45,7 +45,7 @@ def synthetic_arrays(seed: int = 0, num_vertices: int = 10000, shape_columns: in
     # Skinning: each vertex mixes 4 random joints.
     weights = np.zeros((V, J))
     np.add.at(weights, (np.arange(V)[:, None], rng.integers(0, J, (V, 4))), rng.dirichlet(np.ones(4), V))
-    kintree = np.stack([skeleton.SMPLX_PARENTS, np.arange(J)]).astype(np.int64)
+    kintree = np.stack([smplx_tables.SMPLX_PARENTS, np.arange(J)]).astype(np.int64)
     kintree[0, 0] = 2 ** 32 - 1  # as in the SMPL-X release
 
     comps = np.linalg.qr(rng.normal(size=(45, 45)))[0]
@@ -61,10 +61,10 @@ def synthetic_arrays(seed: int = 0, num_vertices: int = 10000, shape_columns: in
         "hands_componentsr": comps[::-1].copy().astype(np.float32),
         "hands_meanl": (0.1 * rng.normal(size=45)).astype(np.float32),
         "hands_meanr": (0.1 * rng.normal(size=45)).astype(np.float32),
-        "lmk_faces_idx": rng.integers(0, F, skeleton.NUM_LANDMARKS).astype(np.uint32),
-        "lmk_bary_coords": rng.dirichlet(np.ones(3), skeleton.NUM_LANDMARKS).astype(np.float32),
-        "dynamic_lmk_faces_idx": rng.integers(0, F, (79, skeleton.NUM_CONTOUR)).astype(np.uint32),
-        "dynamic_lmk_bary_coords": rng.dirichlet(np.ones(3), (79, skeleton.NUM_CONTOUR)).astype(np.float32),
+        "lmk_faces_idx": rng.integers(0, F, smplx_tables.NUM_LANDMARKS).astype(np.uint32),
+        "lmk_bary_coords": rng.dirichlet(np.ones(3), smplx_tables.NUM_LANDMARKS).astype(np.float32),
+        "dynamic_lmk_faces_idx": rng.integers(0, F, (79, smplx_tables.NUM_CONTOUR)).astype(np.uint32),
+        "dynamic_lmk_bary_coords": rng.dirichlet(np.ones(3), (79, smplx_tables.NUM_CONTOUR)).astype(np.float32),
     }
 
 

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dwg.runtime.skeleton import SMPLX_JOINT_NAMES, SMPLX_PARENTS
+from dwg.runtime.smplx_tables import SMPLX_JOINT_NAMES, SMPLX_PARENTS
 from dwg.usd import AssetError, AvatarAsset, PartMesh, read_avatar, validate_package, write_avatar
 
 

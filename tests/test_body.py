@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from bodyfixture import FLAME_RANGE, PART_RANGES, write_part_files, write_synthetic_body
-from dwg.runtime import skeleton
+from dwg.runtime import smplx_tables
 from dwg.train.body import BodyModelError, load_body_model, skin_points
 from dwg.train.body.loader import DATA_DIR
 from dwg.train.body.model import batch_rodrigues, dynamic_contour_bins, neck_chain
@@ -58,7 +58,7 @@ def test_parity_with_smplx_synthetic_400_columns(synthetic):
     # parity above would prove little.
     rot = batch_rodrigues(torch.cat([params[k].reshape(3, -1, 3) for k in
                                      ("global_orient", "body_pose")], 1))
-    assert len(set(dynamic_contour_bins(rot, neck_chain(skeleton.SMPLX_PARENTS)).tolist())) > 1
+    assert len(set(dynamic_contour_bins(rot, neck_chain(smplx_tables.SMPLX_PARENTS)).tolist())) > 1
 
 
 def test_parity_with_smplx_20_column_layout(tmp_path):
@@ -84,7 +84,7 @@ def test_dynamic_contour_follows_head_turn_like_smplx(synthetic):
     torch.testing.assert_close(out.joints[:, 127:], want.joints[:, 127:], atol=1e-9, rtol=0)
     rows = dynamic_contour_bins(batch_rodrigues(torch.cat([torch.zeros(13, 1, 3, dtype=torch.float64),
                                                            body_pose.reshape(13, 21, 3)], 1)),
-                                neck_chain(skeleton.SMPLX_PARENTS))
+                                neck_chain(smplx_tables.SMPLX_PARENTS))
     # Turning one way fills rows 1..39, the other way 40..78; both ends saturate.
     assert rows[0] == 39 and rows[-1] == 78 and rows[6] == 0 and len(set(rows.tolist())) == 9
 
@@ -157,8 +157,8 @@ def test_keypoints_and_unbatched_inputs(synthetic):
     model = load_body_model(synthetic)
     out = model(body_pose=0.3 * torch.ones(63), betas=torch.ones(1, 4))
     assert out.vertices.shape[0] == 1
-    for name, idx in (("body", skeleton.OPENPOSE_BODY18), ("left_hand", skeleton.OPENPOSE_LEFT_HAND21),
-                      ("right_hand", skeleton.OPENPOSE_RIGHT_HAND21), ("face", skeleton.OPENPOSE_FACE68)):
+    for name, idx in (("body", smplx_tables.OPENPOSE_BODY18), ("left_hand", smplx_tables.OPENPOSE_LEFT_HAND21),
+                      ("right_hand", smplx_tables.OPENPOSE_RIGHT_HAND21), ("face", smplx_tables.OPENPOSE_FACE68)):
         assert torch.equal(out.keypoints[name], out.joints[:, idx])
     assert [v.shape[1] for v in out.keypoints.values()] == [18, 21, 21, 68]
     with pytest.raises(ValueError, match="body_pose"):
@@ -257,7 +257,7 @@ def test_free_body_rest_geometry():
     assert model.meta["is_smplx"] is False and "free body" in (model.meta["source"] + model.meta["name"]).lower()
     out = model()
     J = out.joints_rest[0]
-    name = skeleton.SMPLX_JOINT_NAMES.index
+    name = smplx_tables.SMPLX_JOINT_NAMES.index
     assert J[name("left_wrist"), 0] > 0.3 > -0.3 > J[name("right_wrist"), 0]  # body's left on +x
     assert J[name("head"), 1] > J[name("neck"), 1] > J[name("pelvis"), 1] > J[name("left_knee"), 1]
     kp = out.keypoints
@@ -271,10 +271,10 @@ def test_free_body_rest_geometry():
 def test_free_body_shoulder_moves_only_its_arm():
     model = load_body_model()
     pose = torch.zeros(1, 63)
-    pose[0, 3 * skeleton.BODY_POSE_RIGHT_SHOULDER + 2] = 0.8
+    pose[0, 3 * smplx_tables.BODY_POSE_RIGHT_SHOULDER + 2] = 0.8
     rest, posed = model().joints[0], model(body_pose=pose).joints[0]
     moved = (posed - rest).norm(dim=-1)
-    name = skeleton.SMPLX_JOINT_NAMES.index
+    name = smplx_tables.SMPLX_JOINT_NAMES.index
     assert moved[name("right_elbow")] > 0.05 and moved[name("right_wrist")] > 0.1
     left_arm = [name(n) for n in ("left_shoulder", "left_elbow", "left_wrist")] + list(range(25, 40))
     assert moved[left_arm].max() < 1e-6

@@ -8,7 +8,7 @@ import torch
 
 from dwg.export.cli import main as export_main
 from dwg.export.skinning import Skinning, forward_kinematics, rodrigues, skinning_inputs
-from dwg.export.template import template_avatar
+from dwg.export.template_avatar import template_avatar
 from dwg.runtime.avatar import Avatar
 from dwg.runtime.motion import PARAM_SIZES
 from dwg.train.body import load_body_model
@@ -49,7 +49,7 @@ def test_fk_and_rodrigues_match_the_body_layer():
     v[0, 3] = 0
     assert torch.allclose(rodrigues(v), batch_rodrigues(v), atol=1e-9)
     rest = torch.as_tensor(rng.normal(size=(55, 3)), dtype=torch.float64)
-    from dwg.runtime.skeleton import SMPLX_PARENTS
+    from dwg.runtime.smplx_tables import SMPLX_PARENTS
     G = forward_kinematics(batch_rodrigues(v), rest, SMPLX_PARENTS)
     joints, A = kinematic_chain(batch_rodrigues(v), rest[None].expand(3, 55, 3), [int(p) for p in SMPLX_PARENTS])
     assert torch.allclose(G[:, :, :3, 3], joints, atol=1e-9)

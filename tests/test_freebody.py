@@ -6,8 +6,8 @@ import zipfile
 import numpy as np
 import pytest
 
-from dwg.runtime.skeleton import (EXTRA_JOINT_VERTEX_IDS, SMPLX_EXTRA_JOINTS, SMPLX_JOINT_NAMES,
-                                  SMPLX_PARENTS)
+from dwg.runtime.smplx_tables import (EXTRA_JOINT_VERTEX_IDS, SMPLX_EXTRA_JOINTS, SMPLX_JOINT_NAMES,
+                                      SMPLX_PARENTS)
 from dwg.train.body import freebody
 
 DATA = freebody.DATA_DIR

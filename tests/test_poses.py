@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from dwg.runtime import skeleton
+from dwg.runtime import smplx_tables
 from dwg.train import poses
 
 PI = np.pi
@@ -60,7 +60,7 @@ def test_hand_poses_from_12_pca_coefficients():
 def test_joint_limit_sampler_within_limits_and_biased_to_rest():
     limits = poses.body_pose_limits()
     # Right-side limits mirror the left ones: x kept, y and z negated.
-    names = skeleton.SMPLX_JOINT_NAMES[1:22]
+    names = smplx_tables.SMPLX_JOINT_NAMES[1:22]
     for slot, name in enumerate(names):
         if name.startswith("right_"):
             left = limits[names.index(name.replace("right_", "left_"))]
@@ -154,7 +154,7 @@ def test_limit_signs_on_the_free_body():
     from dwg.train.body import load_body_model
 
     model = load_body_model()
-    name = skeleton.SMPLX_JOINT_NAMES.index
+    name = smplx_tables.SMPLX_JOINT_NAMES.index
     rest = model().joints[0]
 
     def moved(slot, axis, angle, joint):

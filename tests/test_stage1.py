@@ -15,7 +15,7 @@ from dwg.train.config import ConfigError, apply_overrides, build_stage1_config, 
 from dwg.train.nerf.field import NGPField
 from dwg.train.nerf.geometry import PartSurfaceSampler, local_geometry_loss
 from dwg.train.stage1 import Stage1Trainer, TrainingDiverged
-from dwg.train.template import Template
+from dwg.train.template_mesh import Template
 
 
 @pytest.fixture(scope="module")
@@ -178,7 +178,8 @@ def test_sds_prompts_follow_the_camera(template, standin, tmp_path):
     for r in recs:
         assert r["prompt"] == view_prompt("a knight", r["azimuth"], r["elevation"])
     # The last step's skeleton: the template's keypoints seen from the render's camera, occlusion-culled.
-    from dwg.train.skeleton import OcclusionCuller, skeleton_image
+    from dwg.train.occlusion import OcclusionCuller
+    from dwg.train.openpose import skeleton_image
     from dwg.train.stage1 import scaled_camera
 
     cam = scaled_camera(tr._last["_cam"], cfg.guidance.resolution)

@@ -15,14 +15,14 @@ from typing import Dict, Tuple
 
 import numpy as np
 
-from dwg.runtime import skeleton
+from dwg.runtime import smplx_tables
 from dwg.runtime.avatar import quat_from_rotmat
 from dwg.runtime.motion import quat_to_axis_angle
 
 NUM_BODY = 21  # body_pose joints (SMPL-X joints 1..21)
 PI = np.pi
-L_SHOULDER, R_SHOULDER = skeleton.BODY_POSE_LEFT_SHOULDER, skeleton.BODY_POSE_RIGHT_SHOULDER
-L_HIP, R_HIP = skeleton.BODY_POSE_LEFT_HIP, skeleton.BODY_POSE_RIGHT_HIP
+L_SHOULDER, R_SHOULDER = smplx_tables.BODY_POSE_LEFT_SHOULDER, smplx_tables.BODY_POSE_RIGHT_SHOULDER
+L_HIP, R_HIP = smplx_tables.BODY_POSE_LEFT_HIP, smplx_tables.BODY_POSE_RIGHT_HIP
 
 
 class PoseError(ValueError):
@@ -149,7 +149,7 @@ def _mirror(limits):
 def body_pose_limits() -> np.ndarray:
     """(21, 3, 2) low/high per body_pose joint and axis, radians."""
     out = np.zeros((NUM_BODY, 3, 2))
-    for slot, name in enumerate(skeleton.SMPLX_JOINT_NAMES[1:1 + NUM_BODY]):
+    for slot, name in enumerate(smplx_tables.SMPLX_JOINT_NAMES[1:1 + NUM_BODY]):
         if name in _LIMITS_LEFT_AND_CENTRE:
             lim = _LIMITS_LEFT_AND_CENTRE[name]
         else:

@@ -33,7 +33,7 @@ from dwg.train.config import Stage1Config, save_yaml, to_dict
 from dwg.train.nerf.field import NGPField
 from dwg.train.nerf.geometry import PartSurfaceSampler, local_geometry_loss
 from dwg.train.nerf.renderer import OccupancyGrid, render_camera
-from dwg.train.template import Template
+from dwg.train.template_mesh import Template
 
 
 class TrainingDiverged(RuntimeError):
@@ -128,7 +128,7 @@ class Stage1Trainer:
     @property
     def culler(self):
         if self._culler is None:
-            from dwg.train.skeleton import OcclusionCuller
+            from dwg.train.occlusion import OcclusionCuller
 
             self._culler = OcclusionCuller(self.template.vertices, self.template.faces)
         return self._culler
@@ -205,7 +205,7 @@ class Stage1Trainer:
         return loss, {"mask": float(l_mask.detach()), "depth": float(l_depth.detach()), "samples": out["samples"], "_out": out}
 
     def sds_loss(self, cam: Camera, info: dict) -> tuple[torch.Tensor, dict]:
-        from dwg.train.skeleton import skeleton_image
+        from dwg.train.openpose import skeleton_image
 
         g = self.cfg.guidance
         out = self.render(cam, background=self._background())

@@ -25,7 +25,7 @@ What the builder does, in order:
 6. shapedirs (V, 3, 400): columns 0..5 are phenotype central differences (one unit = +-0.25 of the
    phenotype, SHAPE_ORDER), 6..299 zeros; 300..351 are the 52 facial actions (value 1 minus 0),
    352..399 zeros. posedirs are zero. Hand PCA is the identity with a zero mean.
-7. Vertices are reordered so SMPL-X's hard-coded vertex ids (runtime.skeleton.SMPLX_EXTRA_JOINTS)
+7. Vertices are reordered so SMPL-X's hard-coded vertex ids (runtime.smplx_tables.SMPLX_EXTRA_JOINTS)
    land on matching anatomy, and 51 + 17 face landmarks are placed on the face by geometry.
 """
 from __future__ import annotations
@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dwg.runtime.skeleton import NUM_JOINTS, SMPLX_EXTRA_JOINTS, SMPLX_JOINT_NAMES, SMPLX_PARENTS
+from dwg.runtime.smplx_tables import NUM_JOINTS, SMPLX_EXTRA_JOINTS, SMPLX_JOINT_NAMES, SMPLX_PARENTS
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 OUTPUT_FILES = ("freebody.npz", "freebody_vert_segmentation.json", "freebody_FLAME_vertex_ids.npy")

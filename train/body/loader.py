@@ -19,7 +19,7 @@ from typing import Optional, Tuple
 import numpy as np
 import torch
 
-from dwg.runtime import skeleton
+from dwg.runtime import smplx_tables
 
 from .model import BodyModel
 from .parts import BodyParts, PartFileError
@@ -111,15 +111,15 @@ def find_body_files(path) -> BodyFiles:
 
 
 def _expected_shapes(V: int, F: int, K: int, n_pca_l: int, n_pca_r: int):
-    J = skeleton.NUM_JOINTS
+    J = smplx_tables.NUM_JOINTS
     return {
         "v_template": (V, 3), "f": (F, 3), "shapedirs": (V, 3, K), "posedirs": (V, 3, (J - 1) * 9),
         "J_regressor": (J, V), "weights": (V, J), "kintree_table": (2, J),
         "hands_componentsl": (n_pca_l, 45), "hands_componentsr": (n_pca_r, 45),
         "hands_meanl": (45,), "hands_meanr": (45,),
-        "lmk_faces_idx": (skeleton.NUM_LANDMARKS,), "lmk_bary_coords": (skeleton.NUM_LANDMARKS, 3),
-        "dynamic_lmk_faces_idx": (NUM_DYNAMIC_ROWS, skeleton.NUM_CONTOUR),
-        "dynamic_lmk_bary_coords": (NUM_DYNAMIC_ROWS, skeleton.NUM_CONTOUR, 3),
+        "lmk_faces_idx": (smplx_tables.NUM_LANDMARKS,), "lmk_bary_coords": (smplx_tables.NUM_LANDMARKS, 3),
+        "dynamic_lmk_faces_idx": (NUM_DYNAMIC_ROWS, smplx_tables.NUM_CONTOUR),
+        "dynamic_lmk_bary_coords": (NUM_DYNAMIC_ROWS, smplx_tables.NUM_CONTOUR, 3),
     }
 
 
@@ -155,21 +155,21 @@ def read_model_arrays(model_path) -> Tuple[dict, dict]:
             continue
         if a.shape != shape:
             raise BodyModelError(f"{model_path}: key {k!r} has shape {a.shape}, expected {shape} "
-                                 f"(V={V} vertices, F={F} triangles, {skeleton.NUM_JOINTS} joints)")
+                                 f"(V={V} vertices, F={F} triangles, {smplx_tables.NUM_JOINTS} joints)")
         kind = "iu" if k in ("f", "kintree_table", "lmk_faces_idx", "dynamic_lmk_faces_idx") else "fiu"
         if a.dtype.kind not in kind:
             raise BodyModelError(f"{model_path}: key {k!r} has dtype {a.dtype}, expected "
                                  f"{'integers' if kind == 'iu' else 'numbers'}")
-    if V <= int(skeleton.EXTRA_JOINT_VERTEX_IDS.max()):
+    if V <= int(smplx_tables.EXTRA_JOINT_VERTEX_IDS.max()):
         raise BodyModelError(f"{model_path}: key 'v_template' has {V} vertices; SMPL-X's vertex-picked joints "
-                             f"need at least {int(skeleton.EXTRA_JOINT_VERTEX_IDS.max()) + 1}")
+                             f"need at least {int(smplx_tables.EXTRA_JOINT_VERTEX_IDS.max()) + 1}")
     if K < 20:
         raise BodyModelError(f"{model_path}: key 'shapedirs' has shape {arrays['shapedirs'].shape}, expected "
                              f"({V}, 3, 20) (10 betas + 10 expressions) or ({V}, 3, >=400) (300 + 100)")
     parents = arrays["kintree_table"][0].astype(np.int64)
-    if not np.array_equal(parents[1:], skeleton.SMPLX_PARENTS[1:]):
+    if not np.array_equal(parents[1:], smplx_tables.SMPLX_PARENTS[1:]):
         raise BodyModelError(f"{model_path}: key 'kintree_table' row 0 gives parents {parents[1:].tolist()}, "
-                             f"expected SMPL-X's {skeleton.SMPLX_PARENTS[1:].tolist()} for joints 1..54")
+                             f"expected SMPL-X's {smplx_tables.SMPLX_PARENTS[1:].tolist()} for joints 1..54")
     f = arrays["f"]
     if f.min() < 0 or f.max() >= V:
         raise BodyModelError(f"{model_path}: key 'f' has vertex ids {f.min()}..{f.max()}, expected 0..{V - 1}")

@@ -3,7 +3,7 @@
 Conventions (the same as the SMPL-X model files and the `smplx` package, which the tests use as an
 oracle; none of its code is used here):
 
-- Joint order and parents are SMPL-X's (`dwg.runtime.skeleton`): pelvis, 21 body joints, jaw,
+- Joint order and parents are SMPL-X's (`dwg.runtime.smplx_tables`): pelvis, 21 body joints, jaw,
   left eye, right eye, 15 left-hand joints, 15 right-hand joints (55 in all).
 - Poses are axis-angle, each joint's rotation relative to its parent, identity = the rest pose of
   the model file. Hand poses are the full 45 numbers per hand: no PCA, no hand mean added inside
@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from dwg.runtime import skeleton
+from dwg.runtime import smplx_tables
 
 __all__ = [
     "BodyModel", "BodyOutput", "batch_rodrigues", "kinematic_chain", "skin_points",
@@ -151,7 +151,7 @@ def vertices_to_landmarks(vertices: torch.Tensor, faces: torch.Tensor, face_idx:
     return (bary[..., None] * corners).sum(dim=2)
 
 
-def neck_chain(parents: Sequence[int], neck: int = skeleton.SMPLX_JOINT_NAMES.index("neck")) -> list:
+def neck_chain(parents: Sequence[int], neck: int = smplx_tables.SMPLX_JOINT_NAMES.index("neck")) -> list:
     """Joints from the neck up to the root, neck first: [12, 9, 6, 3, 0] for SMPL-X."""
     chain = [neck]
     while int(parents[chain[-1]]) >= 0:
@@ -214,7 +214,7 @@ class BodyModel(nn.Module):
         parents[0] = -1
         self.register_buffer("parents", torch.as_tensor(parents))
         self._parents = [int(p) for p in parents]
-        self.register_buffer("extra_vertex_ids", torch.as_tensor(skeleton.EXTRA_JOINT_VERTEX_IDS))
+        self.register_buffer("extra_vertex_ids", torch.as_tensor(smplx_tables.EXTRA_JOINT_VERTEX_IDS))
         self.register_buffer("lmk_faces_idx", torch.as_tensor(np.asarray(arrays["lmk_faces_idx"], dtype=np.int64)))
         self.register_buffer("lmk_bary_coords", f(arrays["lmk_bary_coords"]))
         self.register_buffer("dynamic_lmk_faces_idx",
@@ -229,8 +229,8 @@ class BodyModel(nn.Module):
         self._parts = parts
         self._parts_error = parts_error
         self._keypoint_names = ("body", "left_hand", "right_hand", "face")
-        for name, index in zip(self._keypoint_names, (skeleton.OPENPOSE_BODY18, skeleton.OPENPOSE_LEFT_HAND21,
-                                                      skeleton.OPENPOSE_RIGHT_HAND21, skeleton.OPENPOSE_FACE68)):
+        for name, index in zip(self._keypoint_names, (smplx_tables.OPENPOSE_BODY18, smplx_tables.OPENPOSE_LEFT_HAND21,
+                                                      smplx_tables.OPENPOSE_RIGHT_HAND21, smplx_tables.OPENPOSE_FACE68)):
             self.register_buffer(f"openpose_{name}", torch.as_tensor(index), persistent=False)
 
     @property

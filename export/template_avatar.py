@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from dwg.runtime.avatar import quat_from_rotmat, triangle_frames
-from dwg.runtime.skeleton import SMPLX_JOINT_NAMES, SMPLX_PARENTS
+from dwg.runtime.smplx_tables import SMPLX_JOINT_NAMES, SMPLX_PARENTS
 from dwg.runtime.splatting import SH_C0
 from dwg.usd import FREE_INFLUENCES, AvatarAsset, PartMesh
 

@@ -5,10 +5,11 @@ import pytest
 import trimesh
 
 from dwg.runtime.cameras import spherical_camera
-from dwg.runtime.skeleton import OPENPOSE_BODY18_FACE_POINTS
+from dwg.runtime.smplx_tables import OPENPOSE_BODY18_FACE_POINTS
 from dwg.train.poses import a_pose
-from dwg.train.skeleton import (OPENPOSE_COLORS, OPENPOSE_HAND_EDGES, OPENPOSE_LIMBS, OcclusionCuller, SkeletonError,
-                                draw_openpose, project_keypoints, skeleton_image)
+from dwg.train.occlusion import OcclusionCuller
+from dwg.train.openpose import (OPENPOSE_COLORS, OPENPOSE_HAND_EDGES, OPENPOSE_LIMBS, SkeletonError, draw_openpose,
+                                project_keypoints, skeleton_image)
 
 NAN18 = np.full((18, 2), np.nan)
 NAN21 = np.full((21, 2), np.nan)
