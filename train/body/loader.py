@@ -21,6 +21,7 @@ import torch
 
 from dwg.runtime import smplx_tables
 
+from .errors import BodyModelError
 from .model import BodyModel
 from .parts import BodyParts, PartFileError
 
@@ -40,10 +41,6 @@ NUM_DYNAMIC_ROWS = 79
 
 SMPLX_META = {"name": "SMPL-X", "source": f"SMPL-X (MPI-IS, {SMPLX_URL}), non-commercial licence",
               "is_smplx": True}
-
-
-class BodyModelError(ValueError):
-    """The body model files are missing or malformed (CLIs exit with status 2)."""
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,8 @@ from torch import nn
 
 from dwg.runtime import smplx_tables
 
+from .errors import BodyModelError
+
 __all__ = [
     "BodyModel", "BodyOutput", "batch_rodrigues", "kinematic_chain", "skin_points",
     "blend_shapes", "vertices_to_landmarks", "dynamic_contour_bins", "neck_chain",
@@ -244,7 +246,6 @@ class BodyModel(nn.Module):
     @property
     def parts(self):
         if self._parts is None:
-            from .loader import BodyModelError
             raise BodyModelError(self._parts_error or "this body model was loaded without part files")
         return self._parts
 

@@ -1,0 +1,5 @@
+"""The one error the body layer raises for unusable model files, shared by the loader and the model."""
+
+
+class BodyModelError(ValueError):
+    """The body model files are missing or malformed (CLIs exit with status 2)."""
