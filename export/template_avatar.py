@@ -6,10 +6,10 @@
   a disc in its triangle's plane (in-plane std = half the mean sample spacing, 1/5 of that along
   the normal), opacity 0.9; LBS weights by barycentric blend of the triangle's vertex weights,
   cut to the top ``FREE_INFLUENCES`` and renormalised.
-- Mesh-bound Gaussians (REFERENCE 5): on every triangle of the hand and face parts, 6 per
-  triangle at barycentrics (2/3, 1/6, 1/6) x 3 and (1/6, 5/12, 5/12) x 3, opacity 1, oriented with
-  the triangle's frame, flat (scale 0 along the normal), in-plane scale = triangle extent / 6
-  (extent = longest edge).
+- Mesh-bound Gaussians (the paper's H3GA, placed as in the authors' code): on every triangle of the
+  hand and face parts, 6 per triangle at barycentrics (2/3, 1/6, 1/6) x 3 and (1/6, 5/12, 5/12) x 3,
+  opacity 1, oriented with the triangle's frame, flat (scale 0 along the normal), in-plane scale =
+  triangle extent / 6 (extent = longest edge).
 - The part meshes keep their exact LBS weights and the model's expression blend shapes.
 - Colour by body part (from each point's strongest joint), baked as degree-0 SH.
 - The 89 non-kinematic outputs of the 144 SMPL-X joints ride along as keypoints, each skinned

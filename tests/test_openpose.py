@@ -14,7 +14,8 @@ from dwg.train.openpose import (OPENPOSE_COLORS, OPENPOSE_HAND_EDGES, OPENPOSE_L
 NAN18 = np.full((18, 2), np.nan)
 NAN21 = np.full((21, 2), np.nan)
 NAN68 = np.full((68, 2), np.nan)
-# ControlNet v1.1 openpose constants, written out independently of the module (REFERENCE 4).
+# ControlNet v1.1 openpose constants, written out independently of the module (from the annotator in
+# lllyasviel/ControlNet-v1-1-nightly).
 COLORS = [(255, 0, 0), (255, 85, 0), (255, 170, 0), (255, 255, 0), (170, 255, 0), (85, 255, 0), (0, 255, 0),
           (0, 255, 85), (0, 255, 170), (0, 255, 255), (0, 170, 255), (0, 85, 255), (0, 0, 255), (85, 0, 255),
           (170, 0, 255), (255, 0, 255), (255, 0, 170), (255, 0, 85)]

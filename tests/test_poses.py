@@ -1,4 +1,4 @@
-"""Canonical poses, samplers and the Stage II curriculum (REFERENCE 5)."""
+"""Canonical poses, samplers and the Stage II curriculum (the paper's, with the authors' settings)."""
 import numpy as np
 import pytest
 

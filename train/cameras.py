@@ -1,4 +1,5 @@
-"""Training camera sampler and view-dependent prompts (REFERENCE 2 and 3; paper, Camera Sampling).
+"""Training camera sampler and view-dependent prompts (paper, Camera Sampling; ranges and prompts from
+the authors' code).
 
 Every training step draws one camera on a sphere around the avatar (conventions in
 ``dwg.runtime.cameras``): with probability 0.8 it frames the whole body, otherwise it
@@ -12,7 +13,7 @@ import numpy as np
 
 from dwg.runtime.cameras import Camera, CameraError, spherical_camera
 
-# Body-18 slots used to place the look-at point (OpenPose order, REFERENCE 4).
+# Body-18 slots used to place the look-at point (OpenPose body-18 order).
 _R_SHOULDER, _L_SHOULDER, _R_ANKLE, _L_ANKLE, _R_EAR, _L_EAR = 2, 5, 10, 13, 16, 17
 
 
@@ -102,7 +103,7 @@ def sample_camera(rng: np.random.Generator, cfg: CameraSamplerConfig, body_landm
 
 
 def view_direction(azimuth_deg: float, elevation_deg: float) -> str:
-    """'overhead' | 'bottom' | 'front' | 'left side' | 'right side' | 'back' (REFERENCE 2).
+    """'overhead' | 'bottom' | 'front' | 'left side' | 'right side' | 'back' (the authors' view-dependent prompts).
 
     Elevation decides first (polar: < 60 overhead, > 120 bottom). Azimuth sectors are
     [315, 45) front, [45, 135) left side, [135, 225) back, [225, 315) right side: a camera

@@ -1,6 +1,7 @@
 """Typed configs for training (Stage I), with YAML files and dotted command-line overrides.
 
-Defaults reproduce the paper (REFERENCE 1-3); ``PRESETS["smoke"]`` shrinks everything for a CPU run on
+Defaults reproduce the paper and the authors' code (Instant-NGP field and marching, SkelSDS guidance,
+camera sampling); ``PRESETS["smoke"]`` shrinks everything for a CPU run on
 the offline stand-in guidance. Overrides: ``apply_overrides(cfg, {"nerf.num_levels": 8})``; a YAML
 file holds the same nested keys (``nerf: {num_levels: 8}``). Unknown keys and ill-typed values raise
 ConfigError naming the key.
@@ -21,7 +22,7 @@ class ConfigError(ValueError):
 
 @dataclass
 class NeRFConfig:
-    """Hash grid + MLP (REFERENCE 1). finest resolution = finest_per_bound * bound."""
+    """Hash grid + MLP (Instant-NGP, at the authors' settings). finest resolution = finest_per_bound * bound."""
 
     num_levels: int = 16
     features_per_level: int = 2
@@ -38,7 +39,7 @@ class NeRFConfig:
 
 @dataclass
 class MarchConfig:
-    """Occupancy grid and ray marching (REFERENCE 1)."""
+    """Occupancy grid and ray marching (Instant-NGP's, at the authors' settings)."""
 
     grid_resolution: int = 128
     update_every: int = 16
@@ -76,7 +77,9 @@ class PretrainConfig:
 
 @dataclass
 class GuidanceConfig:
-    """SkelSDS (REFERENCE 2). standin: build the tiny offline stack under standin_dir (or the run dir)."""
+    """SkelSDS (the paper's skeleton-guided SDS; models and constants from the authors' code).
+
+    standin: build the tiny offline stack under standin_dir (or the run dir)."""
 
     sd_model: str = "stable-diffusion-v1-5/stable-diffusion-v1-5"
     controlnet_model: str = "lllyasviel/control_v11p_sd15_openpose"
@@ -95,7 +98,7 @@ class GuidanceConfig:
 
 @dataclass
 class GeometryConfig:
-    """Local geometry loss on the hands and face (REFERENCE 1), on raw density."""
+    """Local geometry loss on the hands and face (paper, Stage I; settings from the authors' code), on raw density."""
 
     enabled: bool = True
     parts: tuple[str, ...] = ("left_hand", "right_hand", "face")

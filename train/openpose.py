@@ -10,9 +10,9 @@ draws at. NaN marks a point not to draw; a limb or edge is drawn only when both 
 
 ``project_keypoints`` and ``skeleton_image`` hide face and hand keypoints that the posed body
 mesh covers (``dwg.train.occlusion.OcclusionCuller``), so the skeleton does not show, say, a nose
-from behind (the DreamWaltz-G paper's occlusion culling): a keypoint more than 0.02 m (face points) or 0.2 m (hand
-points) behind the first hit of the ray from the camera centre is hidden. Body points are never
-culled (the annotator sees through self-occlusion there).
+from behind (the DreamWaltz-G paper's occlusion culling): a keypoint more than 0.02 m (face
+points) or 0.2 m (hand points) behind the first hit of the ray from the camera centre is hidden.
+Body points are never culled (the annotator sees through self-occlusion there).
 """
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """Poses for training: canonical A/T/Y poses, their random variants, random hands, expressions and
-body poses (REFERENCE 5), and the Stage II curriculum.
+body poses, and the Stage II curriculum (the paper's, with the authors' settings).
 
 Everything is numpy in, numpy out (axis-angle, SMPL-X joint order; `PoseSample.to_torch` makes
 forward-pass inputs) and draws from a `numpy.random.Generator`, so a seed fixes every sample.
@@ -72,7 +72,7 @@ def canonical_pose(shoulder: float, hip: float) -> np.ndarray:
 
 
 def a_pose() -> np.ndarray:
-    """REFERENCE 5's A-pose: shoulders z = -pi/4 (left) / +pi/4 (right), hips z = +-pi/30."""
+    """The authors' A-pose: shoulders z = -pi/4 (left) / +pi/4 (right), hips z = +-pi/30."""
     return canonical_pose(-PI / 4, PI / 30)
 
 
@@ -88,7 +88,7 @@ def y_pose() -> np.ndarray:
 
 def canonical_variant(rng: np.random.Generator) -> np.ndarray:
     """Random canonical variant: shoulder angle U(-pi/4, pi/4), hip angle U(pi/30, pi/4),
-    applied symmetrically (REFERENCE 5)."""
+    applied symmetrically (the authors' ranges)."""
     return canonical_pose(rng.uniform(-PI / 4, PI / 4), rng.uniform(PI / 30, PI / 4))
 
 
@@ -278,7 +278,7 @@ def body_pose_sampler(vposer_dir=None, device="cpu"):
 
 @dataclass
 class Curriculum:
-    """REFERENCE 5: `stage_steps` steps of the A-pose, then as many of random canonical variants,
+    """The authors' Stage II curriculum: `stage_steps` steps of the A-pose, then as many of random canonical variants,
     then random poses: with p_canonical a canonical variant, else a body pose from `body_sampler`;
     in this last phase hands are 12 PCA coefficients ~ N(0,1) and expression ~ N(0,1) whichever
     body pose was drawn. Earlier phases keep the hand mean pose and a neutral face."""

@@ -1,4 +1,4 @@
-"""Finding and loading a body model in the SMPL-X npz format (REFERENCE 7).
+"""Finding and loading a body model in the SMPL-X npz format (the keys and shapes of the SMPL-X release).
 
 Where the model comes from, first match wins:
 1. the `path` argument (an npz file, or a folder: see `find_body_files`);

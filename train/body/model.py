@@ -41,7 +41,7 @@ class BodyOutput:
     joints, 51 landmarks, 17 dynamic contour points); transforms (B,55,4,4) rest -> posed, translation
     included; v_shaped (B,V,3) template + shape + expression before pose; joints_rest (B,55,3);
     keypoints {"body": (B,18,3), "left_hand": (B,21,3), "right_hand": (B,21,3), "face": (B,68,3)}
-    in OpenPose order (REFERENCE 4).
+    in OpenPose order (body-18, hand-21, face-68, as ControlNet's openpose annotator draws them).
     """
 
     vertices: torch.Tensor
@@ -231,8 +231,9 @@ class BodyModel(nn.Module):
         self._parts = parts
         self._parts_error = parts_error
         self._keypoint_names = ("body", "left_hand", "right_hand", "face")
-        for name, index in zip(self._keypoint_names, (smplx_tables.OPENPOSE_BODY18, smplx_tables.OPENPOSE_LEFT_HAND21,
-                                                      smplx_tables.OPENPOSE_RIGHT_HAND21, smplx_tables.OPENPOSE_FACE68)):
+        indices = (smplx_tables.OPENPOSE_BODY18, smplx_tables.OPENPOSE_LEFT_HAND21,
+                   smplx_tables.OPENPOSE_RIGHT_HAND21, smplx_tables.OPENPOSE_FACE68)
+        for name, index in zip(self._keypoint_names, indices):
             self.register_buffer(f"openpose_{name}", torch.as_tensor(index), persistent=False)
 
     @property

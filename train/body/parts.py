@@ -5,7 +5,7 @@ free body's freebody_vert_segmentation.json): a JSON object {part name: [vertex 
 is leftHand + leftHandIndex1, the right hand rightHand + rightHandIndex1. The face is the set of
 vertices the FLAME head shares with SMPL-X (SMPL-X__FLAME_vertex_ids.npy, or the free body's
 freebody_FLAME_vertex_ids.npy): a 1-D integer array of SMPL-X vertex ids. A part's triangles are those
-whose three vertices all lie in the part (REFERENCE 5).
+whose three vertices all lie in the part (as the authors' code picks the triangles it binds Gaussians to).
 """
 from __future__ import annotations
 

@@ -31,7 +31,7 @@ class GuidanceModels:
 
 
 def default_dtype(device: torch.device | str) -> torch.dtype:
-    """fp16 on CUDA, fp32 elsewhere (REFERENCE 2)."""
+    """fp16 on CUDA (as the authors run SD 1.5), fp32 elsewhere."""
     return torch.float16 if torch.device(device).type == "cuda" else torch.float32
 
 

@@ -1,4 +1,5 @@
-"""Skeleton-guided score distillation (SkelSDS) with SD 1.5 + ControlNet openpose (REFERENCE 2).
+"""Skeleton-guided score distillation (SkelSDS) with SD 1.5 + ControlNet openpose
+(the paper's method, the authors' constants).
 
 Latent SDS for renders x (B, 3, H, W) in [0, 1] and skeleton images c (B, 3, H', W') in [0, 1]:
 

@@ -1,6 +1,6 @@
 """A tiny, fully offline SD1.5-shaped guidance stack built from the same diffusers/transformers classes.
 
-Layout written (REFERENCE 8), loadable by ``loading.load_guidance_models``:
+Layout written (the folders diffusers' ``from_pretrained`` reads), loadable by ``loading.load_guidance_models``:
 
     <root>/sd/{unet,vae,text_encoder,tokenizer,scheduler}/   (SD 1.5 folder layout)
     <root>/controlnet/                                      (ControlNetModel)

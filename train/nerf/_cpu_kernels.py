@@ -2,9 +2,9 @@
 scatter-add, the occupied-cells-only ray marcher (count, fill) and the compositor with its analytic backward.
 
 The torch formulation in ``encoding.py`` materialises (N, L, 8) int64 indices, weights and gathered
-features, and autograd's embedding backward sorts ~N * L * 8 rows: on CPU that is ~40 us per point at
-8 levels. These kernels recompute the corner indices and weights on the fly (nothing of size N * L * 8
-is stored), so forward and backward cost a few hundred nanoseconds per point and level.
+features, and autograd's embedding backward sorts ~N * L * 8 rows, which dominates a CPU step. These
+kernels recompute the corner indices and weights on the fly (nothing of size N * L * 8 is stored and
+nothing is sorted); ``benchmarks/train_step.py`` prints what a step costs.
 
 Same conventions as ``HashGridEncoding`` (see its module docstring). Forward runs in parallel over points;
 backward runs in parallel over levels, whose table rows are disjoint, so the scatter-add has no races and
@@ -59,7 +59,7 @@ def hashgrid_forward(x, emb, resolutions, hashed, sizes, offsets, bound):
     """x (N, 3) float32, emb (R, F) float32 -> (N, L * F) float32.
 
     Levels outer, points inner (in parallel): one level's table stays in cache while every point reads
-    it, which is ~2.5x faster than visiting all tables per point once they outgrow L2.
+    it, instead of every point visiting all tables, which thrashes once they outgrow L2.
     """
     n = x.shape[0]
     nl = resolutions.shape[0]

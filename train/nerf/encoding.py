@@ -1,7 +1,7 @@
 """Multiresolution hash grid encoding (Instant-NGP): a torch formulation vectorised over levels, and on CPU
 fused numba kernels (``_cpu_kernels``) for points that need no gradient, which is what ray samples are.
 
-Conventions (REFERENCE 1):
+Conventions (Instant-NGP's, as tiny-cuda-nn implements them):
 - Input points live in the scene cube [-bound, bound]^3; they are mapped to u = (x + bound) / (2 bound)
   in [0, 1]^3 (points outside are clamped to the cube's faces).
 - Level l has resolution R_l = ceil(base * s^l) with s = 2^(log2(finest / base) / (L - 1)); its

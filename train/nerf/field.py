@@ -1,4 +1,4 @@
-"""The canonical NeRF field: hash grid -> MLP -> raw density and raw albedo (REFERENCE 1).
+"""The canonical NeRF field: hash grid -> MLP -> raw density and raw albedo (Instant-NGP, at the authors' settings).
 
 ``NGPField`` is the separable colour head: position (N, 3) -> raw outputs, with no custom autograd
 Function in its forward, so Stage II can query it and the exporter can freeze it to ONNX.
@@ -73,7 +73,7 @@ class NGPField(nn.Module):
         return activate(*self.forward(x))
 
     def param_groups(self, lr_grid: float, lr_mlp: float) -> list[dict]:
-        """Adam groups: the tables at the grid rate, the MLP at its own (REFERENCE 1)."""
+        """Adam groups: the tables at the grid rate, the MLP at its own (as in the authors' code)."""
         return [
             {"params": list(self.encoding.parameters()), "lr": lr_grid, "name": "grid"},
             {"params": list(self.mlp.parameters()), "lr": lr_mlp, "name": "mlp"},

@@ -1,4 +1,4 @@
-"""Local geometry loss on body parts (paper 3.4.1, REFERENCE 1).
+"""Local geometry loss on body parts (paper 3.4.1; sampling and margins from the authors' code).
 
 Positives are points on the part triangles (area-weighted); negatives are part-surface points moved
 along the face normal by U(-offset, offset) that end farther than ``min_distance`` from the part

@@ -11,7 +11,8 @@ from dwg.runtime.smplx_tables import NUM_JOINTS, SMPLX_EXTRA_JOINTS, SMPLX_JOINT
 from .anny_model import AnnyModel, FreeBodyBuildError
 from .landmarks import contour_vertices, extra_vertex_targets, face_landmarks
 from .mesh_queries import connected_components, vertex_adjacency_faces, visible_vertices
-from .recipe import ANNY_VERSION, JOINT_BONES, JOINT_PART, NUM_EXPR, NUM_SHAPE, PELVIS_AT, PHENOTYPES, SHAPE_ORDER, SHAPE_STEP
+from .recipe import (ANNY_VERSION, JOINT_BONES, JOINT_PART, NUM_EXPR, NUM_SHAPE, PELVIS_AT, PHENOTYPES, SHAPE_ORDER,
+                     SHAPE_STEP)
 from .regressor import joint_regressor
 from .rig import bone_fk, joint_positions, native_agreement, skin_vertices, to_smplx, tpose_rotations
 
