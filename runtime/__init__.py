@@ -1,4 +1,4 @@
-"""dwg.runtime: the CPU player (cameras, skeleton tables, motions, splatting, posing).
+"""dwg.runtime: the CPU player (cameras, SMPL-X joint tables, motions, splatting, posing).
 
 Imports numpy, onnxruntime, OpenCV and dwg.usd; never torch, dwg.train or dwg.export.
 """
