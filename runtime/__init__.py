@@ -1,4 +1,4 @@
-"""dwg.runtime: the CPU player (cameras, skeleton tables, motions, rotations, splatting, posing).
+"""dwg.runtime: the CPU player (cameras, SMPL-X joint tables, motions, rotations, splatting, posing).
 
 Imports numpy, onnxruntime, OpenCV, numba and dwg.usd; never torch, dwg.train or dwg.export.
 The names below load their modules on first use, so ``import dwg.runtime.cameras`` pulls in

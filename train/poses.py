@@ -1,5 +1,5 @@
 """Poses for training: canonical A/T/Y poses, their random variants, random hands, expressions and
-body poses (REFERENCE 5), and the Stage II curriculum.
+body poses, and the Stage II curriculum (the paper's, with the authors' settings).
 
 Everything is numpy in, numpy out (axis-angle, SMPL-X joint order; `PoseSample.to_torch` makes
 forward-pass inputs) and draws from a `numpy.random.Generator`, so a seed fixes every sample.
@@ -15,13 +15,13 @@ from typing import Dict, Tuple
 
 import numpy as np
 
-from dwg.runtime import skeleton
+from dwg.runtime import smplx_tables
 from dwg.runtime.rotations import matrix_to_axis_angle, six_d_to_matrix
 
 NUM_BODY = 21  # body_pose joints (SMPL-X joints 1..21)
 PI = np.pi
-L_SHOULDER, R_SHOULDER = skeleton.BODY_POSE_LEFT_SHOULDER, skeleton.BODY_POSE_RIGHT_SHOULDER
-L_HIP, R_HIP = skeleton.BODY_POSE_LEFT_HIP, skeleton.BODY_POSE_RIGHT_HIP
+L_SHOULDER, R_SHOULDER = smplx_tables.BODY_POSE_LEFT_SHOULDER, smplx_tables.BODY_POSE_RIGHT_SHOULDER
+L_HIP, R_HIP = smplx_tables.BODY_POSE_LEFT_HIP, smplx_tables.BODY_POSE_RIGHT_HIP
 
 
 class PoseError(ValueError):
@@ -71,7 +71,7 @@ def canonical_pose(shoulder: float, hip: float) -> np.ndarray:
 
 
 def a_pose() -> np.ndarray:
-    """REFERENCE 5's A-pose: shoulders z = -pi/4 (left) / +pi/4 (right), hips z = +-pi/30."""
+    """The authors' A-pose: shoulders z = -pi/4 (left) / +pi/4 (right), hips z = +-pi/30."""
     return canonical_pose(-PI / 4, PI / 30)
 
 
@@ -87,7 +87,7 @@ def y_pose() -> np.ndarray:
 
 def canonical_variant(rng: np.random.Generator) -> np.ndarray:
     """Random canonical variant: shoulder angle U(-pi/4, pi/4), hip angle U(pi/30, pi/4),
-    applied symmetrically (REFERENCE 5)."""
+    applied symmetrically (the authors' ranges)."""
     return canonical_pose(rng.uniform(-PI / 4, PI / 4), rng.uniform(PI / 30, PI / 4))
 
 
@@ -148,7 +148,7 @@ def _mirror(limits):
 def body_pose_limits() -> np.ndarray:
     """(21, 3, 2) low/high per body_pose joint and axis, radians."""
     out = np.zeros((NUM_BODY, 3, 2))
-    for slot, name in enumerate(skeleton.SMPLX_JOINT_NAMES[1:1 + NUM_BODY]):
+    for slot, name in enumerate(smplx_tables.SMPLX_JOINT_NAMES[1:1 + NUM_BODY]):
         if name in _LIMITS_LEFT_AND_CENTRE:
             lim = _LIMITS_LEFT_AND_CENTRE[name]
         else:
@@ -261,7 +261,7 @@ def body_pose_sampler(vposer_dir=None, device="cpu"):
 
 @dataclass
 class Curriculum:
-    """REFERENCE 5: `stage_steps` steps of the A-pose, then as many of random canonical variants,
+    """The authors' Stage II curriculum: `stage_steps` steps of the A-pose, then as many of random canonical variants,
     then random poses: with p_canonical a canonical variant, else a body pose from `body_sampler`;
     in this last phase hands are 12 PCA coefficients ~ N(0,1) and expression ~ N(0,1) whichever
     body pose was drawn. Earlier phases keep the hand mean pose and a neutral face."""

@@ -5,15 +5,17 @@ import pytest
 import trimesh
 
 from dwg.runtime.cameras import spherical_camera
-from dwg.runtime.skeleton import OPENPOSE_BODY18_FACE_POINTS
+from dwg.runtime.smplx_tables import OPENPOSE_BODY18_FACE_POINTS
 from dwg.train.poses import a_pose
-from dwg.train.skeleton import (OPENPOSE_COLORS, OPENPOSE_HAND_EDGES, OPENPOSE_LIMBS, OcclusionCuller, SkeletonError,
-                                draw_openpose, project_keypoints, skeleton_image)
+from dwg.train.occlusion import OcclusionCuller
+from dwg.train.openpose import (OPENPOSE_COLORS, OPENPOSE_HAND_EDGES, OPENPOSE_LIMBS, SkeletonError, draw_openpose,
+                                project_keypoints, skeleton_image)
 
 NAN18 = np.full((18, 2), np.nan)
 NAN21 = np.full((21, 2), np.nan)
 NAN68 = np.full((68, 2), np.nan)
-# ControlNet v1.1 openpose constants, written out independently of the module (REFERENCE 4).
+# ControlNet v1.1 openpose constants, written out independently of the module (from the annotator in
+# lllyasviel/ControlNet-v1-1-nightly).
 COLORS = [(255, 0, 0), (255, 85, 0), (255, 170, 0), (255, 255, 0), (170, 255, 0), (85, 255, 0), (0, 255, 0),
           (0, 255, 85), (0, 255, 170), (0, 255, 255), (0, 170, 255), (0, 85, 255), (0, 0, 255), (85, 0, 255),
           (170, 0, 255), (255, 0, 255), (255, 0, 170), (255, 0, 85)]
