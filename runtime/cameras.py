@@ -18,8 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dwg.usd.errors import DwgError
 
-class CameraError(ValueError):
+
+class CameraError(DwgError):
     """A camera argument is malformed (the message names the field and the fix)."""
 
 

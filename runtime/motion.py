@@ -30,6 +30,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from dwg.usd.errors import DwgError
+
 # name, width (numbers per frame); the order the skinning graph takes them.
 PARAM_SIZES = (
     ("global_orient", 3), ("body_pose", 63), ("jaw_pose", 3), ("leye_pose", 3), ("reye_pose", 3),
@@ -39,7 +41,7 @@ ROTATION_PARAMS = tuple(n for n, _ in PARAM_SIZES)
 MOTIONX_COLUMNS = 322
 
 
-class MotionError(ValueError):
+class MotionError(DwgError):
     """A motion file is malformed (the message names the file, the field and the fix)."""
 
 

@@ -22,6 +22,7 @@ from dwg.runtime.cameras import Camera, intrinsics, look_at
 from dwg.runtime.motion import MotionError, load_motion, resample
 from dwg.runtime.video import Mp4Writer, PngWriter, VideoError
 from dwg.usd import AssetError
+from dwg.usd.errors import DwgError
 
 SAMPLE_AVATAR = "sample_avatar.usdz"
 SAMPLE_MOTION = "sample_motion.npz"
@@ -29,7 +30,7 @@ NAMED_COLOURS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "grey": (0.
                  "gray": (0.5, 0.5, 0.5), "green": (0.0, 1.0, 0.0), "blue": (0.0, 0.0, 1.0)}
 
 
-class PlayError(ValueError):
+class PlayError(DwgError):
     """A command-line option is unusable (the message names it and the fix)."""
 
 

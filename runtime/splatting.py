@@ -41,6 +41,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dwg.usd.errors import DwgError
+
 TILE = 16
 BLUR = 0.3
 NEAR = 0.2
@@ -57,7 +59,7 @@ SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.37317633
          -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
 
 
-class SplatInputError(ValueError):
+class SplatInputError(DwgError):
     """A splatting argument is malformed (the message names the argument and the fix)."""
 
 

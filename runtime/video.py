@@ -15,9 +15,10 @@ from fractions import Fraction
 import numpy as np
 
 from dwg.usd.asset import publish
+from dwg.usd.errors import DwgError
 
 
-class VideoError(ValueError):
+class VideoError(DwgError):
     """The output cannot be written (the message names the path and the fix)."""
 
 

@@ -13,9 +13,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dwg.train.cameras import CameraSamplerConfig
+from dwg.usd.errors import DwgError
 
 
-class ConfigError(ValueError):
+class ConfigError(DwgError):
     """A config file or override is malformed (the message names the key and the fix)."""
 
 

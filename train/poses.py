@@ -18,6 +18,7 @@ import numpy as np
 from dwg.runtime import skeleton
 from dwg.runtime.avatar import quat_from_rotmat
 from dwg.runtime.motion import quat_to_axis_angle
+from dwg.usd.errors import DwgError
 
 NUM_BODY = 21  # body_pose joints (SMPL-X joints 1..21)
 PI = np.pi
@@ -25,7 +26,7 @@ L_SHOULDER, R_SHOULDER = skeleton.BODY_POSE_LEFT_SHOULDER, skeleton.BODY_POSE_RI
 L_HIP, R_HIP = skeleton.BODY_POSE_LEFT_HIP, skeleton.BODY_POSE_RIGHT_HIP
 
 
-class PoseError(ValueError):
+class PoseError(DwgError):
     """Pose sampler input is missing or malformed (CLIs exit with status 2)."""
 
 

@@ -23,9 +23,10 @@ import numpy as np
 
 from dwg.runtime.cameras import Camera
 from dwg.runtime.skeleton import OPENPOSE_BODY18_FACE_POINTS
+from dwg.usd.errors import DwgError
 
 
-class SkeletonError(ValueError):
+class SkeletonError(DwgError):
     """Keypoints or mesh given to the skeleton code are malformed."""
 
 

@@ -42,6 +42,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dwg.usd.errors import DwgError
+
 FORMAT_VERSION = 1
 # Free Gaussians keep their K strongest joint influences, renormalised to sum to one.
 FREE_INFLUENCES = 8
@@ -50,7 +52,7 @@ STAGE_NAME = "avatar.usdc"
 GRAPH_NAMES = ("skinning", "nrdeform")
 
 
-class AssetError(ValueError):
+class AssetError(DwgError):
     """An avatar file is malformed or cannot be written (the message names file, field and fix)."""
 
 

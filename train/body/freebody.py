@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from dwg.runtime.skeleton import NUM_JOINTS, SMPLX_EXTRA_JOINTS, SMPLX_JOINT_NAMES, SMPLX_PARENTS
+from dwg.usd.errors import DwgError
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 OUTPUT_FILES = ("freebody.npz", "freebody_vert_segmentation.json", "freebody_FLAME_vertex_ids.npy")
@@ -95,7 +96,7 @@ for _s, _P in (("left", "left"), ("right", "right")):
 # ----------------------------------------------------------------------------------------------
 # Anny access (the only place that imports anny)
 
-class FreeBodyBuildError(RuntimeError):
+class FreeBodyBuildError(DwgError, RuntimeError):
     """The free body cannot be built here (anny missing, or it changed); the CLI exits with 2."""
 
 

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from dwg.runtime import skeleton
+from dwg.usd.errors import DwgError
 
 from .model import BodyModel
 from .parts import BodyParts, PartFileError
@@ -42,7 +43,7 @@ SMPLX_META = {"name": "SMPL-X", "source": f"SMPL-X (MPI-IS, {SMPLX_URL}), non-co
               "is_smplx": True}
 
 
-class BodyModelError(ValueError):
+class BodyModelError(DwgError):
     """The body model files are missing or malformed (CLIs exit with status 2)."""
 
 

@@ -16,6 +16,8 @@ from typing import Dict
 
 import numpy as np
 
+from dwg.usd.errors import DwgError
+
 PART_NAMES = ("left_hand", "right_hand", "face")
 HAND_SEGMENTS = {
     "left_hand": ("leftHand", "leftHandIndex1"),
@@ -23,7 +25,7 @@ HAND_SEGMENTS = {
 }
 
 
-class PartFileError(ValueError):
+class PartFileError(DwgError):
     """A part file is missing or malformed (the loader rewraps it as BodyModelError)."""
 
 

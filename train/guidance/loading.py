@@ -13,8 +13,10 @@ from dataclasses import dataclass
 
 import torch
 
+from dwg.usd.errors import DwgError
 
-class GuidanceLoadError(ValueError):
+
+class GuidanceLoadError(DwgError):
     """A guidance model could not be loaded (the message names the config field and the fix)."""
 
 

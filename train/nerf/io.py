@@ -18,6 +18,8 @@ from pathlib import Path
 
 import torch
 
+from dwg.usd.errors import DwgError
+
 from .encoding import TcnnHashGridEncoding
 from .field import NGPField
 from .renderer import OccupancyGrid
@@ -26,7 +28,7 @@ FORMAT = "dwg.stage1.field"
 VERSION = 1
 
 
-class FieldFileError(ValueError):
+class FieldFileError(DwgError):
     """A field file is missing, unreadable, or not a Stage I field (the message names the file and the fix)."""
 
 
