@@ -42,6 +42,12 @@ def run_clip(avatar_path, motion_path, frames, size, threads=None, png=None):
     return wall, stages
 
 
+def _take(gaussians, index):
+    """The same kind of Gaussians with every per-Gaussian array indexed by ``index``."""
+    return dataclasses.replace(gaussians, **{f.name: getattr(gaussians, f.name)[index]
+                                             for f in dataclasses.fields(gaussians)})
+
+
 def scaled_asset(asset, total, seed=0):
     """The sample with its free Gaussians tiled (and jittered 5 mm) up to ``total`` Gaussians."""
     rng = np.random.default_rng(seed)
@@ -49,21 +55,14 @@ def scaled_asset(asset, total, seed=0):
     idx = np.arange(n_free) % asset.num_free
     jitter = rng.normal(scale=0.005, size=(n_free, 3)).astype(np.float32)
     jitter[: asset.num_free] = 0
-    return dataclasses.replace(
-        asset, free_positions=asset.free_positions[idx] + jitter, free_orientations=asset.free_orientations[idx],
-        free_scales=asset.free_scales[idx], free_opacities=asset.free_opacities[idx], free_sh=asset.free_sh[idx],
-        free_joint_indices=asset.free_joint_indices[idx], free_joint_weights=asset.free_joint_weights[idx])
+    free = _take(asset.free, idx)
+    free.positions = free.positions + jitter
+    return dataclasses.replace(asset, free=free)
 
 
 def subset_asset(asset, n_free, n_bound):
-    f, b = slice(0, n_free), slice(0, n_bound)
-    return dataclasses.replace(
-        asset, free_positions=asset.free_positions[f], free_orientations=asset.free_orientations[f],
-        free_scales=asset.free_scales[f], free_opacities=asset.free_opacities[f], free_sh=asset.free_sh[f],
-        free_joint_indices=asset.free_joint_indices[f], free_joint_weights=asset.free_joint_weights[f],
-        bound_positions=asset.bound_positions[b], bound_orientations=asset.bound_orientations[b],
-        bound_scales=asset.bound_scales[b], bound_opacities=asset.bound_opacities[b], bound_sh=asset.bound_sh[b],
-        bound_triangles=asset.bound_triangles[b], bound_barycentrics=asset.bound_barycentrics[b])
+    return dataclasses.replace(asset, free=_take(asset.free, slice(0, n_free)),
+                               bound=_take(asset.bound, slice(0, n_bound)))
 
 
 PEAK = """

@@ -38,21 +38,21 @@ def write_sample(folder=None) -> tuple[str, str]:
     from dwg.runtime.motion import make_sample_motion
     from dwg.runtime.play import SAMPLE_AVATAR, SAMPLE_MOTION
     from dwg.train.body import load_body_model
-    from dwg.usd import write_avatar
+    from dwg.usd import atomic_output, write_avatar
     folder = str(folder or resources.files("dwg.runtime.data"))
     model = load_body_model(None, num_expression=10)
     asset = template_avatar(model, num_free=SAMPLE_GAUSSIANS, seed=0, prompt="template avatar (free body)")
     avatar_path = os.path.join(folder, SAMPLE_AVATAR)
     write_avatar(asset, avatar_path)
     motion_path = os.path.join(folder, SAMPLE_MOTION)
-    np.savez_compressed(motion_path, **make_sample_motion())
+    with atomic_output(motion_path, suffix=".npz") as tmp:  # the suffix keeps numpy from appending one
+        np.savez_compressed(tmp, **make_sample_motion())
     return avatar_path, motion_path
 
 
 def main(argv=None) -> int:
     from dwg.train.body import BodyModelError, load_body_model
-    from dwg.usd import AssetError, write_avatar
-    from dwg.usd.asset import check_output_path
+    from dwg.usd import AssetError, check_output, write_avatar
     args = build_parser().parse_args(argv)
     try:
         if args.sample:
@@ -65,20 +65,20 @@ def main(argv=None) -> int:
             raise AssetError(f"--gaussians: {args.gaussians} must be at least 2")
         # Checked before the template is built (tens of seconds), and --ply so that a bad one
         # leaves no .usdz behind either.
-        check_output_path(args.output, "-o/--output")
+        check_output(args.output, field="-o/--output", error=AssetError)
         if args.ply:
-            check_output_path(args.ply, "--ply")
+            check_output(args.ply, field="--ply", inputs=(args.output,), error=AssetError)
         from dwg.export.ply import write_ply
         from dwg.export.template import template_avatar
         model = load_body_model(getattr(args, "smplx", None), num_expression=10)
         asset = template_avatar(model, num_free=args.gaussians, seed=args.seed, prompt=args.prompt)
         write_avatar(asset, args.output)
         if args.ply:
-            write_ply(args.ply, np.concatenate([asset.free_positions, asset.bound_positions]),
-                      np.concatenate([asset.free_orientations, asset.bound_orientations]),
-                      np.concatenate([asset.free_scales, asset.bound_scales]),
-                      np.concatenate([asset.free_opacities, asset.bound_opacities]),
-                      np.concatenate([asset.free_sh, asset.bound_sh]))
+            write_ply(args.ply, np.concatenate([asset.free.positions, asset.bound.positions]),
+                      np.concatenate([asset.free.orientations, asset.bound.orientations]),
+                      np.concatenate([asset.free.scales, asset.bound.scales]),
+                      np.concatenate([asset.free.opacities, asset.bound.opacities]),
+                      np.concatenate([asset.free.sh, asset.bound.sh]), field="--ply", inputs=(args.output,))
     except (AssetError, BodyModelError) as e:
         print(f"dwg-export: error: {e}", file=sys.stderr)
         return 2

@@ -1,7 +1,7 @@
 """The avatar's posing as torch modules, and their ONNX export (the graphs packed in the .usdz).
 
 Two graphs, both pure functions of their inputs (every per-Gaussian array is a graph *input*: its
-one home is the USD stage, see ``dwg.usd.asset``):
+one home is the USD stage, see ``dwg.usd.schema``):
 
 ``skinning`` (inputs ``dwg.runtime.avatar.SKINNING_INPUTS``, outputs ``SKINNING_OUTPUTS``)
     F frames of SMPL-X parameters -> posed free Gaussians, posed mesh-bound Gaussians, 144 joints.
@@ -195,8 +195,8 @@ def skinning_inputs(asset, params: dict | None = None, frames: int = 2) -> dict:
         if n == "expression":
             v = np.concatenate([v, np.zeros((frames, E), np.float32)], 1)[:, :E]
         x[n] = torch.as_tensor(np.ascontiguousarray(v))
-    x["free_positions"] = torch.as_tensor(asset.free_positions.astype(np.float32))[None].repeat(frames, 1, 1)
-    x["free_rotations"] = torch.as_tensor(asset.free_orientations.astype(np.float32))[None].repeat(frames, 1, 1)
+    x["free_positions"] = torch.as_tensor(asset.free.positions.astype(np.float32))[None].repeat(frames, 1, 1)
+    x["free_rotations"] = torch.as_tensor(asset.free.orientations.astype(np.float32))[None].repeat(frames, 1, 1)
     x.update({k: torch.as_tensor(v) for k, v in feeds.items()})
     return {n: x[n] for n in SKINNING_INPUTS}
 

@@ -23,7 +23,7 @@ import torch
 from dwg.runtime.avatar import quat_from_rotmat, triangle_frames
 from dwg.runtime.skeleton import SMPLX_JOINT_NAMES, SMPLX_PARENTS
 from dwg.runtime.splatting import SH_C0
-from dwg.usd import FREE_INFLUENCES, AvatarAsset, PartMesh
+from dwg.usd import FREE_INFLUENCES, AvatarAsset, BoundGaussians, FreeGaussians, PartMesh, Skeleton
 
 BOUND_BARYCENTRICS = np.array([[2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3],
                                [1 / 6, 5 / 12, 5 / 12], [5 / 12, 1 / 6, 5 / 12], [5 / 12, 5 / 12, 1 / 6]])
@@ -152,15 +152,20 @@ def template_avatar(model, num_free: int = 20000, seed: int = 0, prompt: str = "
     bind[:, :3, 3] = rest
     meta = dict(model.meta)
     asset = AvatarAsset(
-        joint_names=SMPLX_JOINT_NAMES, parents=SMPLX_PARENTS.astype(np.int32), rest_joints=rest.astype(np.float32),
-        bind_transforms=bind, keypoints=kp.astype(np.float32), keypoint_joint_indices=kidx, keypoint_joint_weights=kw,
-        free_positions=pos.astype(np.float32), free_orientations=free_q.astype(np.float32),
-        free_scales=free_scales.astype(np.float32), free_opacities=np.full(num_free, 0.9, np.float32),
-        free_sh=rgb_to_sh0(free_rgb), free_joint_indices=fidx, free_joint_weights=fw,
-        bound_positions=cat["pos"].astype(np.float32), bound_orientations=cat["q"].astype(np.float32),
-        bound_scales=cat["scale"].astype(np.float32), bound_opacities=np.ones(len(cat["pos"]), np.float32),
-        bound_sh=rgb_to_sh0(cat["rgb"]), bound_triangles=cat["tri"].astype(np.int32),
-        bound_barycentrics=cat["bary"].astype(np.float32), parts=tuple(part_meshes),
+        skeleton=Skeleton(
+            joint_names=SMPLX_JOINT_NAMES, parents=SMPLX_PARENTS.astype(np.int32), rest_joints=rest.astype(np.float32),
+            bind_transforms=bind, keypoints=kp.astype(np.float32), keypoint_joint_indices=kidx,
+            keypoint_joint_weights=kw),
+        free=FreeGaussians(
+            positions=pos.astype(np.float32), orientations=free_q.astype(np.float32),
+            scales=free_scales.astype(np.float32), opacities=np.full(num_free, 0.9, np.float32),
+            sh=rgb_to_sh0(free_rgb), joint_indices=fidx, joint_weights=fw),
+        bound=BoundGaussians(
+            positions=cat["pos"].astype(np.float32), orientations=cat["q"].astype(np.float32),
+            scales=cat["scale"].astype(np.float32), opacities=np.ones(len(cat["pos"]), np.float32),
+            sh=rgb_to_sh0(cat["rgb"]), triangles=cat["tri"].astype(np.int32),
+            barycentrics=cat["bary"].astype(np.float32)),
+        parts=tuple(part_meshes),
         expression_names=tuple(f"expression{e:03d}" for e in range(E)), graphs=graphs or {},
         sh_degree=0, prompt=prompt, body_model=str(meta.get("name", "")),
         body_model_is_free=not bool(meta.get("is_smplx", False)), body_source=str(meta.get("source", "")),

@@ -64,27 +64,27 @@ def _dense(idx: np.ndarray, w: np.ndarray, J: int) -> np.ndarray:
 
 def static_feeds(asset: AvatarAsset) -> dict:
     """The skinning graph's per-avatar inputs, derived from the asset's arrays (float32 / int64)."""
-    J = len(asset.joint_names)
+    J = len(asset.skeleton.joint_names)
     pts, tris = asset.part_triangles()
     weights = np.concatenate([_dense(p.joint_indices, p.joint_weights, J) for p in asset.parts])
     exprdirs = np.concatenate([p.expression_offsets for p in asset.parts], axis=1)
     if exprdirs.shape[0] == 0:  # the graph takes at least one expression; a zero one changes nothing
         exprdirs = np.zeros((1, pts.shape[0], 3), np.float32)
-    used, tri_index = np.unique(asset.bound_triangles, return_inverse=True)
-    canon = triangle_frames(pts[tris[asset.bound_triangles]].astype(np.float64))
-    local = np.swapaxes(canon, -1, -2) @ quat_to_rotmat(asset.bound_orientations.astype(np.float64))
+    used, tri_index = np.unique(asset.bound.triangles, return_inverse=True)
+    canon = triangle_frames(pts[tris[asset.bound.triangles]].astype(np.float64))
+    local = np.swapaxes(canon, -1, -2) @ quat_to_rotmat(asset.bound.orientations.astype(np.float64))
     return {
-        "free_weights": _dense(asset.free_joint_indices, asset.free_joint_weights, J),
-        "rest_joints": asset.rest_joints.astype(np.float32),
-        "bind_inverse": np.linalg.inv(asset.bind_transforms).astype(np.float32),
-        "keypoints": asset.keypoints.astype(np.float32),
-        "keypoint_weights": _dense(asset.keypoint_joint_indices, asset.keypoint_joint_weights, J),
+        "free_weights": _dense(asset.free.joint_indices, asset.free.joint_weights, J),
+        "rest_joints": asset.skeleton.rest_joints.astype(np.float32),
+        "bind_inverse": np.linalg.inv(asset.skeleton.bind_transforms).astype(np.float32),
+        "keypoints": asset.skeleton.keypoints.astype(np.float32),
+        "keypoint_weights": _dense(asset.skeleton.keypoint_joint_indices, asset.skeleton.keypoint_joint_weights, J),
         "part_points": pts.astype(np.float32),
         "part_weights": weights,
         "part_exprdirs": np.ascontiguousarray(exprdirs, np.float32),
         "bound_triangles": tris[used].astype(np.int64),
         "bound_triangle_index": tri_index.reshape(-1).astype(np.int64),
-        "bound_barycentrics": asset.bound_barycentrics.astype(np.float32),
+        "bound_barycentrics": asset.bound.barycentrics.astype(np.float32),
         "bound_local_rotations": quat_from_rotmat(local).astype(np.float32),
     }
 
@@ -138,13 +138,13 @@ class Avatar:
                                  f"{want[name]}; re-export the avatar with this dwg")
         self.feeds = static_feeds(asset)
         self.num_expression = int(self.feeds["part_exprdirs"].shape[0])
-        self.opacities = np.concatenate([asset.free_opacities, asset.bound_opacities]).astype(np.float32)
-        self.colors = np.concatenate([asset.free_sh, asset.bound_sh]).astype(np.float32)
-        self._canon_free = (asset.free_positions.astype(np.float32), asset.free_orientations.astype(np.float32),
-                            asset.free_scales.astype(np.float32))
-        self._bound_scales = asset.bound_scales.astype(np.float32)
+        self.opacities = np.concatenate([asset.free.opacities, asset.bound.opacities]).astype(np.float32)
+        self.colors = np.concatenate([asset.free.sh, asset.bound.sh]).astype(np.float32)
+        self._canon_free = (asset.free.positions.astype(np.float32), asset.free.orientations.astype(np.float32),
+                            asset.free.scales.astype(np.float32))
+        self._bound_scales = asset.bound.scales.astype(np.float32)
         # Canonical box of the free Gaussians (lo, hi) (3,) each: the cameras frame it every frame.
-        self.bounds = (asset.free_positions.min(0), asset.free_positions.max(0))
+        self.bounds = (asset.free.positions.min(0), asset.free.positions.max(0))
         self.timings = {"deformation": 0.0, "skinning": 0.0, "splat": 0.0}
 
     @classmethod

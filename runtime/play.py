@@ -82,7 +82,7 @@ def make_camera(kind: str, frame: int, n_frames: int, avatar, size: int, joints:
         a = 2 * np.pi * frame / max(n_frames, 1)
         eye = target + dist * np.array([np.sin(a), 0.0, np.cos(a)])
         return Camera(look_at(eye, target), K, size, size)
-    shift = joints[0] - avatar.asset.rest_joints[0]
+    shift = joints[0] - avatar.asset.skeleton.rest_joints[0]
     tgt = target + np.array([shift[0], 0.0, shift[2]])
     return Camera(look_at(tgt + np.array([0.0, 0.0, dist]), tgt), K, size, size)
 

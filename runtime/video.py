@@ -1,43 +1,58 @@
 """Frame sinks for the player: H.264 .mp4 through PyAV, or a PNG sequence (both atomic).
 
-OpenCV's wheels cannot encode H.264; PyAV's wheels bundle an ffmpeg with libx264 (REFERENCE 7).
-Each sink writes under a temporary name beside the target and renames it on ``close()``; leaving
-the ``with`` block through an exception deletes the partial output instead.
+OpenCV's pip wheels are built without an H.264 encoder; PyAV's binary wheels bundle their own ffmpeg
+build, which includes libx264. Each sink writes through :func:`dwg.usd.atomic_output` (or
+``atomic_output_dir``): a temporary name beside the target, renamed on ``close()``; leaving the
+``with`` block through any exception deletes the partial output instead.
 Frames are (H, W, 3) uint8 RGB.
 """
 from __future__ import annotations
 
 import os
-import shutil
-import tempfile
 from fractions import Fraction
 
 import numpy as np
 
-from dwg.usd.asset import publish
 from dwg.usd.errors import DwgError
+from dwg.usd.files import atomic_output, atomic_output_dir
 
 
 class VideoError(DwgError):
     """The output cannot be written (the message names the path and the fix)."""
 
 
-def _check_dir(path: str, what: str) -> str:
-    out_dir = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(out_dir):
-        raise VideoError(f"{path}: {what}: folder {out_dir} does not exist; create it or choose another path")
-    if not os.access(out_dir, os.W_OK):
-        raise VideoError(f"{path}: {what}: folder {out_dir} is not writable; choose another path")
-    return out_dir
+class _Aborted(Exception):
+    """Thrown into the output's context manager so that it removes the temporary."""
 
 
 class _Sink:
+    """Holds an open :func:`atomic_output` context: ``close()`` publishes it, ``abort()`` removes it."""
+
+    _output = None
+
+    def _open(self, output):
+        self._output = output
+        return output.__enter__()
+
+    def _publish(self) -> None:
+        output, self._output = self._output, None
+        output.__exit__(None, None, None)
+
+    def _discard(self) -> None:
+        output, self._output = self._output, None
+        if output is not None:
+            output.__exit__(_Aborted, _Aborted(), None)
+
     def __enter__(self):
         return self
 
     def __exit__(self, exc_type, exc, tb):
         if exc_type is None:
-            self.close()
+            try:
+                self.close()
+            except BaseException:
+                self.abort()
+                raise
         else:
             self.abort()
         return False
@@ -46,22 +61,14 @@ class _Sink:
 class Mp4Writer(_Sink):
     """H.264 (libx264, yuv420p) mp4 writer. Width and height must be even (4:2:0 chroma)."""
 
-    def __init__(self, path, width: int, height: int, fps: float, crf: int = 18):
+    def __init__(self, path, width: int, height: int, fps: float, crf: int = 18, *, inputs=()):
         import av
 
         self.path = os.fspath(path)
         if width % 2 or height % 2:
             raise VideoError(f"{self.path}: size: H.264 needs an even width and height, got {width}x{height}; "
                              "pass an even --size")
-        if os.path.isdir(self.path):
-            raise VideoError(f"{self.path}: output path: is a folder; name the .mp4 file to write")
-        out_dir = _check_dir(self.path, "output path")
-        try:  # os.access can say yes where creating a file still fails (e.g. /proc, a read-only mount)
-            fd, self._tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".mp4", dir=out_dir)
-        except OSError as e:
-            raise VideoError(f"{self.path}: output path: cannot create a file in {out_dir} ({e.strerror}); "
-                             "choose another path") from None
-        os.close(fd)
+        self._tmp = self._open(atomic_output(self.path, inputs=inputs, suffix=".mp4", error=VideoError))
         self.frames = 0
         try:
             self._container = av.open(self._tmp, mode="w", format="mp4")
@@ -71,7 +78,7 @@ class Mp4Writer(_Sink):
             self._stream.pix_fmt = "yuv420p"
             self._stream.options = {"crf": str(crf), "preset": "veryfast"}
         except Exception:
-            os.unlink(self._tmp)
+            self._discard()
             raise
 
     def write(self, frame: np.ndarray) -> None:
@@ -87,30 +94,22 @@ class Mp4Writer(_Sink):
         for packet in self._stream.encode():
             self._container.mux(packet)
         self._container.close()
-        publish(self._tmp, self.path)
+        self._publish()
 
     def abort(self) -> None:
         try:
             self._container.close()
         except Exception:  # the container may be half written; the file is removed either way
             pass
-        if os.path.exists(self._tmp):
-            os.unlink(self._tmp)
+        self._discard()
 
 
 class PngWriter(_Sink):
     """A folder of frame_000000.png ... written to a temporary folder and renamed into place."""
 
-    def __init__(self, folder):
+    def __init__(self, folder, *, inputs=()):
         self.path = os.fspath(folder)
-        if os.path.exists(self.path) and (not os.path.isdir(self.path) or os.listdir(self.path)):
-            raise VideoError(f"{self.path}: --png-dir: exists and is not an empty folder; choose a new folder")
-        out_dir = _check_dir(self.path.rstrip("/") or self.path, "--png-dir")
-        try:
-            self._tmp = tempfile.mkdtemp(prefix=".tmp-png-", dir=out_dir)
-        except OSError as e:
-            raise VideoError(f"{self.path}: --png-dir: cannot create a folder in {out_dir} ({e.strerror}); "
-                             "choose another path") from None
+        self._tmp = self._open(atomic_output_dir(self.path, field="--png-dir", inputs=inputs, error=VideoError))
         self.frames = 0
 
     def write(self, frame: np.ndarray) -> None:
@@ -122,9 +121,7 @@ class PngWriter(_Sink):
         self.frames += 1
 
     def close(self) -> None:
-        if os.path.isdir(self.path):
-            os.rmdir(self.path)  # empty, checked above
-        os.replace(self._tmp, self.path)
+        self._publish()
 
     def abort(self) -> None:
-        shutil.rmtree(self._tmp, ignore_errors=True)
+        self._discard()

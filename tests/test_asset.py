@@ -9,7 +9,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dwg.runtime.skeleton import SMPLX_JOINT_NAMES, SMPLX_PARENTS
-from dwg.usd import AssetError, AvatarAsset, PartMesh, read_avatar, validate_package, write_avatar
+from dwg.usd import (
+    AssetError, AvatarAsset, BoundGaussians, FreeGaussians, PartMesh, Skeleton, read_avatar, validate_package,
+    write_avatar,
+)
 
 
 def _quats(rng, n):
@@ -44,41 +47,51 @@ def make_asset(seed=0, n=50, sh_degree=1):
     tri = rng.integers(0, 6, m).astype(np.int32)
     bary = rng.dirichlet([1, 1, 1], m).astype(np.float32)
     a = AvatarAsset(
-        joint_names=SMPLX_JOINT_NAMES, parents=SMPLX_PARENTS.astype(np.int32), rest_joints=rest,
-        bind_transforms=bind, keypoints=rng.normal(size=(7, 3)).astype(np.float32),
-        keypoint_joint_indices=_weights(rng, 7, 8)[0], keypoint_joint_weights=_weights(rng, 7, 8)[1],
-        free_positions=rng.normal(size=(n, 3)).astype(np.float32), free_orientations=_quats(rng, n),
-        free_scales=rng.random((n, 3)).astype(np.float32), free_opacities=rng.random(n).astype(np.float32),
-        free_sh=rng.normal(size=(n, C, 3)).astype(np.float32),
-        free_joint_indices=_weights(rng, n, 8)[0], free_joint_weights=_weights(rng, n, 8)[1],
-        bound_positions=np.zeros((m, 3), np.float32), bound_orientations=_quats(rng, m),
-        bound_scales=rng.random((m, 3)).astype(np.float32), bound_opacities=np.ones(m, np.float32),
-        bound_sh=rng.normal(size=(m, C, 3)).astype(np.float32), bound_triangles=tri, bound_barycentrics=bary,
+        skeleton=Skeleton(
+            joint_names=SMPLX_JOINT_NAMES, parents=SMPLX_PARENTS.astype(np.int32), rest_joints=rest,
+            bind_transforms=bind, keypoints=rng.normal(size=(7, 3)).astype(np.float32),
+            keypoint_joint_indices=_weights(rng, 7, 8)[0], keypoint_joint_weights=_weights(rng, 7, 8)[1]),
+        free=FreeGaussians(
+            positions=rng.normal(size=(n, 3)).astype(np.float32), orientations=_quats(rng, n),
+            scales=rng.random((n, 3)).astype(np.float32), opacities=rng.random(n).astype(np.float32),
+            sh=rng.normal(size=(n, C, 3)).astype(np.float32),
+            joint_indices=_weights(rng, n, 8)[0], joint_weights=_weights(rng, n, 8)[1]),
+        bound=BoundGaussians(
+            positions=np.zeros((m, 3), np.float32), orientations=_quats(rng, m),
+            scales=rng.random((m, 3)).astype(np.float32), opacities=np.ones(m, np.float32),
+            sh=rng.normal(size=(m, C, 3)).astype(np.float32), triangles=tri, barycentrics=bary),
         parts=tuple(parts), expression_names=("expr000", "expr001", "expr002"),
         graphs={"skinning": b"\x08\x09graph-a", "nrdeform": b"graph-b"}, sh_degree=sh_degree,
         prompt="a knight in armour", body_model="freebody", body_model_is_free=True,
         body_source="free body, from Anny/MakeHuman CC0", betas=rng.normal(size=10).astype(np.float32),
     )
     pts, faces = a.part_triangles()
-    a.bound_positions = np.einsum("mk,mkc->mc", bary, pts[faces[tri]]).astype(np.float32)
+    a.bound.positions = np.einsum("mk,mkc->mc", bary, pts[faces[tri]]).astype(np.float32)
     return a
 
 
-def assert_same(a, b):
-    for f in dataclasses.fields(AvatarAsset):
+def _assert_same_fields(a, b, where=""):
+    for f in dataclasses.fields(a):
         x, y = getattr(a, f.name), getattr(b, f.name)
-        if f.name == "parts":
+        name = where + f.name
+        if dataclasses.is_dataclass(x):
+            assert type(x) is type(y), name
+            _assert_same_fields(x, y, name + ".")
+        elif f.name == "parts":
             assert len(x) == len(y)
             for p, q in zip(x, y):
-                for g in dataclasses.fields(PartMesh):
-                    u, v = getattr(p, g.name), getattr(q, g.name)
-                    assert np.array_equal(u, v) if isinstance(u, np.ndarray) else u == v, g.name
+                _assert_same_fields(p, q, name + ".")
         elif isinstance(x, np.ndarray):
-            assert x.shape == y.shape and np.array_equal(x, y), f.name
+            assert x.shape == y.shape and np.array_equal(x, y), name
         elif isinstance(x, dict):
-            assert {k: bytes(v) for k, v in x.items()} == y, f.name
+            assert {k: bytes(v) for k, v in x.items()} == y, name
         else:
-            assert tuple(x) == tuple(y) if isinstance(x, tuple) else x == y, f.name
+            assert tuple(x) == tuple(y) if isinstance(x, tuple) else x == y, name
+
+
+def assert_same(a, b):
+    assert type(a) is AvatarAsset and type(b) is AvatarAsset
+    _assert_same_fields(a, b)
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +132,7 @@ def test_package_layout_and_stage_metadata(written):
     # UsdSkel itself computes the same skinning transforms we store (rest = bind here).
     query = UsdSkel.Cache().GetSkelQuery(UsdSkel.Skeleton(stage.GetPrimAtPath("/Avatar/Skeleton")))
     xf = np.array(query.ComputeJointWorldTransforms(UsdGeom.XformCache(), atRest=True))  # row-vector matrices
-    assert np.allclose(xf[:, 3, :3], read_avatar(path).rest_joints, atol=1e-5)
+    assert np.allclose(xf[:, 3, :3], read_avatar(path).skeleton.rest_joints, atol=1e-5)
 
 
 def test_write_is_atomic_and_refuses_unwritable_paths(tmp_path):
@@ -131,8 +144,8 @@ def test_write_is_atomic_and_refuses_unwritable_paths(tmp_path):
         write_avatar(asset, tmp_path / "dir.usdz")
     (tmp_path / "dir.usdz").rmdir()
     bad = make_asset()
-    bad.free_positions = bad.free_positions.copy()
-    bad.free_positions[3, 1] = np.nan
+    bad.free.positions = bad.free.positions.copy()
+    bad.free.positions[3, 1] = np.nan
     with pytest.raises(AssetError, match="free_positions"):
         write_avatar(bad, tmp_path / "a.usdz")
     assert os.listdir(tmp_path) == []

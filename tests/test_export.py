@@ -84,11 +84,11 @@ def test_player_matches_the_body_layer(body, exported):
     with torch.no_grad():
         out = body(**{k: torch.as_tensor(v) for k, v in params.items()})
         W = torch.as_tensor(avatar.feeds["free_weights"])
-        free, _ = skin_points(torch.as_tensor(asset.free_positions), W, out.transforms)
+        free, _ = skin_points(torch.as_tensor(asset.free.positions), W, out.transforms)
     verts = out.vertices.numpy()
     vid = np.concatenate([body.parts.vertex_ids[n] for n in ("left_hand", "right_hand", "face")])
     _, tris = asset.part_triangles()
-    ref = np.einsum("mk,fmkc->fmc", asset.bound_barycentrics, verts[:, vid][:, tris[asset.bound_triangles]])
+    ref = np.einsum("mk,fmkc->fmc", asset.bound.barycentrics, verts[:, vid][:, tris[asset.bound.triangles]])
     N = asset.num_free
     assert np.abs(posed.means[:, N:] - ref).max() < 2e-5
     assert np.abs(posed.joints[:, :76] - out.joints[:, :76].numpy()).max() < 2e-5
@@ -98,8 +98,8 @@ def test_player_matches_the_body_layer(body, exported):
     posed = avatar.pose(params)
     with torch.no_grad():
         out = body(**{k: torch.as_tensor(v) for k, v in params.items()})
-    ref = np.einsum("mk,fmkc->fmc", asset.bound_barycentrics,
-                    out.vertices.numpy()[:, vid][:, tris[asset.bound_triangles]])
+    ref = np.einsum("mk,fmkc->fmc", asset.bound.barycentrics,
+                    out.vertices.numpy()[:, vid][:, tris[asset.bound.triangles]])
     moved = np.abs(ref - posed.means[:, N:]).max()
     assert moved < 0.02  # joint shift from expression only (J_regressor of the expression offsets)
 
@@ -108,10 +108,10 @@ def test_template_layout(exported, body):
     asset, _ = exported
     T = sum(len(body.parts.face_ids[n]) for n in ("left_hand", "right_hand", "face"))
     assert asset.num_bound == 6 * T
-    assert np.allclose(asset.bound_barycentrics[:6].sum(1), 1) and np.allclose(asset.bound_scales[:, 2], 0)
-    assert np.allclose(asset.bound_barycentrics[:6], [[2/3, 1/6, 1/6], [1/6, 2/3, 1/6], [1/6, 1/6, 2/3],
+    assert np.allclose(asset.bound.barycentrics[:6].sum(1), 1) and np.allclose(asset.bound.scales[:, 2], 0)
+    assert np.allclose(asset.bound.barycentrics[:6], [[2/3, 1/6, 1/6], [1/6, 2/3, 1/6], [1/6, 1/6, 2/3],
                                                       [1/6, 5/12, 5/12], [5/12, 1/6, 5/12], [5/12, 5/12, 1/6]])
-    assert asset.free_joint_indices.shape[1] == 8 and np.allclose(asset.free_joint_weights.sum(1), 1, atol=1e-6)
+    assert asset.free.joint_indices.shape[1] == 8 and np.allclose(asset.free.joint_weights.sum(1), 1, atol=1e-6)
     assert asset.body_model_is_free and asset.body_model == body.meta["name"]
 
 
@@ -129,10 +129,10 @@ def test_cli_writes_clean_usdz_and_ply(tmp_path):
     assert props[-8:] == ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
     n = asset.num_free + asset.num_bound
     data = np.frombuffer(body, "<f4").reshape(n, len(props))
-    assert np.array_equal(data[:300, :3], asset.free_positions)
-    assert np.allclose(np.exp(data[:300, -7:-4]), asset.free_scales, rtol=1e-5)
-    assert np.allclose(1 / (1 + np.exp(-data[:300, -8])), asset.free_opacities, atol=1e-6)
-    assert np.allclose(data[:300, -4:], asset.free_orientations)
+    assert np.array_equal(data[:300, :3], asset.free.positions)
+    assert np.allclose(np.exp(data[:300, -7:-4]), asset.free.scales, rtol=1e-5)
+    assert np.allclose(1 / (1 + np.exp(-data[:300, -8])), asset.free.opacities, atol=1e-6)
+    assert np.allclose(data[:300, -4:], asset.free.orientations)
 
 
 def test_cli_bad_paths_exit_2_and_leave_nothing(tmp_path, capsys):

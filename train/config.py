@@ -286,11 +286,9 @@ def build_stage1_config(preset: str = "paper", yaml_path=None, overrides: dict |
 
 
 def save_yaml(cfg, path) -> None:
-    import os
-
     import yaml
 
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False), encoding="utf-8")
-    os.replace(tmp, path)
+    from dwg.usd.files import atomic_output
+
+    with atomic_output(path, field="config", suffix=".tmp", error=ConfigError) as tmp:
+        Path(tmp).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False), encoding="utf-8")

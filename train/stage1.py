@@ -19,7 +19,6 @@ counted; ``max_consecutive_bad_steps`` in a row stop the run with TrainingDiverg
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 
@@ -34,6 +33,7 @@ from dwg.train.nerf.field import NGPField
 from dwg.train.nerf.geometry import PartSurfaceSampler, local_geometry_loss
 from dwg.train.nerf.renderer import OccupancyGrid, render_camera
 from dwg.train.template import Template
+from dwg.usd import DwgError, atomic_output
 
 
 class TrainingDiverged(RuntimeError):
@@ -73,9 +73,9 @@ def scaled_camera(cam: Camera, size: int) -> Camera:
 def _write_png(path: Path, rgb: np.ndarray) -> None:
     import cv2
 
-    tmp = path.with_name(path.stem + ".tmp.png")
-    cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    os.replace(tmp, path)
+    with atomic_output(path, field="snapshot", suffix=".png") as tmp:
+        if not cv2.imwrite(tmp, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+            raise DwgError.at(path, "snapshot", "OpenCV could not write the PNG", "check free space and permissions")
 
 
 class Stage1Trainer:
@@ -158,9 +158,8 @@ class Stage1Trainer:
 
     def save_checkpoint(self) -> None:
         self.checkpoint_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.checkpoint_path.with_suffix(".tmp")
-        torch.save(self.state_dict(), tmp)
-        os.replace(tmp, self.checkpoint_path)
+        with atomic_output(self.checkpoint_path, field="checkpoint", suffix=".tmp") as tmp:
+            torch.save(self.state_dict(), tmp)
 
     def load_checkpoint(self, path=None) -> None:
         ck = torch.load(path or self.checkpoint_path, map_location=self.device, weights_only=False)
@@ -288,9 +287,8 @@ class Stage1Trainer:
             return
         with open(path, encoding="utf-8") as f:
             kept = [line for line in f if line.strip() and json.loads(line)["step"] < self.step]
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text("".join(kept), encoding="utf-8")
-        os.replace(tmp, path)
+        with atomic_output(path, field="log", suffix=".tmp") as tmp:
+            Path(tmp).write_text("".join(kept), encoding="utf-8")
 
     def run(self, resume: bool = False, stop_at: int | None = None) -> dict:
         """Train until the configured end (or step ``stop_at``); returns a summary."""

@@ -13,3 +13,7 @@ class DwgError(ValueError):
     def at(cls, file, field: str, problem: str, fix: str) -> "DwgError":
         """The error as one line: ``file: field: problem; fix``."""
         return cls(f"{file}: {field}: {problem}; {fix}")
+
+
+class AssetError(DwgError):
+    """An avatar file is malformed or cannot be written (the message names file, field and fix)."""

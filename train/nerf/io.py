@@ -13,12 +13,11 @@ Layout (a torch.save'd dict, loadable with ``weights_only=True``):
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
 
-from dwg.usd.errors import DwgError
+from dwg.usd import DwgError, atomic_output
 
 from .encoding import TcnnHashGridEncoding
 from .field import NGPField
@@ -44,9 +43,8 @@ def save_field(path, field: NGPField, kwargs: dict, grid: OccupancyGrid | None =
     if grid is not None:
         payload["grid"] = {"resolution": grid.resolution, "bound": grid.bound,
                            "state_dict": {k: v.cpu() for k, v in grid.state_dict().items()}}
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    with atomic_output(path, field="field file", suffix=".tmp", error=FieldFileError) as tmp:
+        torch.save(payload, tmp)
     return path
 
 
