@@ -31,6 +31,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from dwg.runtime.rotations import axis_angle_to_quat, quat_to_axis_angle, slerp
+from dwg.usd.errors import DwgError
 
 # name, width (numbers per frame); the order the skinning graph takes them.
 PARAM_SIZES = (
@@ -41,7 +42,7 @@ ROTATION_PARAMS = tuple(n for n, _ in PARAM_SIZES)
 MOTIONX_COLUMNS = 322
 
 
-class MotionError(ValueError):
+class MotionError(DwgError):
     """A motion file is malformed (the message names the file, the field and the fix)."""
 
 

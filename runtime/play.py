@@ -22,6 +22,7 @@ from dwg.runtime.cameras import Camera, intrinsics, look_at
 from dwg.runtime.motion import MotionError, load_motion, resample
 from dwg.runtime.video import Mp4Writer, PngWriter, VideoError
 from dwg.usd import AssetError
+from dwg.usd.errors import DwgError
 
 SAMPLE_AVATAR = "sample_avatar.usdz"
 SAMPLE_MOTION = "sample_motion.npz"
@@ -29,7 +30,7 @@ NAMED_COLOURS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "grey": (0.
                  "gray": (0.5, 0.5, 0.5), "green": (0.0, 1.0, 0.0), "blue": (0.0, 0.0, 1.0)}
 
 
-class PlayError(ValueError):
+class PlayError(DwgError):
     """A command-line option is unusable (the message names it and the fix)."""
 
 
@@ -81,7 +82,7 @@ def make_camera(kind: str, frame: int, n_frames: int, avatar, size: int, joints:
         a = 2 * np.pi * frame / max(n_frames, 1)
         eye = target + dist * np.array([np.sin(a), 0.0, np.cos(a)])
         return Camera(look_at(eye, target), K, size, size)
-    shift = joints[0] - avatar.asset.rest_joints[0]
+    shift = joints[0] - avatar.asset.skeleton.rest_joints[0]
     tgt = target + np.array([shift[0], 0.0, shift[2]])
     return Camera(look_at(tgt + np.array([0.0, 0.0, dist]), tgt), K, size, size)
 

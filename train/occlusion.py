@@ -11,8 +11,10 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from dwg.usd.errors import DwgError
 
-class SkeletonError(ValueError):
+
+class SkeletonError(DwgError):
     """Keypoints or mesh given to the skeleton code are malformed."""
 
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from dwg.runtime import smplx_tables
 from dwg.runtime.rotations import matrix_to_axis_angle, six_d_to_matrix
+from dwg.usd.errors import DwgError
 
 NUM_BODY = 21  # body_pose joints (SMPL-X joints 1..21)
 PI = np.pi
@@ -24,7 +25,7 @@ L_SHOULDER, R_SHOULDER = smplx_tables.BODY_POSE_LEFT_SHOULDER, smplx_tables.BODY
 L_HIP, R_HIP = smplx_tables.BODY_POSE_LEFT_HIP, smplx_tables.BODY_POSE_RIGHT_HIP
 
 
-class PoseError(ValueError):
+class PoseError(DwgError):
     """Pose sampler input is missing or malformed (CLIs exit with status 2)."""
 
 

@@ -3,8 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from dwg.usd.errors import DwgError
 
-class SplatInputError(ValueError):
+
+class SplatInputError(DwgError):
     """A splatting argument is malformed (the message names the argument and the fix)."""
 
 

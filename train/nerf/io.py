@@ -13,10 +13,11 @@ Layout (a torch.save'd dict, loadable with ``weights_only=True``):
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
+
+from dwg.usd import DwgError, atomic_output
 
 from .encoding import TcnnHashGridEncoding
 from .field import NGPField
@@ -26,7 +27,7 @@ FORMAT = "dwg.stage1.field"
 VERSION = 1
 
 
-class FieldFileError(ValueError):
+class FieldFileError(DwgError):
     """A field file is missing, unreadable, or not a Stage I field (the message names the file and the fix)."""
 
 
@@ -42,9 +43,8 @@ def save_field(path, field: NGPField, kwargs: dict, grid: OccupancyGrid | None =
     if grid is not None:
         payload["grid"] = {"resolution": grid.resolution, "bound": grid.bound,
                            "state_dict": {k: v.cpu() for k, v in grid.state_dict().items()}}
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    with atomic_output(path, field="field file", suffix=".tmp", error=FieldFileError) as tmp:
+        torch.save(payload, tmp)
     return path
 
 

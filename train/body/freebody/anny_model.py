@@ -5,13 +5,14 @@ import os
 
 import numpy as np
 
+from dwg.usd.errors import DwgError
 from .recipe import ANNY_VERSION, PHENOTYPES
 
 # Anny keeps its built model data here; read by anny itself.
 ANNY_CACHE_ENV = "ANNY_CACHE_DIR"
 
 
-class FreeBodyBuildError(RuntimeError):
+class FreeBodyBuildError(DwgError, RuntimeError):
     """The free body cannot be built here (anny missing, or it changed); the CLI exits with 2."""
 
 
