@@ -1,0 +1,12 @@
+"""dwg.runtime.reenact: putting an avatar into a real video (numpy, OpenCV, PyAV; never torch).
+
+Tracks (one type, several readers), removal of the original person, compositing and video I/O.
+The per-frame reenactment loop itself runs on the player's shared loop.
+"""
+from dwg.runtime.reenact.track import Track, TrackError, read_track_npz, save_track  # noqa: F401
+from dwg.runtime.reenact.readers import (follow_person, load_track, read_motionx_reenact,  # noqa: F401
+                                         read_smplerx)
+from dwg.runtime.reenact.removal import (MedianBackground, dilate, inpaint, read_mask_folder,  # noqa: F401
+                                         read_mask_video, remove_person)
+from dwg.runtime.reenact.composite import RgbaPngWriter, over, straight_rgba  # noqa: F401
+from dwg.runtime.reenact.videoio import AudioMp4Writer, VideoReader, even_size, fit_even  # noqa: F401

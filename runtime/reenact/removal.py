@@ -1,0 +1,161 @@
+"""Removing the original person from a video: masks, a median background, inpainting (numpy, OpenCV).
+
+A person mask is (H, W) bool, True on the person. Masks come from the tracked body's silhouette
+(dilated to cover hair and loose clothes) united with any masks the user gives: a folder of PNGs
+(one per frame, sorted by name, non-zero = person) or a mask video (grey > 127 = person).
+
+- Static camera: :class:`MedianBackground` sees every frame once and keeps, per pixel, a uniform
+  random sample (reservoir sampling) of at most ``capacity`` values from the frames where that
+  pixel was not masked; its per-pixel median is the background (a pixel seen unmasked in more
+  than half of its samples comes back exactly, noise is averaged away). Pixels never seen
+  unmasked are filled by OpenCV's Telea inpainting. Memory: capacity * H * W * 3 bytes
+  (24 samples of 1280x720: 66 MB), whatever the video's length.
+- Moving camera: each frame is inpainted on its own (:func:`inpaint`): fine for thin or small
+  regions, a smooth smear over a large one; a clean plate from a video inpainting model
+  (``--background``) is the better input there.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from dwg.runtime.reenact.track import TrackError
+
+# The most bytes MedianBackground may hold (its samples); above it, lower the capacity.
+MAX_RESERVOIR_BYTES = 2 * 2**30
+MAX_MASK_FILES = 1_000_000
+
+
+def dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+    """(H, W) bool mask grown by ``radius`` pixels (an elliptical structuring element)."""
+    import cv2
+
+    mask = np.asarray(mask, bool)
+    if radius <= 0:
+        return mask.copy()
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    return cv2.dilate(mask.astype(np.uint8), kernel) > 0
+
+
+def inpaint(frame: np.ndarray, mask: np.ndarray, radius: int = 3) -> np.ndarray:
+    """(H, W, 3) uint8 ``frame`` with the ``mask`` pixels filled by OpenCV's Telea inpainting."""
+    import cv2
+
+    mask = np.asarray(mask, bool)
+    if not mask.any():
+        return np.array(frame, np.uint8, copy=True)
+    return cv2.inpaint(np.ascontiguousarray(frame, np.uint8), mask.astype(np.uint8), radius, cv2.INPAINT_TELEA)
+
+
+def check_mask(mask: np.ndarray, width: int, height: int, source: str, index: int) -> np.ndarray:
+    """``mask`` as (H, W) bool, or TrackError naming ``source`` and frame ``index`` when its size differs."""
+    mask = np.asarray(mask)
+    if mask.shape[:2] != (height, width):
+        raise TrackError(f"{source}: mask of frame {index}: size {mask.shape[1]}x{mask.shape[0]} differs from the "
+                         f"video's {width}x{height}; give masks of the video's size")
+    return mask.reshape(height, width, -1).any(-1) if mask.ndim == 3 else mask.astype(bool)
+
+
+class MedianBackground:
+    """Per-pixel temporal median of unmasked samples, from a bounded per-pixel reservoir.
+
+    add(frame, mask) once per frame (any order of frames; a mask True on the person), then
+    background() -> ((H, W, 3) uint8 background, (H, W) bool never-seen pixels, which are inpainted).
+    """
+
+    def __init__(self, height: int, width: int, capacity: int = 24, seed: int = 0):
+        if capacity < 1:
+            raise ValueError(f"MedianBackground: capacity must be >= 1, got {capacity}")
+        nbytes = int(capacity) * int(height) * int(width) * 3
+        if nbytes > MAX_RESERVOIR_BYTES:
+            raise ValueError(f"MedianBackground: {capacity} samples of {width}x{height} need {nbytes >> 20} MB; "
+                             f"lower the capacity below {MAX_RESERVOIR_BYTES // (height * width * 3)}")
+        self.height, self.width, self.capacity = int(height), int(width), int(capacity)
+        self.samples = np.zeros((self.capacity, self.height * self.width, 3), np.uint8)
+        self.count = np.zeros(self.height * self.width, np.int64)  # unmasked frames seen per pixel
+        self.frames = 0
+        self._rng = np.random.default_rng(seed)
+
+    @property
+    def nbytes(self) -> int:
+        return self.samples.nbytes + self.count.nbytes
+
+    def add(self, frame: np.ndarray, mask: np.ndarray) -> None:
+        frame = np.asarray(frame, np.uint8).reshape(-1, 3)
+        if frame.shape[0] != self.height * self.width:
+            raise ValueError(f"MedianBackground.add: frame has {frame.shape[0]} pixels, expected "
+                             f"{self.width}x{self.height}")
+        seen = np.flatnonzero(~np.asarray(mask, bool).reshape(-1))
+        c = self.count[seen]
+        # Reservoir sampling per pixel: the n-th sample replaces a random slot with probability K / n.
+        slot = np.where(c < self.capacity, c, self._rng.integers(0, c + 1))
+        keep = slot < self.capacity
+        self.samples[slot[keep], seen[keep]] = frame[seen[keep]]
+        self.count[seen] += 1
+        self.frames += 1
+
+    def background(self, inpaint_radius: int = 3, rows_per_block: int = 64) -> tuple[np.ndarray, np.ndarray]:
+        H, W, K = self.height, self.width, self.capacity
+        n = np.minimum(self.count, K)
+        out = np.zeros((H * W, 3), np.uint8)
+        step = rows_per_block * W  # bounded temporaries: one block of pixels sorted at a time
+        for p0 in range(0, H * W, step):
+            p1 = min(H * W, p0 + step)
+            s = self.samples[:, p0:p1].transpose(1, 2, 0).copy()  # (P, 3, K)
+            nb = n[p0:p1]
+            unused = np.arange(K)[None, :] >= nb[:, None]  # (P, K)
+            s[np.broadcast_to(unused[:, None, :], s.shape)] = 255  # unused slots sort last
+            s.sort(axis=-1)
+            lo, hi = np.maximum(nb - 1, 0) // 2, nb // 2  # the two middle samples (equal for odd counts)
+            a = np.take_along_axis(s, np.broadcast_to(lo[:, None, None], (p1 - p0, 3, 1)), -1)[..., 0]
+            b = np.take_along_axis(s, np.broadcast_to(hi[:, None, None], (p1 - p0, 3, 1)), -1)[..., 0]
+            out[p0:p1] = (a.astype(np.uint16) + b + 1) // 2
+        unseen = (n == 0).reshape(H, W)
+        bg = out.reshape(H, W, 3)
+        if unseen.all():
+            return bg, unseen
+        return inpaint(bg, unseen, inpaint_radius), unseen
+
+
+def remove_person(frame: np.ndarray, mask: np.ndarray, background: np.ndarray | None = None,
+                  inpaint_radius: int = 3) -> np.ndarray:
+    """``frame`` with the masked person replaced: by ``background`` (static camera) where given,
+    else by per-frame inpainting (moving camera). Unmasked pixels are the frame's own."""
+    mask = np.asarray(mask, bool)
+    if background is None:
+        return inpaint(frame, mask, inpaint_radius)
+    out = np.array(frame, np.uint8, copy=True)
+    out[mask] = np.asarray(background, np.uint8)[mask]
+    return out
+
+
+# --------------------------------------------------------------------------- mask sources
+
+def read_mask_folder(folder, width: int, height: int):
+    """Yield (H, W) bool masks from a folder of PNGs (sorted by name; non-zero = person)."""
+    import cv2
+
+    folder = os.fspath(folder)
+    if not os.path.isdir(folder):
+        raise TrackError(f"{folder}: --masks: not a folder; pass a folder of PNG masks or a mask video")
+    names = sorted(n for n in os.listdir(folder) if n.lower().endswith(".png"))
+    if not names:
+        raise TrackError(f"{folder}: --masks: holds no .png files; pass one mask PNG per frame")
+    if len(names) > MAX_MASK_FILES:
+        raise TrackError(f"{folder}: --masks: {len(names)} files exceed {MAX_MASK_FILES}; split the video")
+    for i, n in enumerate(names):
+        p = os.path.join(folder, n)
+        m = cv2.imread(p, cv2.IMREAD_GRAYSCALE)
+        if m is None:
+            raise TrackError(f"{p}: --masks: not a readable PNG; re-export the mask")
+        yield check_mask(m > 0, width, height, p, i)
+
+
+def read_mask_video(path, width: int, height: int):
+    """Yield (H, W) bool masks from a mask video (grey > 127 = person)."""
+    from dwg.runtime.reenact.videoio import VideoReader
+
+    with VideoReader(path, what="--masks") as reader:
+        for i, frame in enumerate(reader):
+            yield check_mask(frame.max(-1) > 127, width, height, os.fspath(path), i)
