@@ -14,20 +14,19 @@ import numpy as np
 from dwg.runtime.video import PngWriter, VideoError
 
 
-def _to_float(image: np.ndarray) -> np.ndarray:
-    image = np.asarray(image)
-    return image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else image.astype(np.float32)
-
-
 def over(rgba: np.ndarray, background: np.ndarray) -> np.ndarray:
     """Premultiplied ``rgba`` (H, W, 4) float in [0, 1] over ``background`` (H, W, 3) (uint8, or float
     in [0, 1]): (H, W, 3) uint8 of C + (1 - alpha) * background."""
     rgba = np.asarray(rgba, np.float32)
-    bg = _to_float(background)
+    bg = np.asarray(background)
     if rgba.shape[:2] != bg.shape[:2] or rgba.shape[2:] != (4,) or bg.shape[2:] != (3,):
         raise ValueError(f"over: rgba {rgba.shape} and background {bg.shape} must be (H, W, 4) and (H, W, 3)")
-    out = rgba[..., :3] + (1.0 - rgba[..., 3:4]) * bg
-    return (np.clip(out, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    # In 0..255 units, in place: three passes over the frame instead of six.
+    out = (1.0 - rgba[..., 3:4]) * (bg if bg.dtype == np.uint8 else bg.astype(np.float32) * 255.0)
+    out += rgba[..., :3] * 255.0
+    out += 0.5
+    np.clip(out, 0.0, 255.0, out=out)
+    return out.astype(np.uint8)
 
 
 def straight_rgba(rgba: np.ndarray) -> np.ndarray:

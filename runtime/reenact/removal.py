@@ -82,40 +82,62 @@ class MedianBackground:
         return self.samples.nbytes + self.count.nbytes
 
     def add(self, frame: np.ndarray, mask: np.ndarray) -> None:
-        frame = np.asarray(frame, np.uint8).reshape(-1, 3)
-        if frame.shape[0] != self.height * self.width:
-            raise ValueError(f"MedianBackground.add: frame has {frame.shape[0]} pixels, expected "
-                             f"{self.width}x{self.height}")
-        seen = np.flatnonzero(~np.asarray(mask, bool).reshape(-1))
-        c = self.count[seen]
-        # Reservoir sampling per pixel: the n-th sample replaces a random slot with probability K / n.
-        slot = np.where(c < self.capacity, c, self._rng.integers(0, c + 1))
-        keep = slot < self.capacity
-        self.samples[slot[keep], seen[keep]] = frame[seen[keep]]
-        self.count[seen] += 1
+        frame = np.ascontiguousarray(frame, np.uint8).reshape(-1, 3)
+        mask = np.ascontiguousarray(mask, bool).reshape(-1)
+        if frame.shape[0] != self.height * self.width or mask.shape[0] != frame.shape[0]:
+            raise ValueError(f"MedianBackground.add: frame {frame.shape[0]} and mask {mask.shape[0]} pixels, "
+                             f"expected {self.width}x{self.height}")
+        _reservoir_add(self.samples, self.count, frame, mask, self._rng.random(frame.shape[0], dtype=np.float32))
         self.frames += 1
 
-    def background(self, inpaint_radius: int = 3, rows_per_block: int = 64) -> tuple[np.ndarray, np.ndarray]:
-        H, W, K = self.height, self.width, self.capacity
-        n = np.minimum(self.count, K)
-        out = np.zeros((H * W, 3), np.uint8)
-        step = rows_per_block * W  # bounded temporaries: one block of pixels sorted at a time
-        for p0 in range(0, H * W, step):
-            p1 = min(H * W, p0 + step)
-            s = self.samples[:, p0:p1].transpose(1, 2, 0).copy()  # (P, 3, K)
-            nb = n[p0:p1]
-            unused = np.arange(K)[None, :] >= nb[:, None]  # (P, K)
-            s[np.broadcast_to(unused[:, None, :], s.shape)] = 255  # unused slots sort last
-            s.sort(axis=-1)
-            lo, hi = np.maximum(nb - 1, 0) // 2, nb // 2  # the two middle samples (equal for odd counts)
-            a = np.take_along_axis(s, np.broadcast_to(lo[:, None, None], (p1 - p0, 3, 1)), -1)[..., 0]
-            b = np.take_along_axis(s, np.broadcast_to(hi[:, None, None], (p1 - p0, 3, 1)), -1)[..., 0]
-            out[p0:p1] = (a.astype(np.uint16) + b + 1) // 2
-        unseen = (n == 0).reshape(H, W)
-        bg = out.reshape(H, W, 3)
+    def background(self, inpaint_radius: int = 3) -> tuple[np.ndarray, np.ndarray]:
+        H, W = self.height, self.width
+        out = np.zeros((H, W, 3), np.uint8)
+        _reservoir_median(self.samples.reshape(self.capacity, H, W, 3), self.count.reshape(H, W), out)
+        unseen = self.count.reshape(H, W) == 0
         if unseen.all():
-            return bg, unseen
-        return inpaint(bg, unseen, inpaint_radius), unseen
+            return out, unseen
+        return inpaint(out, unseen, inpaint_radius), unseen
+
+
+import numba  # noqa: E402  (kept next to the kernels it serves)
+
+
+@numba.njit(cache=True)
+def _reservoir_add(samples, count, frame, mask, r):
+    """Reservoir sampling per pixel: the n-th unmasked sample (c = n - 1 before it) draws a uniform
+    slot of 0..c and is kept when that slot is one of the K, i.e. with probability K / n."""
+    K = samples.shape[0]
+    for p in range(count.shape[0]):
+        if mask[p]:
+            continue
+        c = count[p]
+        slot = c if c < K else int(r[p] * (c + 1))
+        if slot < K:
+            for ch in range(3):
+                samples[slot, p, ch] = frame[p, ch]
+        count[p] = c + 1
+
+
+@numba.njit(parallel=True, cache=True)
+def _reservoir_median(samples, count, out):
+    """out[i, j] = median of the min(count, K) held samples (the mean of the two middle ones, rounded)."""
+    K, H, W = samples.shape[0], samples.shape[1], samples.shape[2]
+    for i in numba.prange(H):
+        buf = np.empty(K, np.uint8)
+        for j in range(W):
+            n = min(count[i, j], K)
+            if n == 0:
+                continue
+            for ch in range(3):
+                for k in range(n):  # insertion sort of at most K values
+                    v = samples[k, i, j, ch]
+                    m = k
+                    while m > 0 and buf[m - 1] > v:
+                        buf[m] = buf[m - 1]
+                        m -= 1
+                    buf[m] = v
+                out[i, j, ch] = (np.int32(buf[(n - 1) // 2]) + np.int32(buf[n // 2]) + 1) // 2
 
 
 def remove_person(frame: np.ndarray, mask: np.ndarray, background: np.ndarray | None = None,

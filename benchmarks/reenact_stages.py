@@ -1,0 +1,131 @@
+"""Per-stage cost of reenactment's video stages (no avatar yet): decode, person removal, composite, encode.
+
+Makes a synthetic clip (textured background, a moving person-sized box, AAC audio) at the given
+size, then times per frame: PyAV decode; the static-camera removal (MedianBackground.add per frame,
+background() once, pasting it under the mask) next to the reference that holds every frame in memory
+(np.nanmedian over all frames), with the bytes each holds; per-frame Telea inpainting (moving
+camera); the premultiplied over; and the H.264 encode with the audio copied.
+
+    .venv/bin/python benchmarks/reenact_stages.py --size 1280x720 --frames 16
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from fractions import Fraction
+
+import numpy as np
+
+
+def make_clip(path, W, H, n, fps=Fraction(30)):
+    import av
+
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:H, 0:W]
+    bg = np.stack([(xx // 3) % 256, (yy // 2) % 256, ((xx + yy) // 4) % 256], -1).astype(np.uint8)
+    out = av.open(path, "w")
+    v = out.add_stream("libx264", rate=fps)
+    v.width, v.height, v.pix_fmt = W, H, "yuv420p"
+    a = out.add_stream("aac", rate=44100)
+    a.layout = "mono"
+    masks = []
+    for i in range(n):
+        m = np.zeros((H, W), bool)
+        x0 = int(W * 0.2 + i * W * 0.4 / n)
+        m[int(H * 0.15):int(H * 0.95), x0:x0 + W // 8] = True
+        f = bg.copy()
+        f[m] = rng.integers(0, 256, 3)
+        vf = av.VideoFrame.from_ndarray(f, format="rgb24")
+        vf.pts = i
+        for p in v.encode(vf):
+            out.mux(p)
+        masks.append(m)
+    T = int(44100 * n / fps)
+    sig = (0.2 * np.sin(np.arange(T) * 0.06)).astype(np.float32)
+    for k in range(0, T, 1024):
+        af = av.AudioFrame.from_ndarray(sig[None, k:k + 1024], format="fltp", layout="mono")
+        af.sample_rate, af.pts = 44100, k
+        for p in a.encode(af):
+            out.mux(p)
+    for s in (v, a):
+        for p in s.encode():
+            out.mux(p)
+    out.close()
+    return bg, masks
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--size", default="1280x720")
+    ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--capacity", type=int, default=24)
+    args = ap.parse_args(argv)
+    W, H = (int(x) for x in args.size.split("x"))
+    from dwg.runtime.reenact import AudioMp4Writer, MedianBackground, VideoReader, dilate, inpaint, over, remove_person
+
+    with tempfile.TemporaryDirectory() as tmp:
+        src = os.path.join(tmp, "src.mp4")
+        bg_true, masks = make_clip(src, W, H, args.frames)
+        t = {}
+        with VideoReader(src) as r:
+            t0 = time.perf_counter()
+            frames = list(r)
+            t["decode"] = time.perf_counter() - t0
+        n = len(frames)
+        masks = [dilate(m, 8) for m in masks]
+
+        warm = MedianBackground(2, 2, capacity=2)  # load the compiled kernels outside the timings
+        warm.add(frames[0][:2, :2], masks[0][:2, :2])
+        warm.background()
+        mb = MedianBackground(H, W, capacity=args.capacity)
+        t0 = time.perf_counter()
+        for f, m in zip(frames, masks):
+            mb.add(f, m)
+        t["median add"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        clean, unseen = mb.background()
+        t["median background (once)"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        restored = [remove_person(f, m, clean) for f, m in zip(frames, masks)]
+        t["paste background"] = time.perf_counter() - t0
+        err = np.mean([np.abs(o.astype(np.float32) - bg_true)[m].mean() for o, m in zip(restored, masks)])
+
+        t0 = time.perf_counter()
+        stack = np.stack(frames).astype(np.float32)
+        stack[np.stack(masks)] = np.nan
+        ref = np.nanmedian(stack, axis=0)
+        t["reference: nanmedian of all frames (once)"] = time.perf_counter() - t0
+        ref_bytes = stack.nbytes
+        del stack, ref
+
+        k = min(n, 4)
+        t0 = time.perf_counter()
+        for f, m in zip(frames[:k], masks[:k]):
+            inpaint(f, m)
+        t["inpaint per frame (moving camera)"] = (time.perf_counter() - t0) * n / k
+
+        rng = np.random.default_rng(1)
+        a = (rng.random((H, W, 1)) > 0.6).astype(np.float32)
+        rgba = np.concatenate([rng.random((H, W, 3)).astype(np.float32) * a, a], -1)
+        t0 = time.perf_counter()
+        comps = [over(rgba, f) for f in restored]
+        t["over"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        with AudioMp4Writer(os.path.join(tmp, "out.mp4"), W, H, Fraction(30), audio_from=src) as w:
+            for c in comps:
+                w.write(c)
+        t["encode + audio copy"] = time.perf_counter() - t0
+
+    print(f"reenact stages at {W}x{H}, {n} frames (ms per frame unless 'once')")
+    for name, sec in t.items():
+        print(f"  {name:42s} {1e3 * sec / (1 if 'once' in name else n):9.1f}")
+    print(f"  static removal mean error in the mask: {err:.2f}/255; unseen pixels: {int(unseen.sum())}")
+    print(f"  memory held: reservoir {mb.nbytes / 2**20:.0f} MB (any length) vs "
+          f"all frames in memory {ref_bytes / 2**20:.0f} MB ({n} frames; grows with the video)")
+
+
+if __name__ == "__main__":
+    main()
