@@ -105,6 +105,10 @@ def main(argv=None):
         for f, m in zip(frames[:k], masks[:k]):
             inpaint(f, m)
         t["inpaint per frame (moving camera)"] = (time.perf_counter() - t0) * n / k
+        t0 = time.perf_counter()
+        for f, m in zip(frames[:k], masks[:k]):
+            inpaint(f, m, scale=2)
+        t["inpaint per frame, half-size fill"] = (time.perf_counter() - t0) * n / k
 
         rng = np.random.default_rng(1)
         a = (rng.random((H, W, 1)) > 0.6).astype(np.float32)

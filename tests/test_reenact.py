@@ -48,7 +48,10 @@ def test_track_npz_round_trip_keeps_every_field(tmp_path):
     np.testing.assert_array_equal(r.valid, [True, False, True, True])
     for n in ("K", "viewmat") + PARAM_NAMES:
         np.testing.assert_array_equal(getattr(r, n), getattr(t, n), err_msg=n)
-    assert r.hands == "relative" and r.fps == 25.0
+    assert r.hands == "relative" and r.fps == 25.0 and r.length is None
+    r.check_video(10)
+    with pytest.raises(TrackError, match=r"t.npz: frame: the track reaches video frame 9 but VIDEO has 9 frames"):
+        r.check_video(9)
     # the entry of each video frame: absent frames and the not-valid entry are -1
     np.testing.assert_array_equal(r.entry_of_frames(11), [-1, -1, 0, -1, -1, -1, -1, 2, -1, 3, -1])
     assert load_track(p).frame.tolist() == [2, 3, 7, 9]
@@ -194,6 +197,12 @@ def test_motionx_reenact_json_fields_land_in_place(tmp_path):
     np.testing.assert_allclose(t.viewmat[2, :3, 3], [0.0, 0.5, 6.0])
     np.testing.assert_allclose(t.K[1], [[1001.0, 0, 320.5], [0, 1001.0, 240.25], [0, 0, 1]])
     assert load_track(p).num_entries == 4
+    assert t.length == 4
+    save_track(t, tmp_path / "m.npz")
+    assert read_track_npz(tmp_path / "m.npz").length == 4
+    t.check_video(4)
+    with pytest.raises(TrackError, match=r"clip.json: frames: the track is 4 frames long but VIDEO has 5"):
+        t.check_video(5)
 
 
 def test_motionx_reenact_zip_picks_the_named_clip(tmp_path):
@@ -389,6 +398,9 @@ def test_inpaint_fills_a_small_hole_in_a_smooth_frame():
     assert np.abs(out.astype(float) - frame)[mask].mean() <= 3.0
     np.testing.assert_array_equal(out[~mask], hole[~mask])
     np.testing.assert_array_equal(remove_person(hole, mask), out)
+    half = inpaint(hole, mask, scale=2)  # a half-size fill, upsampled into the mask only
+    assert np.abs(half.astype(float) - frame)[mask].mean() <= 3.0
+    np.testing.assert_array_equal(half[~mask], hole[~mask])
 
 
 def test_dilate_grows_by_the_radius():

@@ -38,14 +38,29 @@ def dilate(mask: np.ndarray, radius: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), kernel) > 0
 
 
-def inpaint(frame: np.ndarray, mask: np.ndarray, radius: int = 3) -> np.ndarray:
-    """(H, W, 3) uint8 ``frame`` with the ``mask`` pixels filled by OpenCV's Telea inpainting."""
+def inpaint(frame: np.ndarray, mask: np.ndarray, radius: int = 3, scale: int = 1) -> np.ndarray:
+    """(H, W, 3) uint8 ``frame`` with the ``mask`` pixels filled by OpenCV's Telea inpainting.
+
+    ``scale`` > 1 inpaints a ``scale`` times smaller copy and upsamples the fill into the mask only:
+    Telea's cost grows with the masked area, and its fill of a large region is smooth anyway."""
     import cv2
 
     mask = np.asarray(mask, bool)
+    frame = np.ascontiguousarray(frame, np.uint8)
     if not mask.any():
-        return np.array(frame, np.uint8, copy=True)
-    return cv2.inpaint(np.ascontiguousarray(frame, np.uint8), mask.astype(np.uint8), radius, cv2.INPAINT_TELEA)
+        return frame.copy()
+    if scale <= 1:
+        return cv2.inpaint(frame, mask.astype(np.uint8), radius, cv2.INPAINT_TELEA)
+    H, W = mask.shape
+    size = (max(1, W // scale), max(1, H // scale))
+    small = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+    small_mask = cv2.resize(mask.astype(np.uint8), size, interpolation=cv2.INTER_AREA) > 0  # any coverage
+    small_mask = dilate(small_mask, 1)  # the upsampled fill near the edge must not read masked pixels
+    fill = cv2.resize(cv2.inpaint(small, small_mask.astype(np.uint8), radius, cv2.INPAINT_TELEA), (W, H),
+                      interpolation=cv2.INTER_LINEAR)
+    out = frame.copy()
+    out[mask] = fill[mask]
+    return out
 
 
 def check_mask(mask: np.ndarray, width: int, height: int, source: str, index: int) -> np.ndarray:
@@ -141,12 +156,12 @@ def _reservoir_median(samples, count, out):
 
 
 def remove_person(frame: np.ndarray, mask: np.ndarray, background: np.ndarray | None = None,
-                  inpaint_radius: int = 3) -> np.ndarray:
+                  inpaint_radius: int = 3, inpaint_scale: int = 1) -> np.ndarray:
     """``frame`` with the masked person replaced: by ``background`` (static camera) where given,
-    else by per-frame inpainting (moving camera). Unmasked pixels are the frame's own."""
+    else by per-frame inpainting (moving camera; see :func:`inpaint`). Unmasked pixels are the frame's own."""
     mask = np.asarray(mask, bool)
     if background is None:
-        return inpaint(frame, mask, inpaint_radius)
+        return inpaint(frame, mask, inpaint_radius, inpaint_scale)
     out = np.array(frame, np.uint8, copy=True)
     out[mask] = np.asarray(background, np.uint8)[mask]
     return out

@@ -34,6 +34,7 @@ viewmat               (N, 4, 4) f64  OpenCV world -> camera
 global_orient ...     (N, w) f32     the SMPL-X fields above (expression and betas any width)
 hands                 () str         "flat" or "relative"
 fps                   () float       the tracked video's frame rate, 0 if unknown
+length                () int64       frames in the tracked video, 0 if unknown (optional key)
 ====================  =============  ==========================================================
 """
 from __future__ import annotations
@@ -74,8 +75,10 @@ class Track:
 
     frame (N,) int64 video frame indices, strictly increasing; valid (N,) bool; K (N, 3, 3) and
     viewmat (N, 4, 4) float64; SMPL-X fields float32 (see module docstring); hands "flat" or
-    "relative"; fps the source video's rate when the track says it (else None); source the file
-    it came from (for messages); notes: facts a reader wants the user told once (e.g. dropped keys).
+    "relative"; fps the source video's rate when the track says it (else None); length the
+    number of frames of the tracked video when the track says it (Motion-X: one annotation per
+    frame), else None; source the file it came from (for messages); notes: facts a reader wants
+    the user told once (e.g. dropped keys).
     """
 
     frame: np.ndarray
@@ -92,6 +95,7 @@ class Track:
     betas: np.ndarray
     hands: str
     fps: float | None = None
+    length: int | None = None
     source: str = "<track>"
     notes: list = field(default_factory=list)
 
@@ -108,6 +112,17 @@ class Track:
         keep = self.valid & (self.frame < num_frames)
         out[self.frame[keep]] = np.nonzero(keep)[0]
         return out
+
+    def check_video(self, num_frames: int, video: str = "VIDEO") -> None:
+        """TrackError unless the track fits a video of ``num_frames`` frames: no entry past its end,
+        and the tracker's own frame count, when it gives one, equal to it."""
+        last = int(self.frame[-1])
+        if last >= num_frames:
+            raise fail(self.source, "frame", f"the track reaches video frame {last} but {video} has {num_frames} "
+                       "frames", "pass the video the track was made from, or say which frames it covers")
+        if self.length is not None and self.length != num_frames:
+            raise fail(self.source, "frames", f"the track is {self.length} frames long but {video} has "
+                       f"{num_frames}", "pass the video the track was made from, or say which frames it covers")
 
     def camera(self, entry: int, width: int, height: int) -> Camera:
         """Entry ``entry``'s camera for a ``width`` x ``height`` image, in dwg's pixel convention."""
@@ -230,7 +245,7 @@ def save_track(track: Track, path) -> None:
         with os.fdopen(fd, "wb") as f:
             np.savez(f, dwg_track_version=np.int64(TRACK_VERSION), frame=track.frame, valid=track.valid,
                      K=track.K, viewmat=track.viewmat, hands=np.str_(track.hands),
-                     fps=np.float64(track.fps or 0.0), **{n: getattr(track, n) for n in PARAM_NAMES})
+                     fps=np.float64(track.fps or 0.0), length=np.int64(track.length or 0), **{n: getattr(track, n) for n in PARAM_NAMES})
         publish(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -291,9 +306,12 @@ def read_track_npz(path) -> Track:
         per_entry = 4096  # numbers per entry any field may hold (expression and betas included)
         f = {k: read_npz_member(path, data, k, max(1, N) * per_entry) for k in need}
         fps = float(read_npz_member(path, data, "fps", 1)) if "fps" in keys else 0.0
+        length = int(read_npz_member(path, data, "length", 1)) if "length" in keys else 0
     hands = f.pop("hands")
     if hands.shape != () or hands.dtype.kind != "U":
         raise fail(path, "hands", f"expected a string, got {hands.dtype} {hands.shape}", "store 'flat' or 'relative'")
     if not np.isfinite(fps) or fps < 0:
         raise fail(path, "fps", f"{fps} is not a frame rate", "store 0 when unknown")
-    return Track(**f, hands=str(hands), fps=fps or None, source=path)
+    if length < 0:
+        raise fail(path, "length", f"{length} is not a frame count", "store 0 when unknown")
+    return Track(**f, hands=str(hands), fps=fps or None, length=length or None, source=path)
