@@ -205,6 +205,16 @@ def test_motionx_reenact_json_fields_land_in_place(tmp_path):
         t.check_video(5)
 
 
+def test_motionx_reenact_notes_an_unapplied_world_scale(tmp_path):
+    d = _motionx_json(2)
+    p = tmp_path / "clip.json"
+    p.write_text(json.dumps(d))
+    assert not any("world_scale" in n for n in read_motionx_reenact(p).notes)
+    d["annotations"][1]["cam_params"]["world_scale"] = 2.5
+    p.write_text(json.dumps(d))
+    assert any("world_scale [1.0, 2.5]" in n for n in read_motionx_reenact(p).notes)
+
+
 def test_motionx_reenact_zip_picks_the_named_clip(tmp_path):
     z = tmp_path / "Motion-X-ReEnact.zip"
     with zipfile.ZipFile(z, "w") as f:

@@ -134,9 +134,10 @@ def read_motionx_reenact(path, clip: str | None = None) -> Track:
         fx, fy, cx, cy = _numbers(name, f"{where}.cam_params.intrins", cp["intrins"], (4,))
         f["K"][i] = [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
     notes = ["Motion-X face_shape (FLAME) has no SMPL-X counterpart: dropped"]
-    scales = {a["cam_params"].get("world_scale", 1.0) for a in anns}
-    if scales - {1, 1.0}:
-        notes.append(f"Motion-X world_scale {sorted(scales, key=str)[:3]} is recorded by the dataset but not applied "
+    scales = {float(s) for s in (a["cam_params"].get("world_scale", 1.0) for a in anns)
+              if isinstance(s, (int, float))}
+    if scales - {1.0}:
+        notes.append(f"Motion-X world_scale {sorted(scales)[:3]} is recorded by the dataset but not applied "
                      "(the authors' loader does not apply it either)")
     return Track(frame=np.arange(N), valid=np.ones(N, bool), **f, hands="flat", fps=MOTIONX_FPS, length=N,
                  source=name, notes=notes)
