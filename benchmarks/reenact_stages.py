@@ -11,48 +11,37 @@ camera); the premultiplied over; and the H.264 encode with the audio copied.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import tempfile
 import time
 from fractions import Fraction
+from pathlib import Path
 
 import numpy as np
 
 
 def make_clip(path, W, H, n, fps=Fraction(30)):
-    import av
-
+    """The clip, written by the reenactment tests' own clip maker; returns the background and masks."""
+    spec = importlib.util.spec_from_file_location("test_reenact", Path(__file__).parents[1] / "tests" / "test_reenact.py")
+    tests = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tests)
     rng = np.random.default_rng(0)
     yy, xx = np.mgrid[0:H, 0:W]
     bg = np.stack([(xx // 3) % 256, (yy // 2) % 256, ((xx + yy) // 4) % 256], -1).astype(np.uint8)
-    out = av.open(path, "w")
-    v = out.add_stream("libx264", rate=fps)
-    v.width, v.height, v.pix_fmt = W, H, "yuv420p"
-    a = out.add_stream("aac", rate=44100)
-    a.layout = "mono"
     masks = []
     for i in range(n):
         m = np.zeros((H, W), bool)
         x0 = int(W * 0.2 + i * W * 0.4 / n)
         m[int(H * 0.15):int(H * 0.95), x0:x0 + W // 8] = True
-        f = bg.copy()
-        f[m] = rng.integers(0, 256, 3)
-        vf = av.VideoFrame.from_ndarray(f, format="rgb24")
-        vf.pts = i
-        for p in v.encode(vf):
-            out.mux(p)
         masks.append(m)
-    T = int(44100 * n / fps)
-    sig = (0.2 * np.sin(np.arange(T) * 0.06)).astype(np.float32)
-    for k in range(0, T, 1024):
-        af = av.AudioFrame.from_ndarray(sig[None, k:k + 1024], format="fltp", layout="mono")
-        af.sample_rate, af.pts = 44100, k
-        for p in a.encode(af):
-            out.mux(p)
-    for s in (v, a):
-        for p in s.encode():
-            out.mux(p)
-    out.close()
+
+    def frame(i):
+        f = bg.copy()
+        f[masks[i]] = rng.integers(0, 256, 3)
+        return f
+
+    tests._source_clip(path, n, fps, (W, H), frame=frame)
     return bg, masks
 
 

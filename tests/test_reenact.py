@@ -485,8 +485,9 @@ def test_straight_alpha_layer_round_trips(tmp_path):
 
 # --------------------------------------------------------------------------- video I/O
 
-def _source_clip(path, n=12, rate=Fraction(30000, 1001), size=(65, 49), sr=44100):
-    """A video with an AAC audio track, made with PyAV (odd size: H.264 via yuv444p)."""
+def _source_clip(path, n=12, rate=Fraction(30000, 1001), size=(65, 49), sr=44100, frame=None):
+    """A video with an AAC audio track, made with PyAV (H.264 in yuv444p, so odd sizes work too).
+    ``frame(i)`` gives frame i as (H, W, 3) uint8 (default: flat grey levels). benchmarks/ uses it too."""
     import av
 
     W, H = size
@@ -496,7 +497,8 @@ def _source_clip(path, n=12, rate=Fraction(30000, 1001), size=(65, 49), sr=44100
     a = out.add_stream("aac", rate=sr)
     a.layout = "mono"
     for i in range(n):
-        f = av.VideoFrame.from_ndarray(np.full((H, W, 3), (10 + 18 * i) % 256, np.uint8), format="rgb24")
+        img = np.full((H, W, 3), (10 + 18 * i) % 256, np.uint8) if frame is None else frame(i)
+        f = av.VideoFrame.from_ndarray(img, format="rgb24")
         f.pts = i
         for p in v.encode(f):
             out.mux(p)
