@@ -23,7 +23,8 @@ import numpy as np
 
 def make_clip(path, W, H, n, fps=Fraction(30)):
     """The clip, written by the reenactment tests' own clip maker; returns the background and masks."""
-    spec = importlib.util.spec_from_file_location("test_reenact", Path(__file__).parents[1] / "tests" / "test_reenact.py")
+    test_file = Path(__file__).parents[1] / "tests" / "test_reenact.py"
+    spec = importlib.util.spec_from_file_location("test_reenact", test_file)
     tests = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tests)
     rng = np.random.default_rng(0)
