@@ -2,6 +2,8 @@
 
     dwg-export -o avatar.usdz [--smplx PATH] [--gaussians 20000] [--seed 0] [--prompt TEXT] [--ply out.ply]
     dwg-export --sample          rebuild the player's built-in sample avatar and motion (package data)
+    dwg-export --web DIR --avatar A.usdz [--motion M.npz ...] [--fps 30] [--serve [--port 8000]]
+                                 a static folder that plays the avatar in a WebGL2 page (dwg.export.web)
 
 Until Stage II writes trained avatars, this writes the template avatar of the body model (the
 built-in free body unless --smplx / $DWG_SMPLX_DIR names SMPL-X). Bad input: one line, exit 2.
@@ -27,7 +29,34 @@ def build_parser():
     p.add_argument("--prompt", default="", help="stored as the avatar's prompt")
     p.add_argument("--ply", default=None, help="also write the canonical Gaussians as a standard 3DGS PLY")
     p.add_argument("--sample", action="store_true", help="rebuild dwg/runtime/data/sample_avatar.usdz + sample_motion.npz")
+    web = p.add_argument_group("web player (dwg.export.web)")
+    web.add_argument("--web", metavar="DIR", help="write a static web page playing --avatar into this new folder")
+    web.add_argument("--avatar", help="with --web: the avatar .usdz to play")
+    web.add_argument("--motion", action="append", default=[], help="with --web: a motion file (repeat; default the sample)")
+    web.add_argument("--fps", type=float, default=30.0, help="with --web: the page's frame rate (motions are resampled)")
+    web.add_argument("--motion-fps", type=float, default=None, help="with --web: frame rate of motions that have none")
+    web.add_argument("--serve", action="store_true", help="with --web: then serve the folder on 127.0.0.1 until Ctrl-C")
+    web.add_argument("--port", type=int, default=8000, help="with --serve: the port")
     return p
+
+
+def run_web(args) -> None:
+    """``--web DIR``: write the folder (and serve it with --serve)."""
+    from dwg.export.web import export_web, make_server
+    from dwg.usd import AssetError
+    if not args.avatar:
+        raise AssetError("--avatar: --web needs the avatar .usdz to play")
+    folder = export_web(args.web, args.avatar, args.motion, fps=args.fps, motion_fps=args.motion_fps)
+    print(folder)
+    if args.serve:
+        server = make_server(folder, args.port)
+        print(f"serving http://127.0.0.1:{server.server_address[1]}/ (Ctrl-C stops)")
+        try:
+            server.serve_forever()
+        except KeyboardInterrupt:
+            pass
+        finally:
+            server.server_close()
 
 
 def write_sample(folder=None) -> tuple[str, str]:
@@ -53,8 +82,12 @@ def main(argv=None) -> int:
     from dwg.train.body import BodyModelError, load_body_model
     from dwg.usd import AssetError, write_avatar
     from dwg.usd.asset import check_output_path
+    from dwg.runtime.motion import MotionError
     args = build_parser().parse_args(argv)
     try:
+        if args.web:
+            run_web(args)
+            return 0
         if args.sample:
             for p in write_sample():
                 print(p)
@@ -79,7 +112,7 @@ def main(argv=None) -> int:
                       np.concatenate([asset.free_scales, asset.bound_scales]),
                       np.concatenate([asset.free_opacities, asset.bound_opacities]),
                       np.concatenate([asset.free_sh, asset.bound_sh]))
-    except (AssetError, BodyModelError) as e:
+    except (AssetError, BodyModelError, MotionError) as e:
         print(f"dwg-export: error: {e}", file=sys.stderr)
         return 2
     return 0

@@ -1,0 +1,204 @@
+"""``dwg-export --web DIR``: a self-contained static folder that plays an avatar in a WebGL2 page.
+
+    DIR/index.html      the page (controls, canvas)
+    DIR/player.js       skinning + depth sort + WebGL2 splatting, no third-party code
+    DIR/avatar.json     manifest: counts, skeleton parents, canonical bounds, page fps, the arrays
+                        of avatar.bin (name -> dtype, shape, byte offset) and the motions
+    DIR/avatar.bin      the avatar's arrays, little-endian, each 4-byte aligned
+    DIR/motions/*.bin   one per motion, float32 (F, 55*3 + 3 + E): the 55 SMPL-X joint rotations
+                        (axis-angle, the skinning graph's order), transl, expression; resampled
+                        to the page's frame rate with ``dwg.runtime.motion.resample``
+
+The page skins every frame the way the ``skinning`` graph does (``dwg.export.skinning``: forward
+kinematics in double, free Gaussians by their top-K joint influences with Shepperd's quaternion of
+the blended linear part, mesh-bound Gaussians at their barycentrics on the skinned, expression-
+blended part triangles, turning with the triangle frame times their local rotation) and splats
+with ``dwg.runtime.splatting``'s conventions. NRDeform is not run in the page: the template
+avatar's is the identity (see the README for the plan).
+
+Arrays are float16 where the render parity with ``dwg.runtime`` holds (tests/test_web.py: 64-72 dB
+on the sample); positions, skin weights, part vertices and the skeleton stay float32: in float16
+they saved 0.3 MB of 3.4 and cost 5-7 dB (a 33-level worst pixel), being metres a metre from the
+origin and weights that multiply whole transforms.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import tempfile
+from importlib import resources
+
+import numpy as np
+
+from dwg.runtime.avatar import static_feeds
+from dwg.runtime.motion import PARAM_SIZES, load_motion, resample
+from dwg.runtime.play import sample_paths
+from dwg.runtime.splatting import SH_C0
+from dwg.usd import AssetError, AvatarAsset, read_avatar
+
+PAGE_FPS = 30.0
+MANIFEST = "avatar.json"
+STATIC_FILES = ("index.html", "player.js")
+WEB_FORMAT = 1  # bumped with every change of the folder layout that player.js reads
+
+
+def _top_k(dense: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Dense (V, J) skin weights -> (V, K) joint indices (uint8) and weights, K = most non-zeros in a row."""
+    k = max(1, int((dense > 0).sum(1).max()))
+    idx = np.argsort(-dense, axis=1, kind="stable")[:, :k]
+    return idx.astype(np.uint8), np.take_along_axis(dense, idx, 1).astype(np.float32)
+
+
+def web_arrays(asset: AvatarAsset) -> tuple[dict, dict]:
+    """The page's arrays and metadata from an avatar (the one place that reads the asset's fields).
+
+    Returns (arrays, meta): arrays name -> numpy array in its stored dtype; meta small JSON values.
+    """
+    if int(asset.sh_degree) != 0:
+        raise AssetError(f"dwg:sh_degree: the web player draws degree-0 colour only, the avatar has "
+                         f"degree {asset.sh_degree}; export a degree-0 avatar (view-dependent SH in the page is to come)")
+    J = len(asset.joint_names)
+    if J > 255:
+        raise AssetError(f"Skeleton.joints: {J} joints do not fit the page's uint8 joint indices; use <= 255")
+    feeds = static_feeds(asset)
+    free_idx, free_w = _top_k(feeds["free_weights"])
+    part_idx, part_w = _top_k(feeds["part_weights"])
+    f16 = np.float16
+    rgb = lambda sh: np.maximum(SH_C0 * sh[:, 0] + 0.5, 0.0)  # noqa: E731  degree 0: view-independent
+    arrays = {
+        "rest_joints": feeds["rest_joints"],
+        "bind_inverse": feeds["bind_inverse"].reshape(J, 16),
+        "free_positions": asset.free_positions.astype(np.float32),
+        "free_rotations": asset.free_orientations.astype(f16),
+        "free_scales": asset.free_scales.astype(f16),
+        "free_opacities": asset.free_opacities.astype(f16),
+        "free_colors": rgb(asset.free_sh).astype(f16),
+        "free_joint_indices": free_idx,
+        "free_joint_weights": free_w,
+        "part_points": feeds["part_points"],
+        "part_exprdirs": feeds["part_exprdirs"].astype(f16),
+        "part_joint_indices": part_idx,
+        "part_joint_weights": part_w,
+        "bound_triangles": feeds["bound_triangles"].astype(np.uint32),
+        "bound_triangle_index": feeds["bound_triangle_index"].astype(np.uint32),
+        "bound_barycentrics": feeds["bound_barycentrics"].astype(f16),
+        "bound_local_rotations": feeds["bound_local_rotations"].astype(f16),
+        "bound_scales": asset.bound_scales.astype(f16),
+        "bound_opacities": asset.bound_opacities.astype(f16),
+        "bound_colors": rgb(asset.bound_sh).astype(f16),
+    }
+    lo, hi = asset.free_positions.min(0), asset.free_positions.max(0)
+    meta = {"joints": J, "parents": [int(p) for p in asset.parents], "num_free": asset.num_free,
+            "num_bound": asset.num_bound, "num_expression": int(feeds["part_exprdirs"].shape[0]),
+            "bounds": [lo.tolist(), hi.tolist()], "prompt": asset.prompt}
+    return arrays, meta
+
+
+def motion_rows(motion, num_expression: int) -> np.ndarray:
+    """(F, 55*3 + 3 + E) float32 rows: joint rotations in the graph's order, transl, expression."""
+    p = motion.params(0, motion.num_frames, num_expression)
+    return np.ascontiguousarray(np.concatenate([p[n] for n, _ in PARAM_SIZES] + [p["transl"], p["expression"]], 1),
+                                np.float32)
+
+
+def _pack(arrays: dict) -> tuple[bytes, dict]:
+    blob, table = bytearray(), {}
+    for name, a in arrays.items():
+        a = np.ascontiguousarray(a)
+        blob += b"\0" * (-len(blob) % 4)
+        table[name] = {"dtype": a.dtype.name, "shape": list(a.shape), "offset": len(blob)}
+        blob += a.astype(a.dtype.newbyteorder("<"), copy=False).tobytes()
+    return bytes(blob), table
+
+
+def _motion_name(path: str, taken: set) -> str:
+    base = re.sub(r"[^A-Za-z0-9_.-]+", "_", os.path.splitext(os.path.basename(path))[0]) or "motion"
+    name, i = base, 2
+    while name in taken:
+        name, i = f"{base}_{i}", i + 1
+    taken.add(name)
+    return name
+
+
+def _check_target(out_dir: str, inputs: list) -> str:
+    """The absolute target folder; AssetError when it cannot be (re)written without losing anything."""
+    target = os.path.abspath(out_dir)
+    parent = os.path.dirname(target)
+    if not os.path.isdir(parent) or not os.access(parent, os.W_OK):
+        raise AssetError(f"{out_dir}: --web: folder {parent} does not exist or is not writable; choose a writable location")
+    if os.path.exists(target):
+        if not os.path.isdir(target):
+            raise AssetError(f"{out_dir}: --web: exists and is not a folder; name a new folder")
+        if os.listdir(target) and not os.path.isfile(os.path.join(target, MANIFEST)):
+            raise AssetError(f"{out_dir}: --web: the folder holds files that dwg-export did not write; name a new or empty folder")
+    for p in inputs:
+        if os.path.commonpath([target, os.path.abspath(p)]) == target:
+            raise AssetError(f"{p}: --web: this input lies inside the output folder {out_dir}, which is replaced; move it out")
+    return target
+
+
+def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, motion_fps=None) -> str:
+    """Write the web folder for ``avatar_path`` and ``motion_paths`` (the sample motion when empty).
+
+    The folder is built under a temporary name beside ``out_dir`` and renamed into place; an earlier
+    folder written by this function is replaced, anything else is refused. Returns the folder.
+    """
+    if not motion_paths:
+        motion_paths = [sample_paths()[1]]
+    if not np.isfinite(fps) or fps <= 0:
+        raise AssetError(f"--fps: {fps} must be a positive number of frames per second")
+    target = _check_target(out_dir, [avatar_path, *motion_paths])
+    asset = read_avatar(avatar_path)
+    arrays, meta = web_arrays(asset)
+    motions, rows, taken = [], [], set()
+    for p in motion_paths:
+        m = resample(load_motion(p, fps=motion_fps), fps)
+        r = motion_rows(m, meta["num_expression"])
+        name = _motion_name(p, taken)
+        motions.append({"name": name, "file": f"motions/{name}.bin", "frames": int(r.shape[0]), "columns": int(r.shape[1])})
+        rows.append(r)
+    blob, table = _pack(arrays)
+    manifest = dict(meta, format=WEB_FORMAT, fps=float(fps), arrays=table, motions=motions)
+    tmp = tempfile.mkdtemp(prefix=".tmp-web-", dir=os.path.dirname(target))
+    try:
+        static = resources.files("dwg.export.web") / "static"
+        for f in STATIC_FILES:
+            with open(os.path.join(tmp, f), "wb") as out:
+                out.write((static / f).read_bytes())
+        with open(os.path.join(tmp, "avatar.bin"), "wb") as out:
+            out.write(blob)
+        os.makedirs(os.path.join(tmp, "motions"))
+        for m, r in zip(motions, rows):
+            with open(os.path.join(tmp, m["file"]), "wb") as out:
+                out.write(r.astype("<f4").tobytes())
+        with open(os.path.join(tmp, MANIFEST), "w") as out:
+            json.dump(manifest, out, indent=1)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)
+        old = None
+        if os.path.exists(target):
+            old = tempfile.mkdtemp(prefix=".old-web-", dir=os.path.dirname(target))
+            os.replace(target, os.path.join(old, "web"))
+        os.replace(tmp, target)
+        if old:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return target
+
+
+def make_server(folder, port: int = 8000, host: str = "127.0.0.1"):
+    """An HTTP server for ``folder`` on ``host:port`` (0: any free port); call ``serve_forever``."""
+    import functools
+    import http.server
+
+    class Quiet(http.server.SimpleHTTPRequestHandler):
+        def log_message(self, *args):
+            pass
+
+    handler = functools.partial(Quiet, directory=os.fspath(folder))
+    return http.server.ThreadingHTTPServer((host, port), handler)

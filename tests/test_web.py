@@ -1,0 +1,113 @@
+"""The web player (`dwg-export --web`) in a real headless Chromium against dwg.runtime's render."""
+import base64
+import json
+import os
+import shutil
+import threading
+
+import numpy as np
+import pytest
+
+from dwg.export.web import export_web, make_server
+from dwg.runtime.motion import load_motion, resample
+from dwg.runtime.play import sample_paths
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMEDRIVER = shutil.which("chromedriver")
+FRAME = 37
+SIZE = 256
+
+
+def chromium_options():
+    """Headless Chromium with software WebGL2 (SwiftShader through ANGLE) and the console log kept."""
+    from selenium import webdriver
+    o = webdriver.ChromeOptions()
+    o.binary_location = CHROMIUM
+    for a in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--use-angle=swiftshader",
+              "--enable-unsafe-swiftshader", "--window-size=800,700", "--force-device-scale-factor=1"):
+        o.add_argument(a)
+    o.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    return o
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not (CHROMIUM and CHROMEDRIVER):
+        pytest.skip("Chromium and chromedriver are not installed (Debian: apt-get install chromium chromium-driver)")
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=chromium_options())
+    yield driver
+    driver.quit()
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    avatar, motion = sample_paths()
+    folder = export_web(tmp_path_factory.mktemp("web") / "site", avatar, [motion])
+    server = make_server(folder, port=0)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield folder, f"http://127.0.0.1:{server.server_address[1]}/index.html"
+    server.shutdown()
+
+
+def open_page(driver, url):
+    driver.set_script_timeout(60)
+    driver.get(url)
+    driver.execute_async_script("const done = arguments[0]; window.dwg.ready.then(() => done(true), (e) => done(String(e)));")
+
+
+def capture(driver, frame, camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:
+    import cv2
+    url = driver.execute_script(
+        "const [k, v, K, w, h, bg] = arguments; dwg.setBackground(bg); dwg.setFrame(k); dwg.setCamera(v, K, w, h);"
+        " return dwg.capture();", frame, camera.viewmat.ravel().tolist(), camera.K.ravel().tolist(),
+        camera.width, camera.height, list(background))
+    png = base64.b64decode(url.split(",", 1)[1])
+    return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+
+
+def psnr(a, b) -> float:
+    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
+    return float(10 * np.log10(255.0 ** 2 / max(mse, 1e-12)))
+
+
+def test_folder_is_self_contained(served):
+    folder, _ = served
+    manifest = json.load(open(os.path.join(folder, "avatar.json")))
+    assert sorted(os.listdir(folder)) == ["avatar.bin", "avatar.json", "index.html", "motions", "player.js"]
+    html = open(os.path.join(folder, "index.html")).read() + open(os.path.join(folder, "player.js")).read()
+    assert "http://" not in html and "https://" not in html  # nothing fetched from elsewhere
+    motion = resample(load_motion(sample_paths()[1]), manifest["fps"])
+    assert manifest["motions"][0]["frames"] == motion.num_frames
+    end = max(a["offset"] + int(np.prod(a["shape"])) * np.dtype(a["dtype"]).itemsize for a in manifest["arrays"].values())
+    assert end == os.path.getsize(os.path.join(folder, "avatar.bin"))
+
+
+def test_page_matches_runtime_render(browser, served):
+    from dwg.runtime.avatar import Avatar
+    folder, url = served
+    open_page(browser, url)
+    avatar = Avatar.load(sample_paths()[0])
+    fps = json.load(open(os.path.join(folder, "avatar.json")))["fps"]
+    motion = resample(load_motion(sample_paths()[1]), fps)
+    posed = avatar.pose(motion.params(FRAME, FRAME + 1, avatar.num_expression))
+    cameras = [avatar.front_camera(SIZE)]
+    from dwg.runtime.cameras import Camera, intrinsics, spherical_camera
+    lo, hi = avatar.bounds
+    side = spherical_camera(2.2, 60.0, 75.0, 35.0, 0.5 * (lo + hi), SIZE, SIZE)
+    cameras.append(Camera(side.viewmat, intrinsics(35.0, SIZE, SIZE), SIZE, SIZE))
+    for cam, bg in zip(cameras, [(1.0, 1.0, 1.0), (0.1, 0.2, 0.3)]):
+        ref = avatar.render(posed, 0, cam, background=bg)
+        got = capture(browser, FRAME, cam, bg)
+        assert got.shape == ref.shape
+        # Not a blank page: the avatar covers a good part of the frame in both images.
+        assert (np.abs(ref.astype(int) - (np.array(bg) * 255).astype(int)).sum(-1) > 30).mean() > 0.05
+        assert psnr(got, ref) >= 30.0, f"page vs dwg.runtime: {psnr(got, ref):.1f} dB"
+    # A different frame really is different (the hook moves the pose).
+    other = capture(browser, 5, cameras[0])
+    assert psnr(other, avatar.render(posed, 0, cameras[0])) < 30.0
+    severe = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+    assert not severe, severe
+    assert browser.execute_script("return dwg.errors") == []
