@@ -111,3 +111,47 @@ def test_page_matches_runtime_render(browser, served):
     severe = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
     assert not severe, severe
     assert browser.execute_script("return dwg.errors") == []
+
+
+def run_cli(argv, capsys):
+    from dwg.export.cli import main
+    rc = main(argv)
+    return rc, capsys.readouterr().err.strip().splitlines()
+
+
+def test_cli_writes_then_replaces_its_own_folder(tmp_path, capsys):
+    avatar, motion = sample_paths()
+    out = tmp_path / "site"
+    assert run_cli(["--web", str(out), "--avatar", avatar, "--motion", motion, "--motion", motion, "--fps", "24"],
+                   capsys)[0] == 0
+    manifest = json.load(open(out / "avatar.json"))
+    assert [m["name"] for m in manifest["motions"]] == ["sample_motion", "sample_motion_2"]
+    assert manifest["motions"][0]["frames"] == resample(load_motion(motion), 24.0).num_frames
+    rows = np.fromfile(out / "motions" / "sample_motion.bin", "<f4").reshape(manifest["motions"][0]["frames"], -1)
+    first = resample(load_motion(motion), 24.0).params(3, 4, manifest["num_expression"])
+    np.testing.assert_array_equal(rows[3, 3:66], first["body_pose"][0])
+    np.testing.assert_array_equal(rows[3, 165:168], first["transl"][0])
+    assert run_cli(["--web", str(out), "--avatar", avatar], capsys)[0] == 0  # its own folder: replaced
+    assert [m["name"] for m in json.load(open(out / "avatar.json"))["motions"]] == ["sample_motion"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["site"]  # no temporary folder left
+
+
+def test_cli_bad_input_is_one_line_and_touches_nothing(tmp_path, capsys):
+    avatar, _ = sample_paths()
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    inside = tmp_path / "old"
+    shutil.copytree(foreign, inside)
+    (inside / "avatar.json").write_text("{}")
+    shutil.copy(avatar, inside / "a.usdz")
+    cases = [(["--web", str(foreign), "--avatar", avatar], "--web"),
+             (["--web", str(tmp_path / "x"), "--avatar", str(tmp_path / "none.usdz")], "none.usdz"),
+             (["--web", str(tmp_path / "x"), "--avatar", avatar, "--motion", str(tmp_path / "none.npz")], "none.npz"),
+             (["--web", str(inside), "--avatar", str(inside / "a.usdz")], "inside the output folder"),
+             (["--web", str(tmp_path / "x")], "--avatar")]
+    for argv, names in cases:
+        rc, err = run_cli(argv, capsys)
+        assert rc == 2 and len(err) == 1 and names in err[0], (argv, err)
+    assert (foreign / "notes.txt").read_text() == "keep me" and (inside / "a.usdz").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine", "old"]

@@ -540,7 +540,7 @@ async function main() {
     frames++;
     if (now - tFps > 1000) {
       stats.fps = 1000 * frames / (now - tFps); frames = 0; tFps = now;
-      fpsLabel.textContent = `${stats.fps.toFixed(1)} fps · skin ${stats.skin_ms.toFixed(1)} · sort ${stats.sort_ms.toFixed(1)} · draw ${stats.draw_ms.toFixed(1)} ms · ${G} splats`;
+      fpsLabel.textContent = `${stats.fps.toFixed(1)} fps · skin ${stats.skin_ms.toFixed(1)} · sort ${stats.sort_ms.toFixed(1)} · submit ${stats.draw_ms.toFixed(1)} ms · ${G} splats`;
     }
     requestAnimationFrame(tick);
   }
@@ -551,7 +551,7 @@ async function main() {
     setFrame(k) { state.playing = false; playBtn.textContent = "Play"; state.frame = k; timeline.value = k; render(true); },
     setMotion(i) { setMotion(i); render(true); },
     setCamera(view, K, width, height) { state.fixed = { view: Float64Array.from(view), K: Array.from(K), width, height };
-      canvas.style.width = width + "px"; canvas.style.height = height + "px"; render(true); },
+      Object.assign(canvas.style, { flex: "none", width: width + "px", height: height + "px" }); render(true); },
     setBackground(rgb) { state.bg = Array.from(rgb); render(true); },
     play() { if (!state.playing) playBtn.onclick(); },
     capture() { render(true); return canvas.toDataURL("image/png"); },
