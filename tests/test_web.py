@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from dwg.export.web import export_web, make_server
+from dwg.runtime.cameras import spherical_camera
 from dwg.runtime.motion import load_motion, resample
 from dwg.runtime.play import sample_paths
 
@@ -55,7 +56,9 @@ def served(tmp_path_factory):
 def open_page(driver, url):
     driver.set_script_timeout(60)
     driver.get(url)
-    driver.execute_async_script("const done = arguments[0]; window.dwg.ready.then(() => done(true), (e) => done(String(e)));")
+    got = driver.execute_async_script("const done = arguments[0]; if (!window.dwg) done('player.js did not run');"
+                                      " else window.dwg.ready.then(() => done(true), (e) => done(String(e)));")
+    assert got is True, f"the page did not load: {got}; console: {driver.get_log('browser')}"
 
 
 def capture(driver, frame, camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:
@@ -94,10 +97,8 @@ def test_page_matches_runtime_render(browser, served):
     motion = resample(load_motion(sample_paths()[1]), fps)
     posed = avatar.pose(motion.params(FRAME, FRAME + 1, avatar.num_expression))
     cameras = [avatar.front_camera(SIZE)]
-    from dwg.runtime.cameras import Camera, intrinsics, spherical_camera
     lo, hi = avatar.bounds
-    side = spherical_camera(2.2, 60.0, 75.0, 35.0, 0.5 * (lo + hi), SIZE, SIZE)
-    cameras.append(Camera(side.viewmat, intrinsics(35.0, SIZE, SIZE), SIZE, SIZE))
+    cameras.append(spherical_camera(2.2, 60.0, 75.0, 35.0, 0.5 * (lo + hi), SIZE, SIZE))
     for cam, bg in zip(cameras, [(1.0, 1.0, 1.0), (0.1, 0.2, 0.3)]):
         ref = avatar.render(posed, 0, cam, background=bg)
         got = capture(browser, FRAME, cam, bg)

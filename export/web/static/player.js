@@ -81,6 +81,21 @@ function quatFromMat(m00, m01, m02, m10, m11, m12, m20, m21, m22, out, p) {
   out[p] = w * n; out[p + 1] = x * n; out[p + 2] = y * n; out[p + 3] = z * n;
 }
 
+// L = sum over k of w[k0 + k] S[idx[k0 + k]]: K skinning transforms (3x4, row-major) blended.
+function blend(S, idx, w, k0, K, L) {
+  let l0 = 0, l1 = 0, l2 = 0, l3 = 0, l4 = 0, l5 = 0, l6 = 0, l7 = 0, l8 = 0, l9 = 0, l10 = 0, l11 = 0;
+  for (let k = k0, e = k0 + K; k < e; k++) {
+    const c = w[k];
+    if (c === 0) continue;
+    const s = 12 * idx[k];
+    l0 += c * S[s]; l1 += c * S[s + 1]; l2 += c * S[s + 2]; l3 += c * S[s + 3];
+    l4 += c * S[s + 4]; l5 += c * S[s + 5]; l6 += c * S[s + 6]; l7 += c * S[s + 7];
+    l8 += c * S[s + 8]; l9 += c * S[s + 9]; l10 += c * S[s + 10]; l11 += c * S[s + 11];
+  }
+  L[0] = l0; L[1] = l1; L[2] = l2; L[3] = l3; L[4] = l4; L[5] = l5; L[6] = l6; L[7] = l7;
+  L[8] = l8; L[9] = l9; L[10] = l10; L[11] = l11;
+}
+
 class Skinner {
   constructor(meta, A) {
     this.meta = meta; this.A = A;
@@ -91,6 +106,7 @@ class Skinner {
     this.S = new Float64Array(J * 12);      // skinning transforms, rows 0..2 of world * bind^-1
     this.verts = new Float64Array(A.numParts * 3);
     this.q = new Float64Array(4);
+    this.L = new Float64Array(12);  // one blended 3x4 transform
     this.qtri = new Float32Array(A.numTris * 4);
     this.vposed = new Float32Array(A.numParts * 3);
     this.pos = new Float32Array(this.rows * TEX_W * 4);
@@ -136,17 +152,10 @@ class Skinner {
     const tx = row[3 * J], ty = row[3 * J + 1], tz = row[3 * J + 2], expr = 3 * J + 3;
     // Free Gaussians: blend the top-K transforms, Shepperd's quaternion of the blended linear part.
     const K = A.freeK, fi = A.free_joint_indices, fw = A.free_joint_weights, fp = A.free_positions, fq = A.free_rotations;
-    const q = this.q;
+    const q = this.q, L = this.L;
     for (let n = 0; n < N; n++) {
-      let l0 = 0, l1 = 0, l2 = 0, l3 = 0, l4 = 0, l5 = 0, l6 = 0, l7 = 0, l8 = 0, l9 = 0, l10 = 0, l11 = 0;
-      for (let k = n * K, e = k + K; k < e; k++) {
-        const w = fw[k];
-        if (w === 0) continue;
-        const s = 12 * fi[k];
-        l0 += w * S[s]; l1 += w * S[s + 1]; l2 += w * S[s + 2]; l3 += w * S[s + 3];
-        l4 += w * S[s + 4]; l5 += w * S[s + 5]; l6 += w * S[s + 6]; l7 += w * S[s + 7];
-        l8 += w * S[s + 8]; l9 += w * S[s + 9]; l10 += w * S[s + 10]; l11 += w * S[s + 11];
-      }
+      blend(S, fi, fw, n * K, K, L);
+      const l0 = L[0], l1 = L[1], l2 = L[2], l3 = L[3], l4 = L[4], l5 = L[5], l6 = L[6], l7 = L[7], l8 = L[8], l9 = L[9], l10 = L[10], l11 = L[11];
       const x = fp[3 * n], y = fp[3 * n + 1], z = fp[3 * n + 2], o = 4 * n;
       pos[o] = l0 * x + l1 * y + l2 * z + l3 + tx;
       pos[o + 1] = l4 * x + l5 * y + l6 * z + l7 + ty;
@@ -169,15 +178,8 @@ class Skinner {
     }
     const PK = A.partK, pi = A.part_joint_indices, pw = A.part_joint_weights, vp = this.vposed;
     for (let n = 0; n < V; n++) {
-      let l0 = 0, l1 = 0, l2 = 0, l3 = 0, l4 = 0, l5 = 0, l6 = 0, l7 = 0, l8 = 0, l9 = 0, l10 = 0, l11 = 0;
-      for (let k = n * PK, e = k + PK; k < e; k++) {
-        const w = pw[k];
-        if (w === 0) continue;
-        const s = 12 * pi[k];
-        l0 += w * S[s]; l1 += w * S[s + 1]; l2 += w * S[s + 2]; l3 += w * S[s + 3];
-        l4 += w * S[s + 4]; l5 += w * S[s + 5]; l6 += w * S[s + 6]; l7 += w * S[s + 7];
-        l8 += w * S[s + 8]; l9 += w * S[s + 9]; l10 += w * S[s + 10]; l11 += w * S[s + 11];
-      }
+      blend(S, pi, pw, n * PK, PK, L);
+      const l0 = L[0], l1 = L[1], l2 = L[2], l3 = L[3], l4 = L[4], l5 = L[5], l6 = L[6], l7 = L[7], l8 = L[8], l9 = L[9], l10 = L[10], l11 = L[11];
       const x = v[3 * n], y = v[3 * n + 1], z = v[3 * n + 2];
       const px = l0 * x + l1 * y + l2 * z + l3, py = l4 * x + l5 * y + l6 * z + l7, pz = l8 * x + l9 * y + l10 * z + l11;
       v[3 * n] = px; v[3 * n + 1] = py; v[3 * n + 2] = pz;
