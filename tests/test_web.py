@@ -4,6 +4,7 @@ import json
 import os
 import shutil
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -62,12 +63,16 @@ def open_page(driver, url):
 
 
 def capture(driver, frame, camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:
+    driver.execute_script("const [k, v, K, w, h, bg] = arguments; dwg.setBackground(bg); dwg.setFrame(k);"
+                          " dwg.setCamera(v, K, w, h);", frame, camera.viewmat.ravel().tolist(),
+                          camera.K.ravel().tolist(), camera.width, camera.height, list(background))
+    return capture_current(driver)
+
+
+def capture_current(driver) -> np.ndarray:
+    """The canvas as (H, W, 3) uint8 RGB, rendered now with the page's current state."""
     import cv2
-    url = driver.execute_script(
-        "const [k, v, K, w, h, bg] = arguments; dwg.setBackground(bg); dwg.setFrame(k); dwg.setCamera(v, K, w, h);"
-        " return dwg.capture();", frame, camera.viewmat.ravel().tolist(), camera.K.ravel().tolist(),
-        camera.width, camera.height, list(background))
-    png = base64.b64decode(url.split(",", 1)[1])
+    png = base64.b64decode(driver.execute_script("return dwg.capture()").split(",", 1)[1])
     return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
 
 
@@ -156,3 +161,41 @@ def test_cli_bad_input_is_one_line_and_touches_nothing(tmp_path, capsys):
         assert rc == 2 and len(err) == 1 and names in err[0], (argv, err)
     assert (foreign / "notes.txt").read_text() == "keep me" and (inside / "a.usdz").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine", "old"]
+
+
+def test_mouse_orbit_zoom_play_and_background(browser, served):
+    """Drag and wheel move the page's camera as dwg.runtime.cameras.spherical_camera places it."""
+    from selenium.webdriver import ActionChains
+    from selenium.webdriver.common.actions.wheel_input import ScrollOrigin
+    from selenium.webdriver.common.by import By
+
+    from dwg.runtime.avatar import Avatar
+    _, url = served
+    open_page(browser, url)
+    browser.execute_script("dwg.setFrame(arguments[0])", FRAME)
+    start = browser.execute_script("return Object.assign({}, dwg.orbit)")
+    canvas = browser.find_element(By.ID, "view")
+    ActionChains(browser).move_to_element(canvas).click_and_hold().move_by_offset(-100, 30).release().perform()
+    ActionChains(browser).scroll_from_origin(ScrollOrigin.from_element(canvas), 0, -400).perform()
+    orbit = browser.execute_script("return dwg.orbit")
+    assert orbit["azimuth"] > start["azimuth"] + 20 and orbit["elevation"] < start["elevation"] - 5
+    assert orbit["radius"] < 0.9 * start["radius"]
+    got = capture_current(browser)
+    avatar = Avatar.load(sample_paths()[0])
+    motion = resample(load_motion(sample_paths()[1]), 30.0)
+    posed = avatar.pose(motion.params(FRAME, FRAME + 1, avatar.num_expression))
+    lo, hi = avatar.bounds
+    cam = spherical_camera(orbit["radius"], orbit["azimuth"], orbit["elevation"], 30.0, 0.5 * (lo + hi),
+                           got.shape[1], got.shape[0])
+    assert psnr(got, avatar.render(posed, 0, cam)) >= 30.0
+    # The colour picker sets the background; play moves the timeline on.
+    browser.execute_script("const b = document.getElementById('background'); b.value = '#336699';"
+                           " b.dispatchEvent(new Event('input'));")
+    assert capture_current(browser)[0, 0].tolist() == [0x33, 0x66, 0x99]
+    browser.execute_script("document.getElementById('play').click()")
+    frames = set()
+    for _ in range(3):
+        time.sleep(0.4)
+        frames.add(browser.execute_script("return +document.getElementById('timeline').value"))
+    assert len(frames) > 1
+    assert not [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]

@@ -10,7 +10,8 @@
 //
 // Hook for tests and scripts: window.dwg = {ready (Promise), setFrame(k), setMotion(i),
 // setCamera(viewmat16, K9, width, height), setBackground([r, g, b]), capture() -> PNG data URL,
-// bench(n) -> per-stage ms, stats, errors}.
+// bench(n) -> per-stage ms, stats, orbit (the mouse camera: radius, azimuth and polar elevation in
+// degrees around the canonical box's centre, fovy 30, as dwg.runtime.cameras.spherical_camera), errors}.
 "use strict";
 (() => {
 const BLUR = 0.3, NEAR = 0.2, ALPHA_MAX = 0.99, ALPHA_MIN = 1 / 255, FOV_CLAMP = 1.3, TILE = 16;
@@ -549,7 +550,7 @@ async function main() {
   requestAnimationFrame(tick);
 
   Object.assign(window.dwg, {
-    meta, stats, motions: motions.map((m) => ({ name: m.name, frames: m.frames })),
+    meta, stats, orbit, motions: motions.map((m) => ({ name: m.name, frames: m.frames })),
     setFrame(k) { state.playing = false; playBtn.textContent = "Play"; state.frame = k; timeline.value = k; render(true); },
     setMotion(i) { setMotion(i); render(true); },
     setCamera(view, K, width, height) { state.fixed = { view: Float64Array.from(view), K: Array.from(K), width, height };
