@@ -16,7 +16,7 @@ blended part triangles, turning with the triangle frame times their local rotati
 with ``dwg.runtime.splatting``'s conventions. NRDeform is not run in the page: the template
 avatar's is the identity (see the README for the plan).
 
-Arrays are float16 where the render parity with ``dwg.runtime`` holds (tests/test_web.py: 64-72 dB
+Arrays are float16 where the render parity with ``dwg.runtime`` holds (tests/test_web.py: 64-76 dB
 on the sample); positions, skin weights, part vertices and the skeleton stay float32: in float16
 they saved 0.3 MB of 3.4 and cost 5-7 dB (a 33-level worst pixel), being metres a metre from the
 origin and weights that multiply whole transforms.
@@ -35,7 +35,6 @@ import numpy as np
 from dwg.runtime.avatar import static_feeds
 from dwg.runtime.motion import PARAM_SIZES, load_motion, resample
 from dwg.runtime.play import sample_paths
-from dwg.runtime.splatting import SH_C0
 from dwg.usd import AssetError, AvatarAsset, read_avatar
 
 PAGE_FPS = 30.0
@@ -55,26 +54,32 @@ def web_arrays(asset: AvatarAsset) -> tuple[dict, dict]:
     """The page's arrays and metadata from an avatar (the one place that reads the asset's fields).
 
     Returns (arrays, meta): arrays name -> numpy array in its stored dtype; meta small JSON values.
+    Colours are stored as the degree-0 SH coefficient (N, 3); the page turns it into RGB with
+    dwg.runtime's max(0, 0.5 + SH_C0 dc).
     """
-    if int(asset.sh_degree) != 0:
+    free, bound = ((asset.free_positions, asset.free_orientations, asset.free_scales, asset.free_opacities,
+                    asset.free_sh),
+                   (asset.bound_positions, asset.bound_orientations, asset.bound_scales, asset.bound_opacities,
+                    asset.bound_sh))
+    parents, sh_degree, prompt = asset.parents, int(asset.sh_degree), asset.prompt
+    if sh_degree != 0:
         raise AssetError(f"dwg:sh_degree: the web player draws degree-0 colour only, the avatar has "
-                         f"degree {asset.sh_degree}; export a degree-0 avatar (view-dependent SH in the page is to come)")
-    J = len(asset.joint_names)
+                         f"degree {sh_degree}; export a degree-0 avatar (view-dependent SH in the page is to come)")
+    J = len(parents)
     if J > 255:
         raise AssetError(f"Skeleton.joints: {J} joints do not fit the page's uint8 joint indices; use <= 255")
     feeds = static_feeds(asset)
     free_idx, free_w = _top_k(feeds["free_weights"])
     part_idx, part_w = _top_k(feeds["part_weights"])
     f16 = np.float16
-    rgb = lambda sh: np.maximum(SH_C0 * sh[:, 0] + 0.5, 0.0)  # noqa: E731  degree 0: view-independent
     arrays = {
         "rest_joints": feeds["rest_joints"],
         "bind_inverse": feeds["bind_inverse"].reshape(J, 16),
-        "free_positions": asset.free_positions.astype(np.float32),
-        "free_rotations": asset.free_orientations.astype(f16),
-        "free_scales": asset.free_scales.astype(f16),
-        "free_opacities": asset.free_opacities.astype(f16),
-        "free_colors": rgb(asset.free_sh).astype(f16),
+        "free_positions": free[0].astype(np.float32),
+        "free_rotations": free[1].astype(f16),
+        "free_scales": free[2].astype(f16),
+        "free_opacities": free[3].astype(f16),
+        "free_sh_dc": free[4][:, 0].astype(f16),
         "free_joint_indices": free_idx,
         "free_joint_weights": free_w,
         "part_points": feeds["part_points"],
@@ -85,14 +90,14 @@ def web_arrays(asset: AvatarAsset) -> tuple[dict, dict]:
         "bound_triangle_index": feeds["bound_triangle_index"].astype(np.uint32),
         "bound_barycentrics": feeds["bound_barycentrics"].astype(f16),
         "bound_local_rotations": feeds["bound_local_rotations"].astype(f16),
-        "bound_scales": asset.bound_scales.astype(f16),
-        "bound_opacities": asset.bound_opacities.astype(f16),
-        "bound_colors": rgb(asset.bound_sh).astype(f16),
+        "bound_scales": bound[2].astype(f16),
+        "bound_opacities": bound[3].astype(f16),
+        "bound_sh_dc": bound[4][:, 0].astype(f16),
     }
-    lo, hi = asset.free_positions.min(0), asset.free_positions.max(0)
-    meta = {"joints": J, "parents": [int(p) for p in asset.parents], "num_free": asset.num_free,
-            "num_bound": asset.num_bound, "num_expression": int(feeds["part_exprdirs"].shape[0]),
-            "bounds": [lo.tolist(), hi.tolist()], "prompt": asset.prompt}
+    lo, hi = free[0].min(0), free[0].max(0)
+    meta = {"joints": J, "parents": [int(p) for p in parents], "num_free": int(free[0].shape[0]),
+            "num_bound": int(bound[0].shape[0]), "num_expression": int(feeds["part_exprdirs"].shape[0]),
+            "bounds": [lo.tolist(), hi.tolist()], "prompt": prompt}
     return arrays, meta
 
 

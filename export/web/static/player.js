@@ -15,6 +15,7 @@
 "use strict";
 (() => {
 const BLUR = 0.3, NEAR = 0.2, ALPHA_MAX = 0.99, ALPHA_MIN = 1 / 255, FOV_CLAMP = 1.3, TILE = 16;
+const SH_C0 = 0.28209479177387814;  // colour = max(0, 0.5 + SH_C0 dc), dwg.runtime.splatting's degree 0
 const TEX_W = 4096;  // texels per row of the per-Gaussian textures
 const errors = [];
 window.addEventListener("error", (e) => errors.push(String(e.message)));
@@ -462,15 +463,15 @@ async function main() {
   const { meta, A, motions } = await loadAvatar();
   const G = meta.num_free + meta.num_bound;
   const skinner = new Skinner(meta, A), sorter = new Sorter(G), gl = new Splatter(canvas, G, skinner.rows);
-  // Static per-Gaussian data: linear scales + opacity, RGB.
+  // Static per-Gaussian data: linear scales + opacity, RGB (degree 0: the same from every side).
   const shape = new Float32Array(skinner.rows * TEX_W * 4), color = new Float32Array(skinner.rows * TEX_W * 4);
   const opac = new Float32Array(G);
   [["free", 0], ["bound", meta.num_free]].forEach(([pre, off]) => {
-    const s = A[pre + "_scales"], o = A[pre + "_opacities"], c = A[pre + "_colors"];
+    const s = A[pre + "_scales"], o = A[pre + "_opacities"], c = A[pre + "_sh_dc"];
     for (let i = 0; i < o.length; i++) {
       const g = 4 * (off + i);
       shape[g] = s[3 * i]; shape[g + 1] = s[3 * i + 1]; shape[g + 2] = s[3 * i + 2]; shape[g + 3] = o[i];
-      color[g] = c[3 * i]; color[g + 1] = c[3 * i + 1]; color[g + 2] = c[3 * i + 2];
+      for (let k = 0; k < 3; k++) color[g + k] = Math.max(0, 0.5 + SH_C0 * c[3 * i + k]);
       opac[off + i] = o[i];
     }
   });
