@@ -1,0 +1,201 @@
+"""The web player (`dwg-export --web`) in a real headless Chromium against dwg.runtime's render."""
+import base64
+import json
+import os
+import shutil
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from dwg.export.web import export_web, make_server
+from dwg.runtime.cameras import spherical_camera
+from dwg.runtime.motion import load_motion, resample
+from dwg.runtime.play import sample_paths
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMEDRIVER = shutil.which("chromedriver")
+FRAME = 37
+SIZE = 256
+
+
+def chromium_options():
+    """Headless Chromium with software WebGL2 (SwiftShader through ANGLE) and the console log kept."""
+    from selenium import webdriver
+    o = webdriver.ChromeOptions()
+    o.binary_location = CHROMIUM
+    for a in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--use-angle=swiftshader",
+              "--enable-unsafe-swiftshader", "--window-size=800,700", "--force-device-scale-factor=1"):
+        o.add_argument(a)
+    o.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    return o
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not (CHROMIUM and CHROMEDRIVER):
+        pytest.skip("Chromium and chromedriver are not installed (Debian: apt-get install chromium chromium-driver)")
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=chromium_options())
+    yield driver
+    driver.quit()
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    avatar, motion = sample_paths()
+    folder = export_web(tmp_path_factory.mktemp("web") / "site", avatar, [motion])
+    server = make_server(folder, port=0)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield folder, f"http://127.0.0.1:{server.server_address[1]}/index.html"
+    server.shutdown()
+
+
+def open_page(driver, url):
+    driver.set_script_timeout(60)
+    driver.get(url)
+    got = driver.execute_async_script("const done = arguments[0]; if (!window.dwg) done('player.js did not run');"
+                                      " else window.dwg.ready.then(() => done(true), (e) => done(String(e)));")
+    assert got is True, f"the page did not load: {got}; console: {driver.get_log('browser')}"
+
+
+def capture(driver, frame, camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:
+    driver.execute_script("const [k, v, K, w, h, bg] = arguments; dwg.setBackground(bg); dwg.setFrame(k);"
+                          " dwg.setCamera(v, K, w, h);", frame, camera.viewmat.ravel().tolist(),
+                          camera.K.ravel().tolist(), camera.width, camera.height, list(background))
+    return capture_current(driver)
+
+
+def capture_current(driver) -> np.ndarray:
+    """The canvas as (H, W, 3) uint8 RGB, rendered now with the page's current state."""
+    import cv2
+    png = base64.b64decode(driver.execute_script("return dwg.capture()").split(",", 1)[1])
+    return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+
+
+def psnr(a, b) -> float:
+    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
+    return float(10 * np.log10(255.0 ** 2 / max(mse, 1e-12)))
+
+
+def test_folder_is_self_contained(served):
+    folder, _ = served
+    manifest = json.load(open(os.path.join(folder, "avatar.json")))
+    assert sorted(os.listdir(folder)) == ["avatar.bin", "avatar.json", "index.html", "motions", "player.js"]
+    html = open(os.path.join(folder, "index.html")).read() + open(os.path.join(folder, "player.js")).read()
+    assert "http://" not in html and "https://" not in html  # nothing fetched from elsewhere
+    motion = resample(load_motion(sample_paths()[1]), manifest["fps"])
+    assert manifest["motions"][0]["frames"] == motion.num_frames
+    end = max(a["offset"] + int(np.prod(a["shape"])) * np.dtype(a["dtype"]).itemsize for a in manifest["arrays"].values())
+    assert end == os.path.getsize(os.path.join(folder, "avatar.bin"))
+
+
+def test_page_matches_runtime_render(browser, served):
+    from dwg.runtime.avatar import Avatar
+    folder, url = served
+    open_page(browser, url)
+    avatar = Avatar.load(sample_paths()[0])
+    fps = json.load(open(os.path.join(folder, "avatar.json")))["fps"]
+    motion = resample(load_motion(sample_paths()[1]), fps)
+    posed = avatar.pose(motion.params(FRAME, FRAME + 1, avatar.num_expression))
+    cameras = [avatar.front_camera(SIZE)]
+    lo, hi = avatar.bounds
+    cameras.append(spherical_camera(2.2, 60.0, 75.0, 35.0, 0.5 * (lo + hi), SIZE, SIZE))
+    for cam, bg in zip(cameras, [(1.0, 1.0, 1.0), (0.1, 0.2, 0.3)]):
+        ref = avatar.render(posed, 0, cam, background=bg)
+        got = capture(browser, FRAME, cam, bg)
+        assert got.shape == ref.shape
+        # Not a blank page: the avatar covers a good part of the frame in both images.
+        assert (np.abs(ref.astype(int) - (np.array(bg) * 255).astype(int)).sum(-1) > 30).mean() > 0.05
+        assert psnr(got, ref) >= 30.0, f"page vs dwg.runtime: {psnr(got, ref):.1f} dB"
+    # A different frame really is different (the hook moves the pose).
+    other = capture(browser, 5, cameras[0])
+    assert psnr(other, avatar.render(posed, 0, cameras[0])) < 30.0
+    severe = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+    assert not severe, severe
+    assert browser.execute_script("return dwg.errors") == []
+
+
+def run_cli(argv, capsys):
+    from dwg.export.cli import main
+    rc = main(argv)
+    return rc, capsys.readouterr().err.strip().splitlines()
+
+
+def test_cli_writes_then_replaces_its_own_folder(tmp_path, capsys):
+    avatar, motion = sample_paths()
+    out = tmp_path / "site"
+    assert run_cli(["--web", str(out), "--avatar", avatar, "--motion", motion, "--motion", motion, "--fps", "24"],
+                   capsys)[0] == 0
+    manifest = json.load(open(out / "avatar.json"))
+    assert [m["name"] for m in manifest["motions"]] == ["sample_motion", "sample_motion_2"]
+    assert manifest["motions"][0]["frames"] == resample(load_motion(motion), 24.0).num_frames
+    rows = np.fromfile(out / "motions" / "sample_motion.bin", "<f4").reshape(manifest["motions"][0]["frames"], -1)
+    first = resample(load_motion(motion), 24.0).params(3, 4, manifest["num_expression"])
+    np.testing.assert_array_equal(rows[3, 3:66], first["body_pose"][0])
+    np.testing.assert_array_equal(rows[3, 165:168], first["transl"][0])
+    assert run_cli(["--web", str(out), "--avatar", avatar], capsys)[0] == 0  # its own folder: replaced
+    assert [m["name"] for m in json.load(open(out / "avatar.json"))["motions"]] == ["sample_motion"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["site"]  # no temporary folder left
+
+
+def test_cli_bad_input_is_one_line_and_touches_nothing(tmp_path, capsys):
+    avatar, _ = sample_paths()
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    inside = tmp_path / "old"
+    shutil.copytree(foreign, inside)
+    (inside / "avatar.json").write_text("{}")
+    shutil.copy(avatar, inside / "a.usdz")
+    cases = [(["--web", str(foreign), "--avatar", avatar], "--web"),
+             (["--web", str(tmp_path / "x"), "--avatar", str(tmp_path / "none.usdz")], "none.usdz"),
+             (["--web", str(tmp_path / "x"), "--avatar", avatar, "--motion", str(tmp_path / "none.npz")], "none.npz"),
+             (["--web", str(inside), "--avatar", str(inside / "a.usdz")], "inside the output folder"),
+             (["--web", str(tmp_path / "x")], "--avatar")]
+    for argv, names in cases:
+        rc, err = run_cli(argv, capsys)
+        assert rc == 2 and len(err) == 1 and names in err[0], (argv, err)
+    assert (foreign / "notes.txt").read_text() == "keep me" and (inside / "a.usdz").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine", "old"]
+
+
+def test_mouse_orbit_zoom_play_and_background(browser, served):
+    """Drag and wheel move the page's camera as dwg.runtime.cameras.spherical_camera places it."""
+    from selenium.webdriver import ActionChains
+    from selenium.webdriver.common.actions.wheel_input import ScrollOrigin
+    from selenium.webdriver.common.by import By
+
+    from dwg.runtime.avatar import Avatar
+    _, url = served
+    open_page(browser, url)
+    browser.execute_script("dwg.setFrame(arguments[0])", FRAME)
+    start = browser.execute_script("return Object.assign({}, dwg.orbit)")
+    canvas = browser.find_element(By.ID, "view")
+    ActionChains(browser).move_to_element(canvas).click_and_hold().move_by_offset(-100, 30).release().perform()
+    ActionChains(browser).scroll_from_origin(ScrollOrigin.from_element(canvas), 0, -400).perform()
+    orbit = browser.execute_script("return dwg.orbit")
+    assert orbit["azimuth"] > start["azimuth"] + 20 and orbit["elevation"] < start["elevation"] - 5
+    assert orbit["radius"] < 0.9 * start["radius"]
+    got = capture_current(browser)
+    avatar = Avatar.load(sample_paths()[0])
+    motion = resample(load_motion(sample_paths()[1]), 30.0)
+    posed = avatar.pose(motion.params(FRAME, FRAME + 1, avatar.num_expression))
+    lo, hi = avatar.bounds
+    cam = spherical_camera(orbit["radius"], orbit["azimuth"], orbit["elevation"], 30.0, 0.5 * (lo + hi),
+                           got.shape[1], got.shape[0])
+    assert psnr(got, avatar.render(posed, 0, cam)) >= 30.0
+    # The colour picker sets the background; play moves the timeline on.
+    browser.execute_script("const b = document.getElementById('background'); b.value = '#336699';"
+                           " b.dispatchEvent(new Event('input'));")
+    assert capture_current(browser)[0, 0].tolist() == [0x33, 0x66, 0x99]
+    browser.execute_script("document.getElementById('play').click()")
+    frames = set()
+    for _ in range(3):
+        time.sleep(0.4)
+        frames.add(browser.execute_script("return +document.getElementById('timeline').value"))
+    assert len(frames) > 1
+    assert not [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
