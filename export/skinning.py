@@ -3,7 +3,7 @@
 Two graphs, both pure functions of their inputs (every per-Gaussian array is a graph *input*: its
 one home is the USD stage, see ``dwg.usd.asset``):
 
-``skinning`` (inputs ``dwg.runtime.avatar.SKINNING_INPUTS``, outputs ``SKINNING_OUTPUTS``)
+``skinning`` (inputs ``dwg.runtime.graphs.SKINNING_INPUTS``, outputs ``SKINNING_OUTPUTS``)
     F frames of SMPL-X parameters -> posed free Gaussians, posed mesh-bound Gaussians, 144 joints.
 
     - Forward kinematics from the zero-pose joints (SMPL-X axis-angle, parents baked in the graph);
@@ -43,8 +43,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from dwg.runtime.avatar import NRDEFORM_INPUTS, NRDEFORM_OUTPUTS, SKINNING_INPUTS, SKINNING_OUTPUTS
-from dwg.runtime.motion import PARAM_SIZES
+from dwg.runtime.graphs import NRDEFORM_INPUTS, NRDEFORM_OUTPUTS, PARAM_SIZES, SKINNING_INPUTS, SKINNING_OUTPUTS
 from dwg.runtime.skeleton import SMPLX_PARENTS
 
 OPSET = 18

@@ -5,8 +5,8 @@
     posed = avatar.pose(load_motion("walk.npz").params(0, 8, avatar.num_expression))
     rgb = avatar.render(posed, 0, avatar.front_camera(512))   # (512, 512, 3) uint8
 
-The graphs' interface (names below) is the one ``dwg.export.skinning`` exports; the static inputs
-are built here from the asset's arrays (one home: the USD stage), once, at load time.
+The graphs' interface is ``dwg.runtime.graphs`` (the names ``dwg.export.skinning`` exports); their
+static inputs are built here from the asset's arrays (one home: the USD stage), once, at load time.
 """
 from __future__ import annotations
 
@@ -16,19 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from dwg.runtime.cameras import Camera, intrinsics, look_at
-from dwg.runtime.motion import PARAM_SIZES
+from dwg.runtime.graphs import GRAPH_INPUTS, PARAM_SIZES
 from dwg.runtime.splatting import quat_to_rotmat, splat
 from dwg.usd import AssetError, AvatarAsset, read_avatar
-
-PARAM_INPUTS = tuple(n for n, _ in PARAM_SIZES) + ("expression", "transl")
-STATIC_INPUTS = ("free_weights", "rest_joints", "bind_inverse", "keypoints", "keypoint_weights", "part_points",
-                 "part_weights", "part_exprdirs", "bound_triangles", "bound_triangle_index", "bound_barycentrics",
-                 "bound_local_rotations")
-SKINNING_INPUTS = PARAM_INPUTS + ("free_positions", "free_rotations") + STATIC_INPUTS
-SKINNING_OUTPUTS = ("posed_free_positions", "posed_free_rotations", "posed_bound_positions",
-                    "posed_bound_rotations", "joints")
-NRDEFORM_INPUTS = ("positions", "body_pose")
-NRDEFORM_OUTPUTS = ("position_offsets", "scale_offsets", "rotation_offsets")
 
 
 def quat_from_rotmat(m: np.ndarray) -> np.ndarray:
@@ -123,19 +113,18 @@ class Avatar:
             opts.intra_op_num_threads = int(threads)
         opts.log_severity_level = 3
         self.sessions = {}
-        for name in ("skinning", "nrdeform"):
+        for name in GRAPH_INPUTS:
             try:
                 self.sessions[name] = ort.InferenceSession(bytes(asset.graphs[name]), opts,
                                                            providers=["CPUExecutionProvider"])
             except Exception as e:  # onnxruntime raises its own exception types
                 raise AssetError(f"{path}: dwg:graphs:{name}: onnxruntime cannot load the graph "
                                  f"({str(e).splitlines()[0][:160]}); re-export the avatar") from None
-        want = {"skinning": SKINNING_INPUTS, "nrdeform": NRDEFORM_INPUTS}
         for name, sess in self.sessions.items():
             got = tuple(i.name for i in sess.get_inputs())
-            if got != want[name]:
+            if got != GRAPH_INPUTS[name]:
                 raise AssetError(f"{path}: dwg:graphs:{name}: inputs {got} differ from this player's "
-                                 f"{want[name]}; re-export the avatar with this dwg")
+                                 f"{GRAPH_INPUTS[name]}; re-export the avatar with this dwg")
         self.feeds = static_feeds(asset)
         self.num_expression = int(self.feeds["part_exprdirs"].shape[0])
         self.opacities = np.concatenate([asset.free_opacities, asset.bound_opacities]).astype(np.float32)

@@ -1,6 +1,7 @@
 """SMPL-X motion files: read, check, resample (numpy only).
 
-Formats read (REFERENCE 7):
+Formats read (the layouts the AMASS and Motion-X datasets publish, and the smplx package's
+argument names):
 
 - AMASS SMPL-X ``.npz``: ``poses`` (F, 165: global 0:3, body 3:66, jaw 66:69, eyes 69:75, hands
   75:165) or SMPL+H ``poses`` (F, 156: global, body, hands 66:156), ``trans`` (F, 3),
@@ -30,11 +31,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-# name, width (numbers per frame); the order the skinning graph takes them.
-PARAM_SIZES = (
-    ("global_orient", 3), ("body_pose", 63), ("jaw_pose", 3), ("leye_pose", 3), ("reye_pose", 3),
-    ("left_hand_pose", 45), ("right_hand_pose", 45),
-)
+from dwg.runtime.graphs import PARAM_SIZES
+
 ROTATION_PARAMS = tuple(n for n, _ in PARAM_SIZES)
 MOTIONX_COLUMNS = 322
 

@@ -7,6 +7,7 @@ import torch
 
 from bodyfixture import FLAME_RANGE, PART_RANGES, write_part_files, write_synthetic_body
 from dwg.runtime import skeleton
+from dwg.runtime.graphs import PARAM_SIZES
 from dwg.train.body import BodyModelError, load_body_model, skin_points
 from dwg.train.body.loader import DATA_DIR
 from dwg.train.body.model import batch_rodrigues, dynamic_contour_bins, neck_chain
@@ -15,8 +16,7 @@ import smplx  # dev extra, the oracle; `make test` installs it (a missing one mu
 
 FREEBODY = DATA_DIR / "freebody.npz"  # package data: these tests must run, never skip
 
-POSE_SIZES = dict(global_orient=3, body_pose=63, jaw_pose=3, leye_pose=3, reye_pose=3,
-                  left_hand_pose=45, right_hand_pose=45, transl=3)
+POSE_SIZES = dict(PARAM_SIZES, transl=3)
 
 
 def random_params(B, num_betas, num_expression, dtype, seed=0, scale=0.5):

@@ -10,7 +10,7 @@ from dwg.export.cli import main as export_main
 from dwg.export.skinning import Skinning, forward_kinematics, rodrigues, skinning_inputs
 from dwg.export.template import template_avatar
 from dwg.runtime.avatar import Avatar
-from dwg.runtime.motion import PARAM_SIZES
+from dwg.runtime.graphs import PARAM_SIZES
 from dwg.train.body import load_body_model
 from dwg.train.body.model import batch_rodrigues, kinematic_chain, skin_points
 from dwg.usd import read_avatar, validate_package, write_avatar

@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from dwg.runtime import skeleton
+from dwg.runtime.graphs import PARAM_SIZES
 
 __all__ = [
     "BodyModel", "BodyOutput", "batch_rodrigues", "kinematic_chain", "skin_points",
@@ -179,12 +180,6 @@ def dynamic_contour_bins(rot_mats: torch.Tensor, chain: Sequence[int]) -> torch.
 # The module
 # ---------------------------------------------------------------------------------------------
 
-_POSE_SIZES = (
-    ("global_orient", 3), ("body_pose", 63), ("jaw_pose", 3), ("leye_pose", 3), ("reye_pose", 3),
-    ("left_hand_pose", 45), ("right_hand_pose", 45),
-)
-
-
 class BodyModel(nn.Module):
     """SMPL-X body layer. Build it with `dwg.train.body.load_body_model`.
 
@@ -287,7 +282,7 @@ class BodyModel(nn.Module):
                        if v is not None and torch.as_tensor(v).dim() > 1])
         betas = self._batch("betas", betas, self.num_betas, B)
         expression = self._batch("expression", expression, self.num_expression, B)
-        pose = torch.cat([self._batch(n, given[n], s, B) for n, s in _POSE_SIZES], dim=1)
+        pose = torch.cat([self._batch(n, given[n], s, B) for n, s in PARAM_SIZES], dim=1)
         rot_mats = batch_rodrigues(pose.reshape(B, -1, 3))  # (B,55,3,3)
 
         v_shaped = (self.v_template + blend_shapes(betas, self.shapedirs)
