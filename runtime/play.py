@@ -3,14 +3,16 @@
     dwg-play AVATAR.usdz MOTION.npz -o out.mp4 [--size 512] [--fps 30] [--camera front|orbit|follow]
              [--background white|#rrggbb|r,g,b|IMAGE] [--png-dir DIR] [--motion-fps F] [--sample]
 
-Streams: the motion is posed and rendered ``--chunk`` frames at a time and each frame goes
-straight to the encoder, so memory stays flat however long the motion is.
+This module parses and checks the options; ``dwg.runtime.player.play`` runs the loop (it streams:
+the motion is posed ``--chunk`` frames at a time and each frame goes straight to the encoder, so
+memory stays flat however long the motion is).
 Bad input (avatar, motion, output path, options) ends with one line on stderr and exit status 2;
 no output is left behind.
 """
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import sys
 import time
@@ -18,7 +20,7 @@ from importlib import resources
 
 import numpy as np
 
-from dwg.runtime.cameras import Camera, intrinsics, look_at
+from dwg.runtime import player
 from dwg.runtime.motion import MotionError, load_motion, resample
 from dwg.runtime.video import Mp4Writer, PngWriter, VideoError
 from dwg.usd import AssetError
@@ -66,24 +68,13 @@ def parse_background(value: str, size: int):
     raise PlayError(f"--background: {value!r} is neither a colour (white, #rrggbb, r,g,b) nor an image file")
 
 
-def make_camera(kind: str, frame: int, n_frames: int, avatar, size: int, joints: np.ndarray,
-                fovy: float = 30.0) -> Camera:
-    """front: fixed on +Z at the canonical body; orbit: one turn over the clip; follow: front view
-    that tracks the pelvis (joint 0) sideways and in depth."""
-    base = avatar.front_camera(size, fovy)
-    lo, hi = avatar.bounds
-    target = 0.5 * (lo + hi)
-    dist = float(np.linalg.norm(base.centre - target))
-    K = intrinsics(fovy, size, size)
+def camera_path(kind: str, avatar, num_frames: int, size: int):
+    """--camera front|orbit|follow as the player's ``cameras`` argument (dwg.runtime.player)."""
     if kind == "front":
-        return base
+        return player.front_cameras(avatar, size)
     if kind == "orbit":
-        a = 2 * np.pi * frame / max(n_frames, 1)
-        eye = target + dist * np.array([np.sin(a), 0.0, np.cos(a)])
-        return Camera(look_at(eye, target), K, size, size)
-    shift = joints[0] - avatar.asset.rest_joints[0]
-    tgt = target + np.array([shift[0], 0.0, shift[2]])
-    return Camera(look_at(tgt + np.array([0.0, 0.0, dist]), tgt), K, size, size)
+        return player.circling_cameras(avatar, num_frames, size)
+    return player.following_camera(avatar, size)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -127,46 +118,32 @@ def play(args, out=sys.stderr) -> dict:
         raise PlayError(f"--max-frames: {args.max_frames} must be a positive number of frames")
     if args.threads is not None and args.threads <= 0:
         raise PlayError(f"--threads: {args.threads} must be a positive number of threads (or leave it out)")
-    timings = {"motion parse": 0.0, "skinning": 0.0, "deformation": 0.0, "splat": 0.0, "encode": 0.0}
     t = time.perf_counter()
     motion = resample(load_motion(args.motion, fps=args.motion_fps), args.fps)
-    timings["motion parse"] = time.perf_counter() - t
+    parse = time.perf_counter() - t
     colour, image = parse_background(args.background, args.size)
     avatar = Avatar.load(args.avatar, threads=args.threads)
     n = motion.num_frames if args.max_frames is None else min(motion.num_frames, args.max_frames)
+    backgrounds = colour if image is None else itertools.repeat(image)
+
+    cameras = camera_path(args.camera, avatar, n, args.size)
 
     sinks = []
-    try:
+    try:  # player.play aborts the sinks on any error; until it has them, this does
         if args.output:
             sinks.append(Mp4Writer(args.output, args.size, args.size, args.fps))
         if args.png_dir:
             sinks.append(PngWriter(args.png_dir))
         from tqdm import tqdm
         bar = tqdm(total=n, unit="frame", file=out, disable=args.quiet, desc="dwg-play")
-        for start in range(0, n, args.chunk):
-            stop = min(n, start + args.chunk)
-            posed = avatar.pose(motion.params(start, stop, avatar.num_expression))
-            for f in range(stop - start):
-                cam = make_camera(args.camera, start + f, n, avatar, args.size, posed.joints[f])
-                rgb = avatar.render(posed, f, cam, background=colour if colour is not None else (1, 1, 1), image=image)
-                t = time.perf_counter()
-                for s in sinks:
-                    s.write(rgb)
-                timings["encode"] += time.perf_counter() - t
-                bar.update(1)
-        bar.close()
-        t = time.perf_counter()
-        for s in sinks:
-            s.close()
-        timings["encode"] += time.perf_counter() - t
     except BaseException:
         for s in sinks:
             s.abort()
         raise
-    for k in ("skinning", "deformation", "splat"):
-        timings[k] = avatar.timings[k]
-    timings["frames"] = n
-    return timings
+    stats = player.play(avatar, motion, cameras, backgrounds, sinks, chunk=args.chunk, max_frames=n,
+                        on_frame=lambda i: bar.update(1))
+    bar.close()
+    return {"motion parse": parse, **stats}
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,230 @@
+"""Play an avatar along a motion: pose it a chunk of frames at a time, render and composite each
+frame, hand it to sinks. ``dwg-play`` is this module behind a command line.
+
+    from dwg.runtime.avatar import Avatar
+    from dwg.runtime.motion import load_motion, resample
+    from dwg.runtime.player import front_cameras, play
+    from dwg.runtime.video import Mp4Writer
+
+    avatar = Avatar.load("avatar.usdz")
+    motion = resample(load_motion("walk.npz"), 30.0)
+    stats = play(avatar, motion, front_cameras(avatar, 512), (1.0, 1.0, 1.0),
+                 [Mp4Writer("out.mp4", 512, 512, 30.0)])
+
+Arguments shared by :func:`play` and :func:`render_frames`:
+
+- ``cameras``: an iterable of :class:`~dwg.runtime.cameras.Camera`, one per frame (a list, or an
+  endless iterator such as :func:`front_cameras`), or a callable ``(frame_index, joints) -> Camera``
+  for cameras that follow the body; ``joints`` (144, 3) float32 are that frame's posed SMPL-X
+  output joints in world space (joint 0 the pelvis).
+- ``backgrounds``: one colour (3,) RGB in [0, 1] behind every frame, or an iterable of (H, W, 3)
+  float images in [0, 1], one per frame at the camera's size; an image is composited as
+  ``rgb + (1 - alpha) * image`` with the avatar premultiplied on black.
+- Frames are (H, W, 3) uint8 RGB. The motion is posed ``chunk`` frames per graph call and each
+  frame is rendered when it is asked for, so memory stays flat however long the motion is.
+- Cameras and backgrounds are drawn one per frame, in step with the frames; too few of either
+  (or a wrong size or type) raises ValueError / TypeError naming the argument and the frame.
+"""
+from __future__ import annotations
+
+import itertools
+import numbers
+import time
+from typing import Callable, Iterable, Iterator, Union
+
+import numpy as np
+
+from dwg.runtime.cameras import Camera, intrinsics, look_at
+
+WHITE = (1.0, 1.0, 1.0)
+_END = object()  # what next() returns when cameras or backgrounds run out
+# The Avatar.timings stages one run adds to (seconds).
+STAGES = ("deformation", "skinning", "splat")
+
+Cameras = Union[Iterable[Camera], Callable[[int, np.ndarray], Camera]]
+
+
+def render_frames(avatar, motion, cameras: Cameras, backgrounds=WHITE, *, chunk: int = 8,
+                  max_frames: int | None = None) -> Iterator[np.ndarray]:
+    """Yield the composited frames of ``motion`` played by ``avatar`` (see the module docstring).
+
+    avatar: a :class:`~dwg.runtime.avatar.Avatar`; motion: a :class:`~dwg.runtime.motion.Motion`
+    already at the output frame rate; max_frames: stop after this many (default: all).
+    The arguments are checked here, before the first frame; the frames come lazily.
+    """
+    n = _frame_count(motion, max_frames)
+    if int(chunk) != chunk or chunk < 1:
+        raise ValueError(f"chunk: {chunk!r} must be a positive whole number of frames")
+    camera_at = _camera_source(cameras, n)
+    colour, images = _background_source(backgrounds, n)
+    return _frames(avatar, motion, n, int(chunk), camera_at, colour, images)
+
+
+def play(avatar, motion, cameras: Cameras, backgrounds=WHITE, sinks: Iterable = (), *, chunk: int = 8,
+         max_frames: int | None = None, on_frame: Callable[[int], None] | None = None) -> dict:
+    """Play ``motion`` into every sink; return seconds per stage and the frame count.
+
+    sinks: objects with ``write(rgb)`` ((H, W, 3) uint8), ``close()`` and ``abort()``, such as
+    ``dwg.runtime.video.Mp4Writer`` / ``PngWriter``: each gets every frame, then ``close()``; on any
+    error (or KeyboardInterrupt) every sink gets ``abort()`` instead and the error propagates.
+    on_frame: called with the frame index once that frame has reached the sinks (progress bars).
+    Returns {"deformation", "skinning", "splat", "encode": seconds this run spent in each,
+    "frames": frames written}; "encode" is the time inside the sinks' write and close.
+    """
+    sinks = list(sinks)
+    before = {k: avatar.timings[k] for k in STAGES}
+    encode, frames = 0.0, 0
+    try:
+        for rgb in render_frames(avatar, motion, cameras, backgrounds, chunk=chunk, max_frames=max_frames):
+            t = time.perf_counter()
+            for s in sinks:
+                s.write(rgb)
+            encode += time.perf_counter() - t
+            if on_frame is not None:
+                on_frame(frames)
+            frames += 1
+        t = time.perf_counter()
+        for s in sinks:
+            s.close()
+        encode += time.perf_counter() - t
+    except BaseException:
+        for s in sinks:
+            s.abort()
+        raise
+    stats = {k: avatar.timings[k] - before[k] for k in STAGES}
+    stats.update(encode=encode, frames=frames)
+    return stats
+
+
+# --------------------------------------------------------------------------- camera paths
+
+
+def front_cameras(avatar, size: int, fovy_deg: float = 30.0) -> Iterator[Camera]:
+    """The avatar's front camera (on +Z at the canonical body, framing its height), every frame."""
+    return itertools.repeat(avatar.front_camera(size, fovy_deg))
+
+
+def circling_cameras(avatar, num_frames: int, size: int, fovy_deg: float = 30.0) -> list[Camera]:
+    """``num_frames`` cameras making one turn about the vertical axis through the canonical body's
+    centre, starting at the front camera and keeping its distance (frame k at angle 2 pi k / n)."""
+    target, dist, K = _framing(avatar, size, fovy_deg)
+    cams = []
+    for frame in range(num_frames):
+        a = 2 * np.pi * frame / max(num_frames, 1)
+        eye = target + dist * np.array([np.sin(a), 0.0, np.cos(a)])
+        cams.append(Camera(look_at(eye, target), K, size, size))
+    return cams
+
+
+def following_camera(avatar, size: int, fovy_deg: float = 30.0) -> Callable[[int, np.ndarray], Camera]:
+    """A front camera that tracks the pelvis (joint 0) sideways and in depth (not in height), as
+    the ``cameras`` callable ``(frame_index, joints (144, 3)) -> Camera``."""
+    target, dist, K = _framing(avatar, size, fovy_deg)
+    rest_pelvis = avatar.asset.rest_joints[0]
+
+    def camera(frame: int, joints: np.ndarray) -> Camera:
+        shift = joints[0] - rest_pelvis
+        tgt = target + np.array([shift[0], 0.0, shift[2]])
+        return Camera(look_at(tgt + np.array([0.0, 0.0, dist]), tgt), K, size, size)
+
+    return camera
+
+
+def _framing(avatar, size, fovy_deg):
+    """Centre of the canonical body's box, the front camera's distance to it, and K."""
+    lo, hi = avatar.bounds
+    target = 0.5 * (lo + hi)
+    dist = float(np.linalg.norm(avatar.front_camera(size, fovy_deg).centre - target))
+    return target, dist, intrinsics(fovy_deg, size, size)
+
+
+# --------------------------------------------------------------------------- the loop and its checks
+
+
+def _frames(avatar, motion, n, chunk, camera_at, colour, images):
+    for start in range(0, n, chunk):
+        stop = min(n, start + chunk)
+        posed = avatar.pose(motion.params(start, stop, avatar.num_expression))
+        for f in range(stop - start):
+            cam = camera_at(start + f, posed.joints[f])
+            if images is None:
+                yield avatar.render(posed, f, cam, background=colour)
+            else:
+                yield avatar.render(posed, f, cam, image=_image(next(images, _END), start + f, n, cam))
+
+
+def _frame_count(motion, max_frames):
+    n = int(motion.num_frames)
+    if max_frames is None:
+        return n
+    if int(max_frames) != max_frames or max_frames < 1:
+        raise ValueError(f"max_frames: {max_frames!r} must be a positive whole number of frames (or None)")
+    return min(n, int(max_frames))
+
+
+def _check_count(name, items, n):
+    if hasattr(items, "__len__") and len(items) < n:
+        raise ValueError(f"{name}: {len(items)} given for {n} frames; pass one per frame")
+
+
+def _camera_source(cameras, n):
+    if callable(cameras):
+        def camera_at(frame, joints):
+            return _camera(cameras(frame, joints), frame)
+        return camera_at
+    try:
+        it = iter(cameras)
+    except TypeError:
+        raise TypeError(f"cameras: {type(cameras).__name__} is neither an iterable of Camera (one per frame) "
+                        "nor a callable (frame_index, joints) -> Camera; for one fixed camera pass "
+                        "itertools.repeat(camera)") from None
+    _check_count("cameras", cameras, n)
+
+    def camera_at(frame, joints):
+        cam = next(it, _END)
+        if cam is _END:
+            raise ValueError(f"cameras: ran out at frame {frame} of {n}; pass one camera per frame")
+        return _camera(cam, frame)
+    return camera_at
+
+
+def _camera(cam, frame):
+    if not isinstance(cam, Camera):
+        raise TypeError(f"cameras: frame {frame} got a {type(cam).__name__}; pass dwg.runtime.cameras.Camera")
+    return cam
+
+
+def _is_colour(value) -> bool:
+    if isinstance(value, np.ndarray):
+        return value.shape == (3,)
+    return (isinstance(value, (tuple, list)) and len(value) == 3
+            and all(isinstance(x, numbers.Real) for x in value))
+
+
+def _background_source(backgrounds, n):
+    """-> (colour (3,) float64, None) or (None, iterator of images)."""
+    if _is_colour(backgrounds):
+        colour = np.asarray(backgrounds, np.float64)
+        if not np.isfinite(colour).all():
+            raise ValueError(f"backgrounds: colour {backgrounds!r} must be finite RGB in [0, 1]")
+        return colour, None
+    if isinstance(backgrounds, np.ndarray) and backgrounds.ndim != 4:
+        raise ValueError(f"backgrounds: an array of shape {backgrounds.shape} is neither a colour (3,) nor "
+                         "frames (F, H, W, 3); for one still image pass itertools.repeat(image)")
+    try:
+        it = iter(backgrounds)
+    except TypeError:
+        raise TypeError(f"backgrounds: {type(backgrounds).__name__} is neither a colour (r, g, b) nor an "
+                        "iterable of (H, W, 3) images") from None
+    _check_count("backgrounds", backgrounds, n)
+    return None, it
+
+
+def _image(img, frame, n, cam):
+    if img is _END:
+        raise ValueError(f"backgrounds: ran out at frame {frame} of {n}; pass one image per frame")
+    img = np.asarray(img)
+    if img.shape != (cam.height, cam.width, 3) or img.dtype.kind != "f":
+        raise ValueError(f"backgrounds: frame {frame} is {img.dtype} {img.shape}; the camera renders "
+                         f"{cam.height}x{cam.width}: pass ({cam.height}, {cam.width}, 3) float images in [0, 1]")
+    return img
