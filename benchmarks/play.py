@@ -1,4 +1,4 @@
-"""End-to-end player speed and memory (CPU, no torch).
+"""End-to-end player speed and memory (CPU, no torch), through the player API (dwg.runtime.player).
 
     .venv/bin/python benchmarks/play.py [--frames 30] [--size 512] [--long 10000] [--threads N]
 
@@ -24,21 +24,25 @@ import time
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FPS = 30.0  # dwg-play's default output rate
 
 
 def run_clip(avatar_path, motion_path, frames, size, threads=None, png=None):
-    from dwg.runtime.play import build_parser, play
+    """dwg-play's work through the player API: read the motion and avatar, play to an mp4 (and PNGs)."""
+    from dwg.runtime import player
+    from dwg.runtime.avatar import Avatar
+    from dwg.runtime.motion import load_motion, resample
+    from dwg.runtime.video import Mp4Writer, PngWriter
     with tempfile.TemporaryDirectory() as tmp:
-        argv = [avatar_path, motion_path, "-o", os.path.join(tmp, "o.mp4"), "--size", str(size),
-                "--max-frames", str(frames), "--quiet"]
-        if threads:
-            argv += ["--threads", str(threads)]
-        if png:
-            argv += ["--png-dir", png]
-        args = build_parser().parse_args(argv)
         t0 = time.perf_counter()
-        stages = play(args, out=open(os.devnull, "w"))
+        motion = resample(load_motion(motion_path), FPS)
+        parse = time.perf_counter() - t0
+        avatar = Avatar.load(avatar_path, threads=threads)
+        sinks = [Mp4Writer(os.path.join(tmp, "o.mp4"), size, size, FPS)] + ([PngWriter(png)] if png else [])
+        stages = player.play(avatar, motion, player.front_cameras(avatar, size), player.WHITE, sinks,
+                             max_frames=frames)
         wall = time.perf_counter() - t0
+    stages["motion parse"] = parse
     return wall, stages
 
 
@@ -67,20 +71,19 @@ def subset_asset(asset, n_free, n_bound):
 
 
 PEAK = """
-import resource, sys, json
-sys.argv = ["dwg-play"] + sys.argv[1:]
-from dwg.runtime.play import build_parser, play
-import os
-stages = play(build_parser().parse_args(sys.argv[1:]), out=open(os.devnull, "w"))
+import importlib.util, json, resource, sys
+spec = importlib.util.spec_from_file_location("bench_play", sys.argv[1])
+bench = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(bench)
+_, stages = bench.run_clip(sys.argv[2], sys.argv[3], int(sys.argv[4]), 32)
 print(json.dumps({"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "frames": stages["frames"]}))
 """
 
 
-def peak_memory(avatar_path, motion_path, frames, tmp):
-    out = os.path.join(tmp, f"long{frames}.mp4")
+def peak_memory(avatar_path, motion_path, frames):
     t0 = time.perf_counter()
-    res = subprocess.run([sys.executable, "-c", PEAK, avatar_path, motion_path, "-o", out, "--size", "32",
-                          "--max-frames", str(frames), "--quiet"], capture_output=True, text=True, check=True)
+    res = subprocess.run([sys.executable, "-c", PEAK, os.path.abspath(__file__), avatar_path, motion_path, str(frames)],
+                         capture_output=True, text=True, check=True)
     r = json.loads(res.stdout.strip().splitlines()[-1])
     r["wall_s"] = time.perf_counter() - t0
     return r
@@ -120,7 +123,7 @@ def main():
                  mocap_frame_rate=m["mocap_frame_rate"])
 
         run_clip(avatar_path, motion_path, 2, 64)  # numba JIT cache and onnxruntime warm-up
-        print(f"dwg-play at {a.size}x{a.size}, {a.frames} frames, threads={a.threads or 'default'} "
+        print(f"dwg-play (player API) at {a.size}x{a.size}, {a.frames} frames, threads={a.threads or 'default'} "
               f"(sample: {asset.num_free} free + {asset.num_bound} bound Gaussians)")
         wall, st = run_clip(avatar_path, motion_path, a.frames, a.size, a.threads)
         report(f"sample ({asset.num_free + asset.num_bound} Gaussians)", wall, st)
@@ -134,8 +137,8 @@ def main():
         shutil.copy(os.path.join(fig, f"frame_{min(45, a.frames - 1):06d}.png"),
                     os.path.join(ROOT, "benchmarks", "figures", "play_frame.png"))
 
-        short = peak_memory(small, long_motion, max(1, a.long // 10), tmp)
-        long = peak_memory(small, long_motion, a.long, tmp)
+        short = peak_memory(small, long_motion, max(1, a.long // 10))
+        long = peak_memory(small, long_motion, a.long)
         print(f"peak memory (ru_maxrss, 32x32, 4k Gaussians): {short['frames']} frames {short['peak_rss_mb']:.0f} MB "
               f"({short['wall_s']:.0f} s), {long['frames']} frames {long['peak_rss_mb']:.0f} MB ({long['wall_s']:.0f} s)")
 
