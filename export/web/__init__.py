@@ -13,7 +13,7 @@ The page skins every frame the way the ``skinning`` graph does (``dwg.export.ski
 kinematics in double, free Gaussians by their top-K joint influences with Shepperd's quaternion of
 the blended linear part, mesh-bound Gaussians at their barycentrics on the skinned, expression-
 blended part triangles, turning with the triangle frame times their local rotation) and splats
-with ``dwg.runtime.splatting``'s conventions. NRDeform is not run in the page: the template
+with ``dwg.runtime.splat``'s conventions. NRDeform is not run in the page: the template
 avatar's is the identity (see the README for the plan).
 
 Arrays are float16 where the render parity with ``dwg.runtime`` holds (tests/test_web.py: 64-76 dB
@@ -33,7 +33,8 @@ from importlib import resources
 import numpy as np
 
 from dwg.runtime.avatar import static_feeds
-from dwg.runtime.motion import PARAM_SIZES, load_motion, resample
+from dwg.runtime.graphs import PARAM_SIZES
+from dwg.runtime.motion import load_motion, resample
 from dwg.runtime.play import sample_paths
 from dwg.usd import AssetError, AvatarAsset, read_avatar
 
