@@ -115,9 +115,8 @@ def main():
         write_avatar(subset_asset(asset, 2000, 2000), small)
         long_motion = os.path.join(tmp, "long.npz")
         m = make_sample_motion()
-        reps = a.long // len(m["poses"]) + 1
-        np.savez(long_motion, poses=np.tile(m["poses"], (reps, 1)), trans=np.tile(m["trans"], (reps, 1)),
-                 mocap_frame_rate=m["mocap_frame_rate"])
+        reps = a.long // len(m["global_orient"]) + 1
+        np.savez(long_motion, **{k: np.tile(v, (reps, 1)) if v.ndim == 2 else v for k, v in m.items()})
 
         run_clip(avatar_path, motion_path, 2, 64)  # numba JIT cache and onnxruntime warm-up
         print(f"dwg-play at {a.size}x{a.size}, {a.frames} frames, threads={a.threads or 'default'} "

@@ -2,7 +2,8 @@
 
     from dwg.runtime import Avatar, load_motion
     avatar = Avatar.load("avatar.usdz")
-    posed = avatar.pose(load_motion("walk.npz").params(0, 8, avatar.num_expression))
+    motion = load_motion("walk.npz")
+    posed = avatar.pose(motion.params(0, 8, avatar.num_expression, rest_pelvis=avatar.asset.rest_joints[0]))
     rgb = avatar.render(posed, 0, avatar.front_camera(512))   # (512, 512, 3) uint8
 
 The graphs' interface (names below) is the one ``dwg.export.skinning`` exports; the static inputs

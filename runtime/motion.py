@@ -50,6 +50,13 @@ class Motion:
     global_orient (F,3), body_pose (F,63), jaw_pose (F,3), leye_pose (F,3), reye_pose (F,3),
     left_hand_pose (F,45), right_hand_pose (F,45), expression (F,E) (E may be 0), transl (F,3);
     fps frames per second; betas (B,) as found in the file (not applied by the player).
+
+    Rotations and transl are already in dwg's Y-up world; what depends on the avatar is kept
+    apart (see ``dwg.runtime.readers.world``): ``pelvis_transform`` M (3, 3) or (F, 3, 3) makes
+    the translation ``transl + M @ J0`` for an avatar whose rest pelvis is J0, and ``hands``
+    says whether the hand poses are absolute ("flat") or relative to the body model's hand mean
+    ("relative"). ``up_axis`` and ``source`` record where the motion came from; ``notes`` are
+    things a player says once (a missing SMPL model, dropped PCA hands).
     """
 
     global_orient: np.ndarray
@@ -63,6 +70,11 @@ class Motion:
     transl: np.ndarray
     fps: float
     betas: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    up_axis: str = "y"
+    hands: str = "flat"
+    pelvis_transform: np.ndarray = field(default_factory=lambda: np.zeros((3, 3), np.float32))
+    source: str = ""
+    notes: tuple = ()
 
     @property
     def num_frames(self) -> int:
@@ -72,16 +84,29 @@ class Motion:
     def duration(self) -> float:
         return (self.num_frames - 1) / self.fps if self.num_frames else 0.0
 
-    def params(self, start: int = 0, stop: int | None = None, num_expression: int | None = None) -> dict:
-        """Frames [start, stop) as a dict of float32 arrays, expression padded/cut to num_expression."""
+    def params(self, start: int = 0, stop: int | None = None, num_expression: int | None = None,
+               rest_pelvis: np.ndarray | None = None, hand_mean: tuple | None = None) -> dict:
+        """Frames [start, stop) as a dict of float32 arrays, expression padded/cut to num_expression.
+
+        ``rest_pelvis`` (3,): the avatar's rest pelvis J0 (``asset.rest_joints[0]``); without it a
+        motion converted from another up axis is off by the constant ``M @ J0``. ``hand_mean``
+        (left (45,), right (45,)): the avatar's hand mean, added to "relative" hands.
+        """
         sl = slice(start, stop)
         out = {n: np.ascontiguousarray(getattr(self, n)[sl], np.float32) for n, _ in PARAM_SIZES}
+        if self.hands == "relative" and hand_mean is not None:
+            for n, mean in zip(("left_hand_pose", "right_hand_pose"), hand_mean):
+                out[n] = np.ascontiguousarray(out[n] + np.asarray(mean, np.float32).reshape(1, 45))
         e = np.ascontiguousarray(self.expression[sl], np.float32)
         if num_expression is not None:
             F = e.shape[0]
             e = np.concatenate([e, np.zeros((F, max(0, num_expression - e.shape[1])), np.float32)], 1)[:, :num_expression]
         out["expression"] = np.ascontiguousarray(e)
-        out["transl"] = np.ascontiguousarray(self.transl[sl], np.float32)
+        transl = self.transl[sl].astype(np.float64)
+        if rest_pelvis is not None:
+            M = self.pelvis_transform if self.pelvis_transform.ndim == 2 else self.pelvis_transform[sl]
+            transl = transl + M.astype(np.float64) @ np.asarray(rest_pelvis, np.float64).reshape(3)
+        out["transl"] = np.ascontiguousarray(transl, np.float32)
         return out
 
 
@@ -125,11 +150,11 @@ def _fps(path, value, key):
     except (TypeError, ValueError):
         f = float("nan")
     if not np.isfinite(f) or f <= 0:
-        raise _fail(path, key, f"frame rate {value!r} is not a positive number", "pass --fps")
+        raise _fail(path, key, f"frame rate {value!r} is not a positive number", "pass --motion-fps")
     return f
 
 
-def _from_fields(path, fields, F, fps, betas):
+def _from_fields(path, fields, F, fps, betas, **provenance):
     for n, w in PARAM_SIZES:
         fields.setdefault(n, np.zeros((F, w)))
     fields.setdefault("expression", np.zeros((F, 0)))
@@ -137,7 +162,7 @@ def _from_fields(path, fields, F, fps, betas):
     if F == 0:
         raise _fail(path, "frames", "the motion has zero frames", "pass a motion with at least one frame")
     return Motion(**{k: v.astype(np.float32) for k, v in fields.items()}, fps=fps,
-                  betas=np.asarray(betas, np.float32).reshape(-1))
+                  betas=np.asarray(betas, np.float32).reshape(-1), **provenance)
 
 
 def _read_npz(path, data, fps):
@@ -196,9 +221,9 @@ def _read_npz(path, data, fps):
     if rate_keys:
         rate = _fps(path, _read(path, data, rate_keys[0]), rate_keys[0])
     elif fps is not None:
-        rate = _fps(path, fps, "--fps")
+        rate = _fps(path, fps, "--motion-fps")
     else:
-        raise _fail(path, "mocap_frame_rate", "missing, so the frame rate is unknown", "pass --fps")
+        raise _fail(path, "mocap_frame_rate", "missing, so the frame rate is unknown", "pass --motion-fps")
     betas = np.zeros(0)
     if "betas" in keys:  # informative only: a bad one is dropped rather than refused
         try:
@@ -207,7 +232,10 @@ def _read_npz(path, data, fps):
             b = np.zeros(0)
         if b.dtype.kind in "fiu" and b.size and np.isfinite(b).all():
             betas = (b if b.ndim <= 1 else b.reshape(b.shape[0], -1)[0]).reshape(-1)
-    return _from_fields(path, fields, F, rate, betas)
+    if "poses" in keys or "root_orient" in keys:  # AMASS's own keys: its world is Z up
+        from dwg.runtime.readers.amass import amass_motion
+        return amass_motion(path, data, fields, F, rate, betas)
+    return _from_fields(path, fields, F, rate, betas, source="smplx-keys")
 
 
 def _read_motionx(path, a, fps):
@@ -221,31 +249,48 @@ def _read_motionx(path, a, fps):
         bad = int(np.argwhere(~np.isfinite(a))[0][0])
         raise _fail(path, "array", f"holds NaN or infinite values (first at frame {bad})", "clean the motion")
     if fps is None:
-        raise _fail(path, "frame rate", "Motion-X files carry none", "pass --fps (Motion-X is usually 30)")
-    rate = _fps(path, fps, "--fps")
+        raise _fail(path, "frame rate", "Motion-X files carry none", "pass --motion-fps (Motion-X is usually 30)")
+    rate = _fps(path, fps, "--motion-fps")
     fields = {"global_orient": a[:, 0:3], "body_pose": a[:, 3:66], "left_hand_pose": a[:, 66:111],
               "right_hand_pose": a[:, 111:156], "jaw_pose": a[:, 156:159], "expression": a[:, 159:209],
               "transl": a[:, 309:312]}
-    return _from_fields(path, fields, a.shape[0], rate, a[0, 312:322] if a.shape[0] else np.zeros(0))
+    return _from_fields(path, fields, a.shape[0], rate, a[0, 312:322] if a.shape[0] else np.zeros(0),
+                        source="motion-x")
 
 
-def load_motion(path, fps: float | None = None) -> Motion:
-    """Read a motion file; ``fps`` is used where the file has no frame rate (it never overrides one)."""
+def load_motion(path, fps: float | None = None, person: int | None = None, frame: str | None = None) -> Motion:
+    """Read a motion file; ``fps`` is used where the file has no frame rate (it never overrides one).
+
+    ``person``: which person of a 3DPW sequence; ``frame``: "world" or "camera" for a TRAM track.
+    Pickles (AIST++, 3DPW, TalkSHOW, TRAM) are read by ``dwg.runtime.readers`` without running code.
+    """
     path = os.fspath(path)
+    what = "pass an AMASS .npz, Motion-X/TalkSHOW .npy, AIST++/3DPW/TalkSHOW .pkl or TRAM hps_track .npy"
     if not os.path.isfile(path):
-        raise MotionError(f"{path}: file: does not exist; pass an AMASS .npz or Motion-X .npy motion")
+        raise MotionError(f"{path}: file: does not exist; {what}")
     with open(path, "rb") as f:
         magic = f.read(6)
+    if magic[:1] == b"\x80" or path.lower().endswith((".pkl", ".pickle")):
+        from dwg.runtime.readers import read_pickle_motion
+        return read_pickle_motion(path, fps=fps, person=person, frame=frame)
     if magic[:4] != b"PK\x03\x04" and magic != b"\x93NUMPY":
-        raise MotionError(f"{path}: file: not a numpy .npz/.npy file; pass an AMASS .npz or Motion-X .npy motion")
+        raise MotionError(f"{path}: file: not a numpy .npz/.npy file or a pickle; {what}")
+    if magic == b"\x93NUMPY":
+        from dwg.runtime.readers.safepickle import npy_holds_objects
+        if npy_holds_objects(path):  # np.save of a dict (TRAM): a pickle after the header
+            from dwg.runtime.readers import read_pickle_motion
+            return read_pickle_motion(path, fps=fps, person=person, frame=frame, npy=True)
     try:
         data = np.load(path, allow_pickle=False)
     except ValueError as e:
         msg = "pickled objects are not read" if "pickle" in str(e).lower() else "not a numpy .npz/.npy file"
-        raise MotionError(f"{path}: file: {msg}; pass an AMASS .npz or Motion-X .npy motion") from None
+        raise MotionError(f"{path}: file: {msg}; {what}") from None
     except (OSError, EOFError, zipfile.BadZipFile, KeyError, RuntimeError, zlib.error) as e:
-        raise MotionError(f"{path}: file: unreadable ({type(e).__name__}); pass an AMASS .npz or Motion-X .npy") from None
+        raise MotionError(f"{path}: file: unreadable ({type(e).__name__}); {what}") from None
     if isinstance(data, np.ndarray):
+        from dwg.runtime.readers.talkshow import TALKSHOW_COLUMNS, read_talkshow_npy
+        if data.ndim == 2 and data.shape[1] == TALKSHOW_COLUMNS:
+            return read_talkshow_npy(path, data, fps)
         return _read_motionx(path, data, fps)
     with data:
         try:
@@ -311,14 +356,18 @@ def resample(motion: Motion, fps: float) -> Motion:
     for n in ("transl", "expression"):
         a = getattr(motion, n).astype(np.float64)
         out[n] = ((1 - w) * a[i0] + w * a[i1]).astype(np.float32)
-    return Motion(**out, fps=float(fps), betas=motion.betas)
+    if motion.pelvis_transform.ndim == 3:  # per frame (a moving camera's rotation): linear, like transl
+        M = motion.pelvis_transform.astype(np.float64)
+        out["pelvis_transform"] = ((1 - w[:, :, None]) * M[i0] + w[:, :, None] * M[i1]).astype(np.float32)
+    return replace(motion, **out, fps=float(fps))
 
 
 # --------------------------------------------------------------------------- the sample motion
 
 
 def make_sample_motion(seconds: float = 2.0, fps: float = 30.0) -> dict:
-    """A short procedural dance as an AMASS SMPL-X npz dict (poses 165, trans, mocap_frame_rate).
+    """A short procedural dance as a Y-up npz dict with the SMPL-X layer's keys (global_orient,
+    body_pose, jaw/eye/hand poses, transl, fps): AMASS's own keys would say Z up.
 
     A step in place with swinging arms, a wave of the right hand, a head turn and an open jaw:
     enough motion in every part (body, hands, face) that a rendered clip shows it moving.
@@ -346,6 +395,8 @@ def make_sample_motion(seconds: float = 2.0, fps: float = 30.0) -> dict:
     poses[:, 1] = 0.3 * np.sin(ph)                   # the whole body turns a little
     trans = np.zeros((F, 3))
     trans[:, 1] = 0.03 * np.abs(np.sin(2 * ph))      # bob with the steps
-    return {"poses": poses.astype(np.float32), "trans": trans.astype(np.float32),
-            "mocap_frame_rate": np.array(fps), "betas": np.zeros(16, np.float32),
-            "gender": np.array("neutral")}
+    poses = poses.astype(np.float32)
+    return {"global_orient": poses[:, 0:3], "body_pose": poses[:, 3:66], "jaw_pose": poses[:, 66:69],
+            "leye_pose": poses[:, 69:72], "reye_pose": poses[:, 72:75], "left_hand_pose": poses[:, 75:120],
+            "right_hand_pose": poses[:, 120:165], "transl": trans.astype(np.float32), "fps": np.array(fps),
+            "betas": np.zeros(16, np.float32)}

@@ -1,7 +1,8 @@
 """``dwg-play``: render an avatar driven by a motion file to an H.264 mp4 (or PNGs) on the CPU.
 
-    dwg-play AVATAR.usdz MOTION.npz -o out.mp4 [--size 512] [--fps 30] [--camera front|orbit|follow]
+    dwg-play AVATAR.usdz MOTION -o out.mp4 [--size 512] [--fps 30] [--camera front|orbit|follow]
              [--background white|#rrggbb|r,g,b|IMAGE] [--png-dir DIR] [--motion-fps F] [--sample]
+             [--person N] [--motion-frame world|camera]
 
 Streams: the motion is posed and rendered ``--chunk`` frames at a time and each frame goes
 straight to the encoder, so memory stays flat however long the motion is.
@@ -89,11 +90,15 @@ def make_camera(kind: str, frame: int, n_frames: int, avatar, size: int, joints:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dwg-play", description="Render a dwg avatar driven by an SMPL-X motion to video.")
     p.add_argument("avatar", nargs="?", help="avatar .usdz (from dwg-export or dwg-train)")
-    p.add_argument("motion", nargs="?", help="motion: AMASS SMPL-X .npz, SMPL-X keys .npz, or Motion-X .npy")
+    p.add_argument("motion", nargs="?", help="motion: AMASS or SMPL-X keys .npz, Motion-X or TalkSHOW .npy, "
+                   "AIST++/3DPW/TalkSHOW .pkl, TRAM hps_track_<k>.npy")
     p.add_argument("-o", "--output", help="output .mp4 (H.264)")
     p.add_argument("--size", type=int, default=512, help="frame width and height in pixels (even)")
     p.add_argument("--fps", type=float, default=30.0, help="output frame rate; the motion is resampled to it")
-    p.add_argument("--motion-fps", type=float, default=None, help="frame rate of a motion file that has none (Motion-X)")
+    p.add_argument("--motion-fps", type=float, default=None, help="frame rate of a motion file that has none (Motion-X, TRAM)")
+    p.add_argument("--person", type=int, default=None, help="which person of a 3DPW sequence (default 0)")
+    p.add_argument("--motion-frame", choices=("world", "camera"), default=None,
+                   help="TRAM tracks: the SLAM world (default when camera.npy is there) or the camera frame")
     p.add_argument("--camera", choices=("front", "orbit", "follow"), default="front")
     p.add_argument("--background", default="white", help="colour (white, #rrggbb, r,g,b) or an image file")
     p.add_argument("--png-dir", default=None, help="also/instead write frame_NNNNNN.png into this new folder")
@@ -129,11 +134,20 @@ def play(args, out=sys.stderr) -> dict:
         raise PlayError(f"--threads: {args.threads} must be a positive number of threads (or leave it out)")
     timings = {"motion parse": 0.0, "skinning": 0.0, "deformation": 0.0, "splat": 0.0, "encode": 0.0}
     t = time.perf_counter()
-    motion = resample(load_motion(args.motion, fps=args.motion_fps), args.fps)
+    motion = resample(load_motion(args.motion, fps=args.motion_fps, person=args.person, frame=args.motion_frame),
+                      args.fps)
     timings["motion parse"] = time.perf_counter() - t
     colour, image = parse_background(args.background, args.size)
     avatar = Avatar.load(args.avatar, threads=args.threads)
     n = motion.num_frames if args.max_frames is None else min(motion.num_frames, args.max_frames)
+    # The free body's hand mean is zero; an SMPL-X avatar's is not in the asset (yet).
+    hand_mean = (np.zeros(45), np.zeros(45)) if avatar.asset.body_model_is_free else None
+    notes = list(motion.notes)
+    if motion.hands == "relative" and hand_mean is None:
+        notes.append("hands: the motion's hand poses are relative to the SMPL-X hand mean, which this avatar "
+                     "does not carry; they play without it")
+    for note in notes:
+        print(f"dwg-play: note: {note}", file=out)
 
     sinks = []
     try:
@@ -145,7 +159,8 @@ def play(args, out=sys.stderr) -> dict:
         bar = tqdm(total=n, unit="frame", file=out, disable=args.quiet, desc="dwg-play")
         for start in range(0, n, args.chunk):
             stop = min(n, start + args.chunk)
-            posed = avatar.pose(motion.params(start, stop, avatar.num_expression))
+            posed = avatar.pose(motion.params(start, stop, avatar.num_expression,
+                                              rest_pelvis=avatar.asset.rest_joints[0], hand_mean=hand_mean))
             for f in range(stop - start):
                 cam = make_camera(args.camera, start + f, n, avatar, args.size, posed.joints[f])
                 rgb = avatar.render(posed, f, cam, background=colour if colour is not None else (1, 1, 1), image=image)

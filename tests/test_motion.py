@@ -8,15 +8,26 @@ from dwg.runtime.motion import (Motion, MotionError, axis_angle_to_quat, load_mo
                                 quat_to_axis_angle, resample, slerp)
 
 
+def to_amass(keys):
+    """The SMPL-X-keys sample as an AMASS stage-ii dict (same numbers, so read as Z up)."""
+    poses = np.concatenate([keys[k].reshape(len(keys["global_orient"]), -1) for k in (
+        "global_orient", "body_pose", "jaw_pose", "leye_pose", "reye_pose", "left_hand_pose", "right_hand_pose")], 1)
+    return {"poses": poses, "trans": keys["transl"], "mocap_frame_rate": keys["fps"], "betas": keys["betas"]}
+
+
 @pytest.fixture
 def amass():
-    return make_sample_motion(seconds=1.0, fps=30.0)
+    return to_amass(make_sample_motion(seconds=1.0, fps=30.0))
 
 
 def test_all_layouts_give_the_same_motion(tmp_path, amass):
+    """AMASS layouts (Z up) agree with each other; the Y-up layouts agree with each other; the
+    root differs between the two groups by exactly R_x(-90 deg), every other joint not at all."""
+    from dwg.runtime.readers.world import UP_ROTATIONS, axis_angle_to_rotmat
     poses, trans = amass["poses"], amass["trans"]
     np.savez(tmp_path / "a.npz", **amass)
     ref = load_motion(tmp_path / "a.npz")
+    assert ref.up_axis == "z" and ref.source == "amass"
     np.savez(tmp_path / "split.npz", root_orient=poses[:, :3], pose_body=poses[:, 3:66], pose_jaw=poses[:, 66:69],
              pose_eye=poses[:, 69:75], pose_hand=poses[:, 75:165], trans=trans, mocap_frame_rate=30.0)
     np.savez(tmp_path / "keys.npz", global_orient=poses[:, :3], body_pose=poses[:, 3:66].reshape(-1, 21, 3),
@@ -28,11 +39,20 @@ def test_all_layouts_give_the_same_motion(tmp_path, amass):
     mx[:, 156:159] = poses[:, 66:69]
     mx[:, 309:312] = trans
     np.save(tmp_path / "mx.npy", mx)
+    yup = load_motion(tmp_path / "keys.npz")
     for name, kw in (("split.npz", {}), ("keys.npz", {}), ("mx.npy", {"fps": 30})):
         m = load_motion(tmp_path / name, **kw)
         assert m.num_frames == 30 and m.fps == 30
+        same = ref if name == "split.npz" else yup
         for f in ("global_orient", "body_pose", "jaw_pose", "left_hand_pose", "right_hand_pose", "transl"):
-            assert np.array_equal(getattr(m, f), getattr(ref, f)), (name, f)
+            assert np.array_equal(getattr(m, f), getattr(same, f)), (name, f)
+    assert yup.up_axis == "y" and not yup.pelvis_transform.any()
+    Q = UP_ROTATIONS["z"]
+    np.testing.assert_allclose(axis_angle_to_rotmat(ref.global_orient), Q @ axis_angle_to_rotmat(poses[:, :3]),
+                               atol=1e-6)
+    np.testing.assert_allclose(ref.transl, trans @ Q.T, atol=1e-7)
+    np.testing.assert_allclose(ref.pelvis_transform, Q - np.eye(3), atol=1e-7)
+    assert np.array_equal(ref.body_pose, yup.body_pose)
     assert np.array_equal(ref.leye_pose, poses[:, 69:72])
     assert ref.params(0, 5, num_expression=4)["expression"].shape == (5, 4)
 
@@ -65,7 +85,7 @@ BAD = {
     "wrong_shape.npz": (dict(poses=np.zeros((4, 100)), mocap_frame_rate=30), "poses"),
     "nan.npz": (dict(poses=np.full((4, 165), np.nan), mocap_frame_rate=30), "poses"),
     "zero.npz": (dict(poses=np.zeros((0, 165)), mocap_frame_rate=30), "zero frames"),
-    "no_rate.npz": (dict(poses=np.zeros((4, 165))), "frame rate is unknown"),
+    "no_rate.npz": (dict(poses=np.zeros((4, 165))), "frame rate is unknown.*--motion-fps"),
     "bad_rate.npz": (dict(poses=np.zeros((4, 165)), mocap_frame_rate=-3), "mocap_frame_rate"),
     "trans_frames.npz": (dict(poses=np.zeros((4, 165)), trans=np.zeros((3, 3)), mocap_frame_rate=30), "trans"),
     "foreign.npz": (dict(hello=np.zeros(3)), "no SMPL-X pose keys"),
@@ -88,7 +108,7 @@ def test_truncated_foreign_and_motionx_without_rate(tmp_path, amass):
     (tmp_path / "x.npz").write_bytes(b"not a numpy file at all")
     np.save(tmp_path / "mx.npy", np.zeros((5, 322)))
     np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
-    for name, match in (("t.npz", "t.npz"), ("x.npz", "not a numpy"), ("mx.npy", "--fps"), ("obj.npy", "pickle"),
+    for name, match in (("t.npz", "t.npz"), ("x.npz", "not a numpy"), ("mx.npy", "--motion-fps"), ("obj.npy", "pickle"),
                         ("missing.npz", "does not exist")):
         with pytest.raises(MotionError, match=match):
             load_motion(tmp_path / name)

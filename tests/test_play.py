@@ -54,7 +54,8 @@ def test_sample_motion_is_the_projects_own():
     _, motion_path = sample_paths()
     stored = np.load(motion_path)
     made = make_sample_motion()
-    for k in ("poses", "trans", "mocap_frame_rate"):
+    assert sorted(stored.files) == sorted(made)
+    for k in made:
         assert np.array_equal(stored[k], made[k]), k
     m = load_motion(motion_path)
     assert m.num_frames == 60 and m.fps == 30
@@ -76,7 +77,7 @@ def _bad_cases(tmp_path):
         "zero.npz": ([avatar, str(tmp_path / "zero.npz")], "zero frames"),
         "nokeys.npz": ([avatar, str(tmp_path / "nokeys.npz")], "no SMPL-X pose keys"),
         "shape.npz": ([avatar, str(tmp_path / "shape.npz")], "poses"),
-        "mx.npy": ([avatar, str(tmp_path / "mx.npy")], "--fps"),
+        "mx.npy": ([avatar, str(tmp_path / "mx.npy")], "--motion-fps"),
         "trunc.usdz": ([str(tmp_path / "trunc.usdz"), motion], "trunc.usdz"),
         "foreign.usdz": ([str(tmp_path / "foreign.usdz"), motion], "foreign.usdz"),
         "missing.npz": ([avatar, str(tmp_path / "missing.npz")], "does not exist"),
