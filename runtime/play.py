@@ -68,21 +68,24 @@ def parse_background(value: str, size: int):
 
 
 def make_camera(kind: str, frame: int, n_frames: int, avatar, size: int, joints: np.ndarray,
-                fovy: float = 30.0) -> Camera:
+                fovy: float = 30.0, anchor: np.ndarray | None = None) -> Camera:
     """front: fixed on +Z at the canonical body; orbit: one turn over the clip; follow: front view
-    that tracks the pelvis (joint 0) sideways and in depth."""
+    that tracks the pelvis (joint 0) sideways and in depth. ``anchor`` (3,): where the clip puts
+    the body (its first pelvis minus the rest pelvis; a motion with a floor at 0 lifts it by about
+    a metre): front and orbit look there, follow takes its height."""
     base = avatar.front_camera(size, fovy)
     lo, hi = avatar.bounds
-    target = 0.5 * (lo + hi)
-    dist = float(np.linalg.norm(base.centre - target))
+    anchor = np.zeros(3) if anchor is None else np.asarray(anchor, np.float64)
+    target = 0.5 * (lo + hi) + anchor
+    dist = float(np.linalg.norm(base.centre - 0.5 * (lo + hi)))
     K = intrinsics(fovy, size, size)
     if kind == "front":
-        return base
+        return Camera(look_at(target + np.array([0.0, 0.0, dist]), target), K, size, size)
     if kind == "orbit":
         a = 2 * np.pi * frame / max(n_frames, 1)
         eye = target + dist * np.array([np.sin(a), 0.0, np.cos(a)])
         return Camera(look_at(eye, target), K, size, size)
-    shift = joints[0] - avatar.asset.rest_joints[0]
+    shift = joints[0] - avatar.asset.rest_joints[0] - anchor
     tgt = target + np.array([shift[0], 0.0, shift[2]])
     return Camera(look_at(tgt + np.array([0.0, 0.0, dist]), tgt), K, size, size)
 
@@ -157,12 +160,15 @@ def play(args, out=sys.stderr) -> dict:
             sinks.append(PngWriter(args.png_dir))
         from tqdm import tqdm
         bar = tqdm(total=n, unit="frame", file=out, disable=args.quiet, desc="dwg-play")
+        anchor = None
         for start in range(0, n, args.chunk):
             stop = min(n, start + args.chunk)
             posed = avatar.pose(motion.params(start, stop, avatar.num_expression,
                                               rest_pelvis=avatar.asset.rest_joints[0], hand_mean=hand_mean))
+            if anchor is None:
+                anchor = posed.joints[0][0].astype(np.float64) - avatar.asset.rest_joints[0]
             for f in range(stop - start):
-                cam = make_camera(args.camera, start + f, n, avatar, args.size, posed.joints[f])
+                cam = make_camera(args.camera, start + f, n, avatar, args.size, posed.joints[f], anchor=anchor)
                 rgb = avatar.render(posed, f, cam, background=colour if colour is not None else (1, 1, 1), image=image)
                 t = time.perf_counter()
                 for s in sinks:

@@ -9,11 +9,11 @@ import struct
 import numpy as np
 import pytest
 
-from dwg.runtime.motion import MotionError, load_motion, make_sample_motion
-from dwg.runtime.play import main, sample_paths
+from dwg.runtime.motion import Motion, MotionError, load_motion, make_sample_motion
+from dwg.runtime.play import main, make_camera, sample_paths
 from dwg.runtime.readers import load_people
 from dwg.runtime.readers.smpl import NO_SMPL_MODEL_NOTE, SMPL_MODEL_ENV
-from dwg.runtime.readers.world import UP_ROTATIONS, axis_angle_to_rotmat, rotmat_to_axis_angle
+from dwg.runtime.readers.world import UP_ROTATIONS, axis_angle_to_rotmat, into_world, rotmat_to_axis_angle
 
 PELVIS, HEAD = 0, 15
 
@@ -397,3 +397,29 @@ def test_axis_angle_rotmat_round_trip():
     v = rng.normal(size=(50, 3))
     v = v / np.linalg.norm(v, axis=1, keepdims=True) * rng.uniform(0, 3.0, (50, 1))
     assert np.allclose(rotmat_to_axis_angle(axis_angle_to_rotmat(v)), v, atol=1e-9)
+
+
+def test_player_cameras_frame_a_clip_lifted_onto_its_floor(avatar):
+    """AMASS puts the floor at 0, so the converted body stands about a metre above the canonical one:
+    the player's cameras aim where the clip's first frame puts the pelvis."""
+    poses, trans = standing_amass()
+    F = len(poses)
+    m = Motion(poses[:, :3], poses[:, 3:66], *(np.zeros((F, n)) for n in (3, 3, 3, 45, 45)), np.zeros((F, 0)), trans,
+               fps=30.0)
+    m = into_world(m, "z")
+    J0 = avatar.asset.rest_joints[0]
+    joints = avatar.pose(m.params(0, 1, rest_pelvis=J0)).joints[0].astype(np.float64)
+    anchor = joints[PELVIS] - J0
+    assert anchor[1] > 1.0  # lifted onto AMASS's floor
+
+    def pixel(cam, p):
+        x = cam.viewmat[:3, :3] @ p + cam.viewmat[:3, 3]
+        return (cam.K @ (x / x[2]))[:2]
+
+    for kind in ("front", "orbit", "follow"):
+        cam = make_camera(kind, 0, 10, avatar, 128, joints, anchor=anchor)
+        for j in (PELVIS, HEAD):
+            u, v = pixel(cam, joints[j])
+            assert 0 < u < 128 and 0 < v < 128, (kind, j, u, v)
+    u, v = pixel(make_camera("front", 0, 10, avatar, 128, joints), joints[HEAD])
+    assert v < 0  # without the anchor the head is above the picture

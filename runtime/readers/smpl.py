@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import os
 import zipfile
+from dataclasses import replace
 
 import numpy as np
 
-from dwg.runtime.motion import MotionError
+from dwg.runtime.motion import MotionError, _from_fields
+from dwg.runtime.readers.world import UP_ROTATIONS, axis_angle_to_rotmat, estimate_up, into_world
 
 SMPL_MODEL_ENV = "DWG_SMPL_MODEL"
 SMPL_POSE_WIDTH = 72
@@ -53,17 +55,11 @@ def smpl_motion(path, poses, transl, betas, fps, source, up_axis=None, rotation=
     ``rotation`` (3, 3) or (F, 3, 3) and ``shift`` (F, 3): a frame change applied first (a camera's
     camera-to-world), see ``dwg.runtime.readers.world.to_y_up``.
     """
-    from dataclasses import replace
-
-    from dwg.runtime.motion import _from_fields
-    from dwg.runtime.readers.world import UP_ROTATIONS, estimate_up, into_world, rotmat_to_axis_angle, \
-        axis_angle_to_rotmat
     fields = dict(smpl_to_smplx(poses), transl=transl)
     motion = _from_fields(path, fields, poses.shape[0], fps, betas, source=source, hands="flat")
     if up_axis is None:
-        go = motion.global_orient if rotation is None else rotmat_to_axis_angle(
-            np.asarray(rotation) @ axis_angle_to_rotmat(motion.global_orient))
-        up_axis = estimate_up(go)
+        R = axis_angle_to_rotmat(motion.global_orient)
+        up_axis = estimate_up(R if rotation is None else np.asarray(rotation, np.float64) @ R)
     Q = UP_ROTATIONS[up_axis] if rotation is None else UP_ROTATIONS[up_axis] @ np.asarray(rotation, np.float64)
     if shift is not None:
         shift = np.asarray(shift, np.float64) @ UP_ROTATIONS[up_axis].T

@@ -11,6 +11,8 @@ With the source body's own rest pelvis P known (an SMPL source with the SMPL mod
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from dwg.runtime.avatar import quat_from_rotmat
@@ -45,13 +47,13 @@ def rotmat_to_axis_angle(m: np.ndarray) -> np.ndarray:
     return quat_to_axis_angle(quat_from_rotmat(m))
 
 
-def estimate_up(global_orient: np.ndarray) -> str:
-    """The world axis nearest the body's mean up direction (the root's +Y averaged over frames).
+def estimate_up(root_rotations: np.ndarray) -> str:
+    """The world axis nearest the body's mean up direction: the roots' (F, 3, 3) +Y columns averaged.
 
     For files whose keys do not fix a frame (3DPW's world, TRAM's SLAM world or camera): people
     mostly stand, so their pelvis-to-spine direction points up.
     """
-    up = axis_angle_to_rotmat(global_orient)[..., :, 1].mean(0)
+    up = np.asarray(root_rotations, np.float64)[..., :, 1].mean(0)
     i = int(np.argmax(np.abs(up)))
     return {0: "x", 1: "y", 2: "z"}[i] if up[i] >= 0 else {0: "-x", 1: "-y", 2: "-z"}[i]
 
@@ -77,7 +79,6 @@ def to_y_up(global_orient, transl, rotation, source_pelvis=None, shift=None):
 
 def into_world(motion, up_axis: str, rotation=None, source_pelvis=None, shift=None):
     """``motion`` (read in its file's frame) turned Y-up: ``rotation`` defaults to the up axis's own."""
-    from dataclasses import replace
     Q = UP_ROTATIONS[up_axis] if rotation is None else rotation
     go, t, M = to_y_up(motion.global_orient, motion.transl, Q, source_pelvis, shift)
     return replace(motion, global_orient=go.astype(np.float32), transl=t.astype(np.float32), pelvis_transform=M,
