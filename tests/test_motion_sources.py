@@ -247,8 +247,10 @@ def test_3dpw_latin1_people_and_up(tmp_path, root, up, monkeypatch):
 # --------------------------------------------------------------------------- TRAM
 
 
-def tram_files(tmp_path, frames=(3, 4, 6), n_video=8):
-    """results/<seq>/camera.npy and results/<seq>/hps/hps_track_0.npy as TRAM's np.save writes them."""
+def tram_files(tmp_path, frames=(3, 4, 6), n_video=8, tensors=True):
+    """results/<seq>/camera.npy and results/<seq>/hps/hps_track_0.npy as TRAM's np.save writes them:
+    the track a dict of CPU torch tensors (``tensors``; False: the same re-saved as numpy arrays), the
+    camera a dict of numpy arrays."""
     seq = tmp_path / "results" / "clip"
     (seq / "hps").mkdir(parents=True)
     T = len(frames)
@@ -261,18 +263,22 @@ def tram_files(tmp_path, frames=(3, 4, 6), n_video=8):
     hps = {"pred_cam": np.zeros((T, 3), np.float32), "pred_pose": np.zeros((T, 144), np.float32),
            "pred_shape": np.zeros((T, 10), np.float32), "pred_rotmat": rot.astype(np.float32), "pred_trans": trans,
            "frame": np.array(frames, np.int64)}
+    if tensors:
+        import torch
+        hps = {k: torch.from_numpy(v) for k, v in hps.items()}
     np.save(seq / "hps" / "hps_track_0.npy", hps, allow_pickle=True)
     cam_R = np.tile(ry(np.pi / 2), (n_video, 1, 1)).astype(np.float32)  # camera turned 90 deg about y
     cam_T = np.tile([1.0, 2.0, 3.0], (n_video, 1)).astype(np.float32)
-    cam = {"img_focal": 1000.0, "img_center": np.array([640.0, 360.0]), "world_cam_R": cam_R, "world_cam_T": cam_T,
+    cam = {"img_focal": np.array(1000.0), "img_center": np.array([640.0, 360.0]), "world_cam_R": cam_R, "world_cam_T": cam_T,
            "pred_cam_R": cam_R, "pred_cam_T": cam_T}
     np.save(seq / "camera.npy", cam, allow_pickle=True)
     return seq / "hps" / "hps_track_0.npy", rot, trans, cam_R, cam_T
 
 
-def test_tram_camera_frame_fills_gaps(tmp_path, monkeypatch):
+@pytest.mark.parametrize("tensors", [True, False])
+def test_tram_camera_frame_fills_gaps(tmp_path, monkeypatch, tensors):
     monkeypatch.delenv(SMPL_MODEL_ENV, raising=False)
-    path, rot, trans, _, _ = tram_files(tmp_path)
+    path, rot, trans, _, _ = tram_files(tmp_path, tensors=tensors)
     m = load_motion(path, fps=30, frame="camera")
     assert (m.source, m.fps, m.up_axis, m.hands) == ("tram-camera", 30.0, "-y", "flat")
     assert m.num_frames == 4  # video frames 3..6, frame 5 interpolated
@@ -423,3 +429,22 @@ def test_player_cameras_frame_a_clip_lifted_onto_its_floor(avatar):
             assert 0 < u < 128 and 0 < v < 128, (kind, j, u, v)
     u, v = pixel(make_camera("front", 0, 10, avatar, 128, joints), joints[HEAD])
     assert v < 0  # without the anchor the head is above the picture
+
+
+def test_torch_tensors_rebuild_without_torch_and_other_torch_objects_are_refused(tmp_path):
+    """A tensor's pickle embeds its storage as a legacy torch.save stream: read as numpy, strides
+    and offsets (a transposed slice) kept; torch modules or zip-format storages are refused."""
+    import torch
+    from dwg.runtime.readers.safepickle import loads
+    t = torch.arange(24, dtype=torch.float32).reshape(2, 3, 4)
+    d = {"a": t, "view": t.transpose(0, 2)[1], "i": torch.arange(5), "h": t.double(), "empty": torch.zeros(0, 3)}
+    got = loads("t.pkl", pickle.dumps(d, protocol=3))
+    for k, v in d.items():
+        assert got[k].dtype == v.numpy().dtype and np.array_equal(got[k], v.numpy()), k
+    with open(tmp_path / "module.pkl", "wb") as f:
+        pickle.dump({"pred_rotmat": torch.nn.Linear(2, 2)}, f)
+    with pytest.raises(MotionError, match="torch objects other than CPU tensors"):
+        load_motion(tmp_path / "module.pkl")
+    torch.save({"pred_rotmat": t}, tmp_path / "zip.pkl")  # a zip archive, not a pickle
+    with pytest.raises(MotionError, match="zip.pkl"):
+        load_motion(tmp_path / "zip.pkl")

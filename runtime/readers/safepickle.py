@@ -4,7 +4,9 @@ Motion tools save pickles: AIST++ and 3DPW ``.pkl`` (3DPW from Python 2, hence `
 TalkSHOW ``.pkl``, and TRAM's ``np.save`` of a dict (a ``.npy`` whose payload is a pickle).
 ``pickle.load`` would call whatever a file names (``os.system`` via ``__reduce__``), so
 :func:`load_pickle` resolves only the few globals that rebuild plain data: numpy arrays, numpy
-dtypes and scalars, ``_codecs.encode`` (how Python 3 pickles bytes), ``OrderedDict``. Every
+dtypes and scalars, ``_codecs.encode`` (how Python 3 pickles bytes), ``OrderedDict``, and torch
+CPU tensors (TRAM's tracks hold them), rebuilt as numpy arrays from the storage bytes that
+``pickle`` of a tensor embeds (a legacy ``torch.save`` stream of one storage) without torch. Every
 other global is refused *before* anything is called. What comes back holds dicts, lists,
 tuples, str/bytes/numbers and numeric numpy arrays only: numpy object arrays are refused, except
 the 0-d one ``np.save`` wraps a dict in, which is unwrapped.
@@ -30,6 +32,20 @@ _NUMPY_MODULES = ("numpy.core.multiarray", "numpy._core.multiarray", "numpy.core
 
 class PickleRefused(MotionError):
     """A pickle asks for something other than plain data; nothing from it was run."""
+
+
+# torch.save's legacy stream starts with this number (torch/serialization.py MAGIC_NUMBER).
+_TORCH_LEGACY_MAGIC = 0x1950a86a20f9469cfc6c
+_TORCH_STORAGES = {"FloatStorage": np.float32, "DoubleStorage": np.float64, "HalfStorage": np.float16,
+                   "LongStorage": np.int64, "IntStorage": np.int32, "ShortStorage": np.int16, "CharStorage": np.int8,
+                   "ByteStorage": np.uint8, "BoolStorage": np.bool_}
+
+
+class _TorchStorageType:
+    """Stands for ``torch.<X>Storage`` in a pickle: the dtype of its elements."""
+
+    def __init__(self, dtype):
+        self.dtype = np.dtype(dtype)
 
 
 class _NdarrayMarker:
@@ -79,6 +95,56 @@ def _frombuffer(buf, dtype, shape, order):
     return np.frombuffer(raw, dtype).reshape(shape, order="F" if order == "F" else "C").copy()
 
 
+def _torch_storage(blob):
+    """``torch.storage._load_from_bytes``: one storage in torch.save's legacy layout -> 1-d numpy array.
+
+    The layout: pickles of the magic number, the protocol version and a sys-info dict; a pickle of
+    the storage as a persistent id ('storage', type, key, location, numel, view); a pickle of the
+    list of keys; then per key an int64 element count and the raw little-endian elements.
+    """
+    if not isinstance(blob, bytes):
+        raise pickle.UnpicklingError("a torch storage that is not bytes")
+    f = io.BytesIO(blob)
+    magic, _protocol, info = (_Unpickler(f, encoding="latin1").load() for _ in range(3))
+    if magic != _TORCH_LEGACY_MAGIC or not isinstance(info, dict) or not info.get("little_endian", False):
+        raise pickle.UnpicklingError("a torch storage not in torch.save's little-endian legacy layout")
+    ids = []
+
+    class _Storages(_Unpickler):
+        def persistent_load(self, pid):
+            if (not isinstance(pid, tuple) or len(pid) < 5 or pid[0] != "storage"
+                    or not isinstance(pid[1], _TorchStorageType) or (len(pid) > 5 and pid[5] is not None)):
+                raise pickle.UnpicklingError("a torch storage id other than a whole CPU storage")
+            ids.append(pid)
+            return pid[2]
+
+    key = _Storages(f, encoding="latin1").load()
+    keys = _Unpickler(f, encoding="latin1").load()
+    if len(ids) != 1 or keys != [key]:
+        raise pickle.UnpicklingError("a torch storage stream holding other than one storage")
+    dtype, numel = ids[0][1].dtype, int(ids[0][4])
+    count = int.from_bytes(f.read(8), "little", signed=True)
+    raw = f.read(count * dtype.itemsize) if 0 <= count == numel else b""
+    if count != numel or len(raw) != numel * dtype.itemsize:
+        raise pickle.UnpicklingError("a torch storage whose data is cut short")
+    return np.frombuffer(raw, dtype).copy()
+
+
+def _rebuild_tensor(storage, offset, size, stride, requires_grad=False, hooks=None, metadata=None):
+    """``torch._utils._rebuild_tensor_v2`` as numpy: a strided view of the storage, copied."""
+    if not isinstance(storage, np.ndarray) or storage.ndim != 1:
+        raise pickle.UnpicklingError("a torch tensor without a storage")
+    size, stride, offset = tuple(int(n) for n in size), tuple(int(n) for n in stride), int(offset)
+    if len(size) != len(stride) or offset < 0 or any(n < 0 for n in size) or any(s < 0 for s in stride):
+        raise pickle.UnpicklingError("a torch tensor with a bad size or stride")
+    if 0 in size:
+        return np.zeros(size, storage.dtype)
+    if offset + sum((n - 1) * s for n, s in zip(size, stride)) >= storage.size:
+        raise pickle.UnpicklingError("a torch tensor reaching past its storage")
+    view = np.lib.stride_tricks.as_strided(storage[offset:], size, tuple(s * storage.itemsize for s in stride))
+    return np.array(view)
+
+
 def _encode(text, encoding="latin1"):
     if not isinstance(text, str) or encoding not in ("latin1", "latin-1", "utf-8", "utf8", "ascii"):
         raise pickle.UnpicklingError("_codecs.encode beyond text to bytes")
@@ -99,6 +165,12 @@ class _Unpickler(pickle.Unpickler):
             return _encode
         if (module, name) == ("collections", "OrderedDict"):
             return dict
+        if (module, name) == ("torch._utils", "_rebuild_tensor_v2"):
+            return _rebuild_tensor
+        if (module, name) == ("torch.storage", "_load_from_bytes"):
+            return _torch_storage
+        if module == "torch" and name in _TORCH_STORAGES:
+            return _TorchStorageType(_TORCH_STORAGES[name])
         raise PickleRefused(f"{module}.{name}")
 
     def persistent_load(self, pid):
@@ -125,8 +197,8 @@ def _check(value, depth=0):
 
 def _refusal(path, what):
     if what.startswith("torch"):
-        return (f"{path}: pickle: holds torch objects ({what}); refused without running it; "
-                "re-save the dict with numpy arrays (tensor.numpy()) and np.save")
+        return (f"{path}: pickle: holds torch objects other than CPU tensors ({what}); refused without running "
+                "it; re-save the dict with numpy arrays (tensor.numpy()) and np.save")
     return (f"{path}: pickle: refers to {what}, which plain motion data never needs (it could run code); "
             "refused without running it; pass the file the tool wrote, or re-save it with numpy arrays only")
 

@@ -1,6 +1,6 @@
-"""TRAM tracks: ``hps/hps_track_<k>.npy`` (``np.save`` of a dict: pred_rotmat (T, 24, 3, 3) SMPL in the
-camera frame, pred_shape (T, 10), pred_trans (T, 1, 3) camera-frame transl, frame (T,) video frame
-indices) and the sequence's ``camera.npy`` (a dict: world_cam_R (N, 3, 3), world_cam_T (N, 3),
+"""TRAM tracks: ``hps/hps_track_<k>.npy`` (``np.save`` of a dict of CPU torch tensors, read as numpy by
+the restricted unpickler: pred_rotmat (T, 24, 3, 3) SMPL in the camera frame, pred_shape (T, 10),
+pred_trans (T, 1, 3) camera-frame transl, frame (T,) video frame indices) and the sequence's ``camera.npy`` (a dict: world_cam_R (N, 3, 3), world_cam_T (N, 3),
 camera to world, with img_focal, img_center).
 
 ``frame="world"`` (the default when ``camera.npy`` sits beside the ``hps`` folder) puts each pose
