@@ -280,6 +280,10 @@ def load_motion(path, fps: float | None = None, person: int | None = None, frame
         if npy_holds_objects(path):  # np.save of a dict (TRAM): a pickle after the header
             from dwg.runtime.readers import read_pickle_motion
             return read_pickle_motion(path, fps=fps, person=person, frame=frame, npy=True)
+    for flag, value in (("--person", person), ("--motion-frame", frame)):
+        if value is not None:
+            raise MotionError(f"{path}: {flag}: only 3DPW sequences (--person) and TRAM tracks (--motion-frame) "
+                              "take it; leave it out")
     try:
         data = np.load(path, allow_pickle=False)
     except ValueError as e:

@@ -384,6 +384,8 @@ def test_bad_source_files_one_line_exit_2(tmp_path, capsys, monkeypatch):
         "264 columns": ([str(tmp_path / "talk264.npy"), "--motion-fps", "30"], "322"),
         "talkshow body": ([str(tmp_path / "talk.pkl")], "body_pose_axis"),
         "person on aist": ([str(tmp_path / "aist.pkl"), "--person", "0"], "--person"),
+        "person on an npz": ([sample_paths()[1], "--person", "1"], "--person"),
+        "frame on an npz": ([sample_paths()[1], "--motion-frame", "world"], "--motion-frame"),
     }
     for name, (args, match) in cases.items():
         assert main([avatar, *args, "-o", str(tmp_path / "o.mp4"), "--quiet"]) == 2, name
