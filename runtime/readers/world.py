@@ -15,9 +15,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from dwg.runtime.avatar import quat_from_rotmat
+from dwg.runtime.avatar import quat_from_rotmat, quat_to_rotmat
 from dwg.runtime.motion import axis_angle_to_quat, quat_to_axis_angle
-from dwg.runtime.splatting import quat_to_rotmat
 
 
 def _rx(deg):
