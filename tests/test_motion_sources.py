@@ -9,7 +9,7 @@ import struct
 import numpy as np
 import pytest
 
-from dwg.runtime.motion import Motion, MotionError, load_motion, make_sample_motion
+from dwg.runtime.motion import Motion, MotionError, load_motion, make_sample_motion, resample
 from dwg.runtime.play import main, make_camera, sample_paths
 from dwg.runtime.readers import load_people
 from dwg.runtime.readers.smpl import NO_SMPL_MODEL_NOTE, SMPL_MODEL_ENV
@@ -306,6 +306,11 @@ def test_tram_world_frame_uses_the_camera(tmp_path, monkeypatch):
     R = axis_angle_to_rotmat(m.global_orient[0])
     assert np.allclose(R, Qup @ cam_R[3] @ rot[0, 0], atol=1e-5)
     assert np.allclose(R @ [0, 1, 0], [0, 1, 0], atol=1e-5)  # upright in dwg's world
+    # The per-frame pelvis term follows resampling: the camera is fixed here, so every frame's term is equal.
+    r = resample(m, 48)
+    assert r.pelvis_transform.shape == (r.num_frames, 3, 3) and r.num_frames == 7
+    assert np.allclose(r.params(0, 1, rest_pelvis=J0)["transl"][0], want, atol=1e-5)
+    assert np.allclose(r.pelvis_transform, m.pelvis_transform[0], atol=1e-6)
 
 
 # --------------------------------------------------------------------------- pickles never run code
