@@ -233,7 +233,7 @@ def _read_npz(path, data, fps):
         if b.dtype.kind in "fiu" and b.size and np.isfinite(b).all():
             betas = (b if b.ndim <= 1 else b.reshape(b.shape[0], -1)[0]).reshape(-1)
     if "poses" in keys or "root_orient" in keys:  # AMASS's own keys: its world is Z up
-        from dwg.runtime.readers.amass import amass_motion
+        from dwg.runtime.readers import amass_motion
         return amass_motion(path, data, fields, F, rate, betas)
     return _from_fields(path, fields, F, rate, betas, source="smplx-keys")
 
@@ -276,7 +276,7 @@ def load_motion(path, fps: float | None = None, person: int | None = None, frame
     if magic[:4] != b"PK\x03\x04" and magic != b"\x93NUMPY":
         raise MotionError(f"{path}: file: not a numpy .npz/.npy file or a pickle; {what}")
     if magic == b"\x93NUMPY":
-        from dwg.runtime.readers.safepickle import npy_holds_objects
+        from dwg.runtime.readers import npy_holds_objects
         if npy_holds_objects(path):  # np.save of a dict (TRAM): a pickle after the header
             from dwg.runtime.readers import read_pickle_motion
             return read_pickle_motion(path, fps=fps, person=person, frame=frame, npy=True)
@@ -292,7 +292,7 @@ def load_motion(path, fps: float | None = None, person: int | None = None, frame
     except (OSError, EOFError, zipfile.BadZipFile, KeyError, RuntimeError, zlib.error) as e:
         raise MotionError(f"{path}: file: unreadable ({type(e).__name__}); {what}") from None
     if isinstance(data, np.ndarray):
-        from dwg.runtime.readers.talkshow import TALKSHOW_COLUMNS, read_talkshow_npy
+        from dwg.runtime.readers import TALKSHOW_COLUMNS, read_talkshow_npy
         if data.ndim == 2 and data.shape[1] == TALKSHOW_COLUMNS:
             return read_talkshow_npy(path, data, fps)
         return _read_motionx(path, data, fps)

@@ -17,6 +17,7 @@ import os
 import numpy as np
 
 from dwg.runtime.motion import MotionError, _fail, _fps, axis_angle_to_quat, quat_to_axis_angle, slerp
+from dwg.runtime.readers.safepickle import load_pickled_npy
 from dwg.runtime.readers.smpl import smpl_motion
 from dwg.runtime.readers.world import rotmat_to_axis_angle
 
@@ -51,7 +52,6 @@ def _fill_gaps(frames, rot, vecs):
 
 def read_tram(path, d, fps=None, frame=None, camera=None):
     """A TRAM track as a Y-up SMPL-X motion; ``camera``: the camera.npy dict (found beside hps/ if None)."""
-    from dwg.runtime.readers.safepickle import load_pickled_npy
     rotmat = _numbers(path, d, "pred_rotmat", (24, 3, 3))
     T = rotmat.shape[0]
     trans = _numbers(path, d, "pred_trans", (1, 3)).reshape(-1, 3)
