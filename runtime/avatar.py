@@ -1,8 +1,9 @@
 """A loaded avatar on the CPU: read the .usdz, run its ONNX graphs, render with ``dwg.runtime.splat``.
 
-    from dwg.runtime import Avatar, load_motion
+    from dwg.runtime import Avatar
+    from dwg.runtime.motion import load_motion
     avatar = Avatar.load("avatar.usdz")
-    posed = avatar.pose(load_motion("walk.npz").params(0, 8, avatar.num_expression))
+    posed = avatar.pose(avatar.motion_params(load_motion("walk.npz"), 0, 8))
     rgb = avatar.render(posed, 0, avatar.front_camera(512))   # (512, 512, 3) uint8
 
 The graphs' interface is ``dwg.runtime.graphs`` (the names ``dwg.export.skinning`` exports); their
@@ -53,6 +54,20 @@ def static_feeds(asset: AvatarAsset) -> dict:
         "bound_barycentrics": asset.bound.barycentrics.astype(np.float32),
         "bound_local_rotations": quat_from_rotmat(local).astype(np.float32),
     }
+
+
+def hand_mean(asset: AvatarAsset):
+    """(left (45,), right (45,)) hand mean that "relative" hand poses are added to: zero on the
+    free body; None on an SMPL-X avatar, whose hand mean the asset does not carry."""
+    return (np.zeros(45), np.zeros(45)) if asset.body_model_is_free else None
+
+
+def motion_params(asset: AvatarAsset, motion, start: int, stop: int | None, num_expression: int) -> dict:
+    """Frames [start, stop) of ``motion`` as the skinning graph's parameters for ``asset``: expression
+    cut to ``num_expression``, the root of a converted (e.g. Z-up) motion turned about the asset's
+    rest pelvis, relative hands on the asset's hand mean."""
+    return motion.params(start, stop, num_expression, rest_pelvis=asset.skeleton.rest_joints[0],
+                         hand_mean=hand_mean(asset))
 
 
 @dataclass
@@ -116,6 +131,15 @@ class Avatar:
     def load(cls, path, threads: int | None = None) -> "Avatar":
         """Read and validate the package at ``path`` and open its graphs from the packed bytes."""
         return cls(read_avatar(path), str(path), threads)
+
+    @property
+    def hand_mean(self):
+        """See :func:`hand_mean`."""
+        return hand_mean(self.asset)
+
+    def motion_params(self, motion, start: int = 0, stop: int | None = None) -> dict:
+        """Frames [start, stop) of ``motion`` as this avatar's :meth:`pose` input (:func:`motion_params`)."""
+        return motion_params(self.asset, motion, start, stop, self.num_expression)
 
     @property
     def num_gaussians(self) -> int:

@@ -1,7 +1,8 @@
 """``dwg-play``: render an avatar driven by a motion file to an H.264 mp4 (or PNGs) on the CPU.
 
-    dwg-play AVATAR.usdz MOTION.npz -o out.mp4 [--size 512] [--fps 30] [--camera front|orbit|follow]
+    dwg-play AVATAR.usdz MOTION -o out.mp4 [--size 512] [--fps 30] [--camera front|orbit|follow]
              [--background white|#rrggbb|r,g,b|IMAGE] [--png-dir DIR] [--motion-fps F] [--sample]
+             [--person N] [--motion-frame world|camera]
 
 This module parses and checks the options; ``dwg.runtime.player.play`` runs the loop (it streams:
 the motion is posed ``--chunk`` frames at a time and each frame goes straight to the encoder, so
@@ -69,23 +70,28 @@ def parse_background(value: str, size: int):
     raise PlayError(f"--background: {value!r} is neither a colour (white, #rrggbb, r,g,b) nor an image file")
 
 
-def camera_path(kind: str, avatar, num_frames: int, size: int):
-    """--camera front|orbit|follow as the player's ``cameras`` argument (dwg.runtime.player)."""
+def camera_path(kind: str, avatar, num_frames: int, size: int, anchor=None):
+    """--camera front|orbit|follow as the player's ``cameras`` argument (dwg.runtime.player),
+    anchored where the clip puts the body (``player.motion_anchor``)."""
     if kind == "front":
-        return player.front_cameras(avatar, size)
+        return player.front_cameras(avatar, size, anchor=anchor)
     if kind == "orbit":
-        return player.circling_cameras(avatar, num_frames, size)
-    return player.following_camera(avatar, size)
+        return player.circling_cameras(avatar, num_frames, size, anchor=anchor)
+    return player.following_camera(avatar, size, anchor=anchor)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dwg-play", description="Render a dwg avatar driven by an SMPL-X motion to video.")
     p.add_argument("avatar", nargs="?", help="avatar .usdz (from dwg-export or dwg-train)")
-    p.add_argument("motion", nargs="?", help="motion: AMASS SMPL-X .npz, SMPL-X keys .npz, or Motion-X .npy")
+    p.add_argument("motion", nargs="?", help="motion: AMASS or SMPL-X keys .npz, Motion-X or TalkSHOW .npy, "
+                   "AIST++/3DPW/TalkSHOW .pkl, TRAM hps_track_<k>.npy")
     p.add_argument("-o", "--output", help="output .mp4 (H.264)")
     p.add_argument("--size", type=int, default=512, help="frame width and height in pixels (even)")
     p.add_argument("--fps", type=float, default=30.0, help="output frame rate; the motion is resampled to it")
-    p.add_argument("--motion-fps", type=float, default=None, help="frame rate of a motion file that has none (Motion-X)")
+    p.add_argument("--motion-fps", type=float, default=None, help="frame rate of a motion file that has none (Motion-X, TRAM)")
+    p.add_argument("--person", type=int, default=None, help="which person of a 3DPW sequence (default 0)")
+    p.add_argument("--motion-frame", choices=("world", "camera"), default=None,
+                   help="TRAM tracks: the SLAM world (default when camera.npy is there) or the camera frame")
     p.add_argument("--camera", choices=("front", "orbit", "follow"), default="front")
     p.add_argument("--background", default="white", help="colour (white, #rrggbb, r,g,b) or an image file")
     p.add_argument("--png-dir", default=None, help="also/instead write frame_NNNNNN.png into this new folder")
@@ -120,14 +126,21 @@ def play(args, out=sys.stderr) -> dict:
     if args.threads is not None and args.threads <= 0:
         raise PlayError(f"--threads: {args.threads} must be a positive number of threads (or leave it out)")
     t = time.perf_counter()
-    motion = resample(load_motion(args.motion, fps=args.motion_fps), args.fps)
+    motion = resample(load_motion(args.motion, fps=args.motion_fps, person=args.person, frame=args.motion_frame),
+                      args.fps)
     parse = time.perf_counter() - t
     colour, image = parse_background(args.background, args.size)
     avatar = Avatar.load(args.avatar, threads=args.threads)
     n = motion.num_frames if args.max_frames is None else min(motion.num_frames, args.max_frames)
     backgrounds = colour if image is None else itertools.repeat(image)
+    notes = list(motion.notes)
+    if motion.hands == "relative" and avatar.hand_mean is None:
+        notes.append("hands: the motion's hand poses are relative to the SMPL-X hand mean, which this avatar "
+                     "does not carry; they play without it")
+    for note in notes:
+        print(f"dwg-play: note: {note}", file=out)
 
-    cameras = camera_path(args.camera, avatar, n, args.size)
+    cameras = camera_path(args.camera, avatar, n, args.size, anchor=player.motion_anchor(avatar, motion))
 
     sinks = []
     try:  # player.play aborts the sinks on any error; until it has them, this does

@@ -99,15 +99,26 @@ def play(avatar, motion, cameras: Cameras, backgrounds=WHITE, sinks: Iterable = 
 # --------------------------------------------------------------------------- camera paths
 
 
-def front_cameras(avatar, size: int, fovy_deg: float = 30.0) -> Iterator[Camera]:
-    """The avatar's front camera (on +Z at the canonical body, framing its height), every frame."""
-    return itertools.repeat(avatar.front_camera(size, fovy_deg))
+def motion_anchor(avatar, motion) -> np.ndarray:
+    """(3,) where ``motion`` puts the body at its first frame, relative to the canonical body: the
+    posed pelvis minus the rest pelvis (the root turns about the pelvis, so that is the first
+    frame's ``transl``). A motion with its floor at 0 (AMASS) lifts the body by about a metre;
+    cameras anchored here keep it in the picture."""
+    return avatar.motion_params(motion, 0, 1)["transl"][0].astype(np.float64)
 
 
-def circling_cameras(avatar, num_frames: int, size: int, fovy_deg: float = 30.0) -> list[Camera]:
+def front_cameras(avatar, size: int, fovy_deg: float = 30.0, anchor=None) -> Iterator[Camera]:
+    """The avatar's front camera (on +Z, framing the canonical body's height), moved by ``anchor``
+    (3,) (see :func:`motion_anchor`; default none), every frame."""
+    target, dist, K = _framing(avatar, size, fovy_deg, anchor)
+    return itertools.repeat(Camera(look_at(target + np.array([0.0, 0.0, dist]), target), K, size, size))
+
+
+def circling_cameras(avatar, num_frames: int, size: int, fovy_deg: float = 30.0, anchor=None) -> list[Camera]:
     """``num_frames`` cameras making one turn about the vertical axis through the canonical body's
-    centre, starting at the front camera and keeping its distance (frame k at angle 2 pi k / n)."""
-    target, dist, K = _framing(avatar, size, fovy_deg)
+    centre (moved by ``anchor``), starting at the front camera and keeping its distance (frame k at
+    angle 2 pi k / n)."""
+    target, dist, K = _framing(avatar, size, fovy_deg, anchor)
     cams = []
     for frame in range(num_frames):
         a = 2 * np.pi * frame / max(num_frames, 1)
@@ -116,25 +127,27 @@ def circling_cameras(avatar, num_frames: int, size: int, fovy_deg: float = 30.0)
     return cams
 
 
-def following_camera(avatar, size: int, fovy_deg: float = 30.0) -> Callable[[int, np.ndarray], Camera]:
-    """A front camera that tracks the pelvis (joint 0) sideways and in depth (not in height), as
-    the ``cameras`` callable ``(frame_index, joints (144, 3)) -> Camera``."""
-    target, dist, K = _framing(avatar, size, fovy_deg)
-    rest_pelvis = avatar.asset.skeleton.rest_joints[0]
+def following_camera(avatar, size: int, fovy_deg: float = 30.0, anchor=None) -> Callable[[int, np.ndarray], Camera]:
+    """A front camera that tracks the pelvis (joint 0) sideways and in depth (its height stays at
+    ``anchor``'s), as the ``cameras`` callable ``(frame_index, joints (144, 3)) -> Camera``."""
+    target, dist, K = _framing(avatar, size, fovy_deg, anchor)
+    origin = avatar.asset.skeleton.rest_joints[0] + (np.zeros(3) if anchor is None else np.asarray(anchor))
 
     def camera(frame: int, joints: np.ndarray) -> Camera:
-        shift = joints[0] - rest_pelvis
+        shift = joints[0] - origin
         tgt = target + np.array([shift[0], 0.0, shift[2]])
         return Camera(look_at(tgt + np.array([0.0, 0.0, dist]), tgt), K, size, size)
 
     return camera
 
 
-def _framing(avatar, size, fovy_deg):
-    """Centre of the canonical body's box, the front camera's distance to it, and K."""
+def _framing(avatar, size, fovy_deg, anchor=None):
+    """Centre of the canonical body's box moved by ``anchor``, the front camera's distance to the
+    box centre, and K."""
     lo, hi = avatar.bounds
-    target = 0.5 * (lo + hi)
-    dist = float(np.linalg.norm(avatar.front_camera(size, fovy_deg).centre - target))
+    centre = 0.5 * (lo + hi)
+    dist = float(np.linalg.norm(avatar.front_camera(size, fovy_deg).centre - centre))
+    target = centre if anchor is None else centre + np.asarray(anchor, np.float64)
     return target, dist, intrinsics(fovy_deg, size, size)
 
 
@@ -144,7 +157,7 @@ def _framing(avatar, size, fovy_deg):
 def _frames(avatar, motion, n, chunk, camera_at, colour, images):
     for start in range(0, n, chunk):
         stop = min(n, start + chunk)
-        posed = avatar.pose(motion.params(start, stop, avatar.num_expression))
+        posed = avatar.pose(avatar.motion_params(motion, start, stop))
         for f in range(stop - start):
             cam = camera_at(start + f, posed.joints[f])
             if images is None:

@@ -32,7 +32,7 @@ from importlib import resources
 
 import numpy as np
 
-from dwg.runtime.avatar import static_feeds
+from dwg.runtime.avatar import motion_params, static_feeds
 from dwg.runtime.graphs import PARAM_SIZES
 from dwg.runtime.motion import load_motion, resample
 from dwg.runtime.play import sample_paths
@@ -101,9 +101,10 @@ def web_arrays(asset: AvatarAsset) -> tuple[dict, dict]:
     return arrays, meta
 
 
-def motion_rows(motion, num_expression: int) -> np.ndarray:
-    """(F, 55*3 + 3 + E) float32 rows: joint rotations in the graph's order, transl, expression."""
-    p = motion.params(0, motion.num_frames, num_expression)
+def motion_rows(motion, asset: AvatarAsset, num_expression: int) -> np.ndarray:
+    """(F, 55*3 + 3 + E) float32 rows: joint rotations in the graph's order, transl, expression
+    (as ``dwg-play`` feeds the skinning graph: ``dwg.runtime.avatar.motion_params``)."""
+    p = motion_params(asset, motion, 0, motion.num_frames, num_expression)
     return np.ascontiguousarray(np.concatenate([p[n] for n, _ in PARAM_SIZES] + [p["transl"], p["expression"]], 1),
                                 np.float32)
 
@@ -160,7 +161,7 @@ def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, mot
     motions, rows, taken = [], [], set()
     for p in motion_paths:
         m = resample(load_motion(p, fps=motion_fps), fps)
-        r = motion_rows(m, meta["num_expression"])
+        r = motion_rows(m, asset, meta["num_expression"])
         name = _motion_name(p, taken)
         motions.append({"name": name, "file": f"motions/{name}.bin", "frames": int(r.shape[0]), "columns": int(r.shape[1])})
         rows.append(r)
