@@ -176,7 +176,7 @@ def test_render_frames_streams_a_long_motion():
     long = Motion(**{k: np.broadcast_to(v, (F, v.shape[1])) for k, v in one.items()}, fps=30.0)  # no copies
     asked = []
     whole = long.params
-    long.params = lambda start, stop, e: asked.append((start, stop)) or whole(start, stop, e)
+    long.params = lambda start, stop, e, **kw: asked.append((start, stop)) or whole(start, stop, e, **kw)
     camera = next(front_cameras(avatar, 32))
     cameras, backgrounds = Counting(camera), Counting(np.zeros((32, 32, 3), np.float32))
 
