@@ -1,4 +1,6 @@
-"""The avatar's posing as torch modules, and their ONNX export (the graphs packed in the .usdz).
+"""ONNX export of the avatar's posing modules (the graphs packed in the .usdz).
+
+The modules themselves live in ``dwg.train.avatar.posing``, where Stage II trains through them.
 
 Two graphs, both pure functions of their inputs (every per-Gaussian array is a graph *input*: its
 one home is the USD stage, see ``dwg.usd.asset``):
@@ -41,143 +43,13 @@ import warnings
 
 import numpy as np
 import torch
-from torch import nn
 
 from dwg.runtime.avatar import NRDEFORM_INPUTS, NRDEFORM_OUTPUTS, SKINNING_INPUTS, SKINNING_OUTPUTS
 from dwg.runtime.motion import PARAM_SIZES
 from dwg.runtime.skeleton import SMPLX_PARENTS
+from dwg.train.avatar.posing import IdentityDeform, Skinning
 
 OPSET = 18
-
-
-def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product of wxyz quaternions (..., 4)."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([aw * bw - ax * bx - ay * by - az * bz,
-                        aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx,
-                        aw * bz + ax * by - ay * bx + az * bw], -1)
-
-
-def quat_from_matrix(m: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) -> unit wxyz quaternions (..., 4), Shepperd's branch on the largest diagonal term."""
-    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
-    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
-    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    # Each candidate is the quaternion times 4 q_i for its own i: only the scale differs.
-    t = torch.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
-    cands = torch.stack([
-        torch.stack([t[..., 0], m21 - m12, m02 - m20, m10 - m01], -1),
-        torch.stack([m21 - m12, t[..., 1], m10 + m01, m02 + m20], -1),
-        torch.stack([m02 - m20, m10 + m01, t[..., 2], m21 + m12], -1),
-        torch.stack([m10 - m01, m02 + m20, m21 + m12, t[..., 3]], -1),
-    ], -2)  # (..., 4 candidates, 4)
-    pick = (torch.argmax(t, dim=-1, keepdim=True) == torch.arange(4, device=m.device)).to(m.dtype)
-    q = (cands * pick[..., None]).sum(-2)
-    return q / torch.sqrt((q * q).sum(-1, keepdim=True)).clamp(min=1e-20)
-
-
-def rodrigues(v: torch.Tensor) -> torch.Tensor:
-    """Axis-angle (..., 3) -> rotation matrices (..., 3, 3), exactly I at the zero vector.
-
-    The body layer's ``batch_rodrigues`` guards the zero vector with sqrt(|v|^2 + 1e-12); the ONNX
-    optimiser folds that epsilon away (float32), so here the guard is a clamp, which survives export."""
-    angle = torch.sqrt((v * v).sum(-1, keepdim=True)).clamp(min=1e-12)
-    axis = v / angle
-    x, y, z = axis.unbind(-1)
-    zero = torch.zeros_like(x)
-    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(v.shape[:-1] + (3, 3))
-    s, c = torch.sin(angle)[..., None], torch.cos(angle)[..., None]
-    return torch.eye(3, dtype=v.dtype) + s * K + (1.0 - c) * (K @ K)
-
-
-def triangle_frames(v: torch.Tensor) -> torch.Tensor:
-    """Triangle corners (..., 3, 3) (corner, xyz) -> frames (..., 3, 3) with columns e1, e2, normal."""
-    a, b = v[..., 1, :] - v[..., 0, :], v[..., 2, :] - v[..., 0, :]
-    e1 = a / torch.sqrt((a * a).sum(-1, keepdim=True)).clamp(min=1e-20)
-    n = torch.linalg.cross(a, b)
-    n = n / torch.sqrt((n * n).sum(-1, keepdim=True)).clamp(min=1e-20)
-    e2 = torch.linalg.cross(n, e1)
-    return torch.stack([e1, e2, n], -1)
-
-
-def kinematic_levels(parents) -> list:
-    """Joints grouped by depth in the tree: [(joint ids, parent ids), ...] from depth 1 down."""
-    parents = [int(p) for p in parents]
-    depth = [0] * len(parents)
-    for j in range(1, len(parents)):
-        depth[j] = depth[parents[j]] + 1
-    return [([j for j in range(len(parents)) if depth[j] == d], [parents[j] for j in range(len(parents)) if depth[j] == d])
-            for d in range(1, max(depth) + 1)]
-
-
-def forward_kinematics(rot: torch.Tensor, rest_joints: torch.Tensor, parents) -> torch.Tensor:
-    """Posed joint-to-world transforms G (F, J, 4, 4) from local rotations (F, J, 3, 3) and zero-pose
-    joints (J, 3): G_j = G_parent [R_j | J_j - J_parent]. One batched product per tree depth (about
-    a dozen for SMPL-X) instead of one per joint, which keeps the ONNX graph small."""
-    F, J = rot.shape[:2]
-    par = torch.as_tensor([max(int(p), 0) for p in parents])
-    offset = rest_joints - rest_joints[par] * (torch.arange(J) > 0).to(rest_joints.dtype)[:, None]
-    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=rot.dtype).expand(F, J, 1, 4)
-    local = torch.cat([torch.cat([rot, offset[None, :, :, None].expand(F, J, 3, 1)], 3), bottom], 2)
-    done, order = local[:, :1], [0]  # world transforms so far, in the order of `order`
-    for ids, pids in kinematic_levels(parents):
-        where = torch.as_tensor([order.index(p) for p in pids])
-        done = torch.cat([done, done[:, where] @ local[:, torch.as_tensor(ids)]], 1)
-        order += ids
-    inverse = torch.as_tensor([order.index(j) for j in range(J)])
-    return done[:, inverse]
-
-
-class Skinning(nn.Module):
-    """The skinning graph (see the module docstring); forward takes SKINNING_INPUTS in order."""
-
-    def __init__(self, parents=SMPLX_PARENTS):
-        super().__init__()
-        self.parents = [int(p) for p in parents]
-
-    def forward(self, global_orient, body_pose, jaw_pose, leye_pose, reye_pose, left_hand_pose, right_hand_pose,
-                expression, transl, free_positions, free_rotations, free_weights, rest_joints, bind_inverse,
-                keypoints, keypoint_weights, part_points, part_weights, part_exprdirs, bound_triangles,
-                bound_triangle_index, bound_barycentrics, bound_local_rotations):
-        F = global_orient.shape[0]
-        d = torch.float64  # kinematics and the part meshes in double: see the module docstring
-        pose = torch.cat([global_orient, body_pose, jaw_pose, leye_pose, reye_pose, left_hand_pose,
-                          right_hand_pose], 1).reshape(F, -1, 3).to(d)
-        G = forward_kinematics(rodrigues(pose), rest_joints.to(d), self.parents)
-        S64 = (G @ bind_inverse.to(d)[None])[:, :, :3, :]  # (F, J, 3, 4) canonical -> posed, before transl
-        S = S64.to(torch.float32)
-        t = transl[:, None, :]
-
-        L = torch.einsum("nj,fjrc->fnrc", free_weights, S)  # (F, N, 3, 4)
-        free_pos = (L[..., :3] @ free_positions[..., None])[..., 0] + L[..., 3] + t
-        free_rot = quat_mul(quat_from_matrix(L[..., :3]), free_rotations)
-
-        Lk = torch.einsum("pj,fjrc->fprc", keypoint_weights, S)
-        kp = (Lk[..., :3] @ keypoints[:, :, None])[..., 0] + Lk[..., 3] + t
-        joints = torch.cat([G[:, :, :3, 3].to(torch.float32) + t, kp], 1)
-
-        verts = part_points.to(d) + torch.einsum("fe,evc->fvc", expression.to(d), part_exprdirs.to(d))
-        Lp = torch.einsum("vj,fjrc->fvrc", part_weights.to(d), S64)
-        verts = (Lp[..., :3] @ verts[..., None])[..., 0] + Lp[..., 3]  # (F, Vp, 3), transl added last
-        # One frame per triangle (6 Gaussians share it), then gathered per Gaussian.
-        tri = torch.index_select(verts, 1, bound_triangles.reshape(-1)).reshape(F, -1, 3, 3)
-        q_tri = quat_from_matrix(triangle_frames(tri)).to(torch.float32)  # (F, T, 4)
-        bound_rot = quat_mul(torch.index_select(q_tri, 1, bound_triangle_index), bound_local_rotations)
-        ids = bound_triangles[bound_triangle_index]  # (M, 3) corner vertex ids
-        v32 = verts.to(torch.float32)
-        # Three gathers and multiply-adds: onnxruntime's ReduceSum over a middle axis is slow.
-        bound_pos = t + sum(bound_barycentrics[:, k:k + 1] * torch.index_select(v32, 1, ids[:, k]) for k in range(3))
-        return free_pos, free_rot, bound_pos, bound_rot, joints
-
-
-class IdentityDeform(nn.Module):
-    """NRDeform until Stage II: zero offsets with the shapes a trained deformer returns."""
-
-    def forward(self, positions, body_pose):
-        zero = positions[None, :, :1] * 0.0 + body_pose[:, None, :1] * 0.0  # (F, N, 1), keeps both inputs live
-        return zero.expand(-1, -1, 3), zero.expand(-1, -1, 3), zero.expand(-1, -1, 4)
 
 
 def skinning_inputs(asset, params: dict | None = None, frames: int = 2) -> dict:

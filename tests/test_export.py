@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from dwg.export.cli import main as export_main
-from dwg.export.skinning import Skinning, forward_kinematics, rodrigues, skinning_inputs
+from dwg.export.skinning import skinning_inputs
+from dwg.train.avatar.posing import Skinning, forward_kinematics, rodrigues
 from dwg.export.template import template_avatar
 from dwg.runtime.avatar import Avatar
 from dwg.runtime.motion import PARAM_SIZES
