@@ -1,0 +1,250 @@
+"""Stage II: animatable avatar learning (paper 3.4.2) as a system: it builds the H3GA from Stage I's
+field and returns one step's losses as a dict. The run loop (checkpoints, resume, logs, snapshots) is
+not here: it drives this system the way it drives Stage I.
+
+Building (``build_h3ga``): free Gaussians cut from the field's density (``avatar.extraction``) around
+the canonical pelvis; their LBS weights blended from the nearest template triangle and smoothed
+(``avatar.lbs``); mesh-bound Gaussians on the hands (and the face when expressions are trained);
+NRDeform. One step (``Stage2System.step``): a pose from the curriculum (A-pose, canonical variants,
+then random poses with random hands and expressions), a camera around the posed body, a render by
+``dwg.train.render.rasterize``, the ControlNet skeleton of that pose culled against the posed mesh,
+and SkelSDS; the position learning rate decays exponentially from position_lr to position_lr_final
+over ``steps``, times ``spatial_scale`` (3DGS's schedule). Non-finite steps are skipped (no update).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dwg.train.avatar.extraction import ExtractionConfig, extract_free_points
+from dwg.train.avatar.h3ga import H3GA
+from dwg.train.avatar.lbs import barycentric_weights, smooth_weights
+from dwg.train.avatar.nrdeform import NRDeform, NRDeformConfig
+from dwg.train.cameras import CameraSamplerConfig, landmarks_from_body18, sample_camera, view_prompt
+from dwg.train.config import ConfigError, GuidanceConfig
+from dwg.train.poses import Curriculum, a_pose, body_pose_sampler, curriculum_pose
+
+
+@dataclass
+class LBSConfig:
+    """LBS weights of the free Gaussians."""
+
+    k: int = 30  # neighbours per Gaussian in the smoothing
+    # Smoothing passes. The authors run 5000; each pass costs K x 55 multiply-adds per updated
+    # Gaussian (300k Gaussians: 5e8 per pass), so 5000 passes are ~2.5e12.
+    passes: int = 1000
+    min_distance: float = 0.01  # metres: Gaussians closer than this to the template keep the template's weights
+
+
+@dataclass
+class Stage2Optim:
+    """Adam learning rates (3DGS's for the Gaussians, Instant-NGP's for grids and MLPs)."""
+
+    position_lr: float = 1.6e-4
+    position_lr_final: float = 1.6e-6
+    spatial_scale: float = 1.0  # multiplies both position rates (3DGS: the scene extent)
+    scale_lr: float = 0.0025
+    rotation_lr: float = 0.001
+    barycentric_lr: float = 0.001  # mesh-bound Gaussians' barycentric logits
+    bound_scale_lr: float = 0.0025  # mesh-bound Gaussians' in-plane scale logits
+    hand_betas_lr: float = 0.01
+    grid_lr: float = 0.01  # hash grids (field and NRDeform)
+    mlp_lr: float = 0.001  # MLPs (field and NRDeform)
+    betas: tuple[float, float] = (0.9, 0.99)
+    eps: float = 1e-15
+
+
+@dataclass
+class Stage2Config:
+    """Stage II, with the paper's settings by default."""
+
+    prompt: str = ""
+    seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda
+    steps: int = 15000
+    resolution: int = 512  # render size (square)
+    background: str = "random"  # random | white | black, behind the SDS renders
+    expressions: bool = True  # train random expressions; binds Gaussians to the face mesh too
+    vposer_dir: str = ""  # VPoser v2 folder for random body poses; empty: the joint-limit sampler
+    init_scale: float = 0.001  # initial free Gaussian scale (metres, all axes)
+    curriculum: Curriculum = field(default_factory=Curriculum)
+    extraction: ExtractionConfig = field(default_factory=ExtractionConfig)
+    lbs: LBSConfig = field(default_factory=LBSConfig)
+    nrdeform: NRDeformConfig = field(default_factory=NRDeformConfig)
+    optim: Stage2Optim = field(default_factory=Stage2Optim)
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    camera: CameraSamplerConfig = field(default_factory=CameraSamplerConfig)
+
+    @property
+    def parts(self) -> tuple[str, ...]:
+        return ("left_hand", "right_hand", "face") if self.expressions else ("left_hand", "right_hand")
+
+    def validate(self) -> "Stage2Config":
+        if self.background not in ("random", "white", "black"):
+            raise ConfigError(f"background={self.background!r}: use random, white or black")
+        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise ConfigError(f"device={self.device!r}: use auto, cpu or cuda")
+        if self.steps < 0 or self.resolution < 1 or self.extraction.resolution < 2 or self.lbs.passes < 0:
+            raise ConfigError("steps / resolution / extraction.resolution / lbs.passes: out of range")
+        return self
+
+
+def canonical_body(body, canonical_pose=None, canonical_transl=(0.0, 0.0, 0.0)):
+    """The canonical template (the field's space): BodyOutput of batch 1 with the avatar's shape."""
+    pose = a_pose() if canonical_pose is None else canonical_pose
+    with torch.no_grad():
+        return body(body_pose=torch.as_tensor(np.asarray(pose), dtype=torch.float32)[None],
+                    transl=torch.as_tensor(canonical_transl, dtype=torch.float32)[None])
+
+
+def build_h3ga(cfg: Stage2Config, field_module, body, canonical_pose=None, canonical_transl=(0.0, 0.0, 0.0),
+               device="cpu") -> tuple[H3GA, dict]:
+    """H3GA from Stage I's field and the body model it was trained with; returns it and build stats."""
+    pose = a_pose() if canonical_pose is None else np.asarray(canonical_pose)
+    out = canonical_body(body, pose, canonical_transl)
+    verts = out.vertices[0].double().cpu().numpy()
+    faces = body.faces.cpu().numpy()
+    part_faces = {n: body.parts.face_ids[n] for n in cfg.parts}
+    pelvis = out.joints[0, 0].double().cpu().numpy()
+    ext = extract_free_points(lambda x: field_module.query(x)[0], verts, faces, part_faces, cfg.extraction,
+                              centre=pelvis, device=device)
+    if len(ext.positions) < 2:
+        raise ConfigError(f"extraction kept {len(ext.positions)} points (threshold {ext.threshold:.3g}): the field is "
+                          f"empty around the body; check Stage I's field or raise extraction.resolution")
+    W0 = barycentric_weights(ext.near, faces, body.lbs_weights.double().cpu().numpy())
+    W = smooth_weights(W0, ext.positions, ext.near.sq_distance, cfg.lbs.passes, cfg.lbs.k, cfg.lbs.min_distance,
+                       device=device)
+    nrd = NRDeform(cfg.nrdeform, centre=pelvis)
+    model = H3GA(body, field_module, ext.positions, W, nrd, pose, canonical_transl, cfg.parts, cfg.init_scale)
+    stats = {"threshold": ext.threshold, "above_threshold": ext.above_threshold,
+             "dropped_near_parts": ext.dropped_near_parts, "free": model.num_free, "bound": model.num_bound}
+    return model.to(device), stats
+
+
+def build_sds(g: GuidanceConfig, device, models=None, standin_root=None):
+    """SkelSDS from a guidance config (the stand-in stack under ``standin_root`` when g.standin)."""
+    from dwg.train.guidance.loading import load_guidance_models
+    from dwg.train.guidance.sds import DEFAULT_NEGATIVE_PROMPT, SkelSDS
+
+    if models is None:
+        sd, cn = g.sd_model, g.controlnet_model
+        if g.standin:
+            from dwg.train.guidance.standin import ensure_standin
+
+            sd, cn = ensure_standin(Path(g.standin_dir) if g.standin_dir else Path(standin_root or "."))
+        dtype = torch.float16 if (torch.device(device).type == "cuda" and g.fp16) else torch.float32
+        models = load_guidance_models(str(sd), str(cn), device, dtype, g.local_files_only)
+    return SkelSDS(models, g.guidance_scale, g.conditioning_scale, tuple(g.t_range), g.resolution, g.weight,
+                   g.negative_prompt or DEFAULT_NEGATIVE_PROMPT)
+
+
+class Stage2System:
+    """Stage II's model, optimiser and samplers; ``step(i)`` runs training step i and returns its losses.
+
+    field_module: Stage I's NGPField (trained further here); body: the BodyModel it was trained with;
+    model: a prebuilt H3GA (else ``build_h3ga``); guidance_models: prebuilt GuidanceModels (else loaded
+    from cfg.guidance); standin_root: where the stand-in guidance is built when cfg.guidance.standin.
+    """
+
+    def __init__(self, cfg: Stage2Config, field_module, body, model: H3GA | None = None, guidance_models=None,
+                 standin_root=None):
+        from dwg.train.stage1 import resolve_device
+
+        self.cfg = cfg.validate()
+        self.device = resolve_device(cfg.device)
+        torch.manual_seed(cfg.seed)
+        self.body = body.to(self.device)
+        self.build_stats = {}
+        if model is None:
+            model, self.build_stats = build_h3ga(cfg, field_module.to(self.device), self.body, device=self.device)
+        self.model = model
+        o = cfg.optim
+        self.lr = {"position": o.position_lr * o.spatial_scale, "scale": o.scale_lr, "rotation": o.rotation_lr,
+                   "barycentric": o.barycentric_lr, "bound_scale": o.bound_scale_lr, "hand_betas": o.hand_betas_lr,
+                   "field_grid": o.grid_lr, "field_mlp": o.mlp_lr, "nrdeform_grid": o.grid_lr,
+                   "nrdeform_mlp": o.mlp_lr}
+        self.optim = torch.optim.Adam(model.param_groups(self.lr), betas=tuple(o.betas), eps=o.eps)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        self.pose_sampler = body_pose_sampler(cfg.vposer_dir or None, self.device)
+        self._guidance_models = guidance_models
+        self._standin_root = standin_root
+        self._sds = None
+
+    @property
+    def sds(self):
+        if self._sds is None:
+            self._sds = build_sds(self.cfg.guidance, self.device, self._guidance_models, self._standin_root)
+        return self._sds
+
+    def position_lr(self, step: int) -> float:
+        """Exponential from position_lr to position_lr_final over the run (log-linear), times spatial_scale."""
+        o = self.cfg.optim
+        t = min(max(step / max(self.cfg.steps, 1), 0.0), 1.0)
+        return float(np.exp((1 - t) * np.log(o.position_lr) + t * np.log(o.position_lr_final))) * o.spatial_scale
+
+    def _background(self):
+        bg = self.cfg.background
+        if bg == "white":
+            return torch.ones(3, device=self.device)
+        if bg == "black":
+            return torch.zeros(3, device=self.device)
+        return torch.rand(3, generator=self.gen, device=self.device)
+
+    def sample_pose(self, step: int):
+        E = self.body.num_expression if self.cfg.expressions else 0
+        sample = curriculum_pose(step, self.rng, self.body, E, self.pose_sampler, self.cfg.curriculum)
+        return sample.to_torch(self.device)
+
+    def render(self, params: dict, cam, background=None) -> dict:
+        """Render frame 0 of ``params`` through ``cam`` (a dwg.runtime.cameras.Camera)."""
+        from dwg.train.render import rasterize
+
+        g = self.model(params)
+        viewmat = torch.as_tensor(cam.viewmat, dtype=torch.float32, device=self.device)
+        K = torch.as_tensor(cam.K, dtype=torch.float32, device=self.device)
+        return rasterize(g.means[0], g.quats[0], g.scales[0], g.opacities, g.colours, viewmat, K, cam.width,
+                         cam.height, background=background)
+
+    def step(self, step: int) -> dict:
+        """One optimisation step; returns {loss, sds, grad_norm, t, phase, prompt, skipped, ...}."""
+        from dwg.train.skeleton import skeleton_image
+        from dwg.train.stage1 import scaled_camera
+
+        cfg = self.cfg
+        params = self.sample_pose(step)
+        with torch.no_grad():
+            posed = self.body(**params)
+        kp = {k: v[0] for k, v in posed.keypoints.items()}
+        landmarks = landmarks_from_body18(kp["body"].double().cpu().numpy())
+        landmarks["centre_xz"] = posed.joints[0, 0, [0, 2]].double().cpu().numpy()
+        cam, info = sample_camera(self.rng, cfg.camera, landmarks, cfg.resolution, cfg.resolution)
+        for group in self.optim.param_groups:
+            if group["name"] == "position":
+                group["lr"] = self.position_lr(step)
+        self.optim.zero_grad(set_to_none=True)
+        out = self.render(params, cam, self._background())
+        image = out["rgb"].permute(2, 0, 1)[None].clamp(0, 1)
+        g = cfg.guidance
+        skel = skeleton_image(kp, posed.vertices[0].cpu().numpy(), self.body.faces.cpu().numpy(),
+                              scaled_camera(cam, g.resolution), cull=g.cull)
+        prompt = view_prompt(cfg.prompt, info["azimuth"], info["elevation"])
+        res = self.sds(image, skel, prompt, generator=self.gen)
+        loss = res["loss"]
+        ok = bool(torch.isfinite(loss))
+        if ok:
+            loss.backward()
+            ok = all(bool(torch.isfinite(p.grad).all()) for p in self.model.parameters() if p.grad is not None)
+        if ok:
+            self.optim.step()
+        else:
+            self.optim.zero_grad(set_to_none=True)
+        phase = ("canonical" if step < cfg.curriculum.stage_steps else
+                 "variants" if step < 2 * cfg.curriculum.stage_steps else "random")
+        return {"step": step, "phase": phase, "loss": float(loss.detach()), "sds": float(res["loss"].detach()),
+                "grad_norm": res["grad_norm"], "t": int(res["t"][0]), "prompt": prompt, "skipped": not ok,
+                "position_lr": self.position_lr(step), "alpha_mean": float(out["alpha"].detach().mean()),
+                "_image": out, "_skeleton": skel}
