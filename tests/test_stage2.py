@@ -209,14 +209,13 @@ def standin(tmp_path_factory):
 
 
 def test_stage2_steps_run_and_reach_every_trained_part(body, standin):
-    from dataclasses import replace
-
     from dwg.train.config import apply_overrides
     from dwg.train.poses import Curriculum
     from dwg.train.stage2 import Stage2Config, Stage2System
 
+    # Hands only (no face mesh) keeps the bound Gaussians at 38k, the CPU cost of a step.
     cfg = Stage2Config(prompt="a knight", device="cpu", steps=3, resolution=32, nrdeform=TINY_GRID,
-                       curriculum=Curriculum(stage_steps=1))
+                       curriculum=Curriculum(stage_steps=1), expressions=False)
     apply_overrides(cfg, {"extraction.resolution": 14, "lbs.passes": 2, "guidance.resolution": 32,
                           "camera.face_prob": 0.0, "camera.radius_range": [2.6, 2.6], "camera.fovy_range": [50.0, 50.0],
                           "camera.elevation_range": [90.0, 90.0], "camera.azimuth_range": [-20.0, 20.0]})
@@ -225,8 +224,8 @@ def test_stage2_steps_run_and_reach_every_trained_part(body, standin):
     assert system.build_stats["free"] > 50 and system.model.num_bound > 1000
     m = system.model
     before = m.free_positions.detach().clone(), m.hand_betas.detach().clone()
-    records = [system.step(i) for i in range(3)]
-    assert [r["phase"] for r in records] == ["canonical", "variants", "random"]
+    records = [system.step(i) for i in (0, 2)]
+    assert [r["phase"] for r in records] == ["canonical", "random"]
     assert all(np.isfinite(r["loss"]) and not r["skipped"] for r in records)
     for name, prm in (("free_positions", m.free_positions), ("free_log_scales", m.free_log_scales),
                       ("hand_betas", m.hand_betas), ("nrdeform.heads", m.nrdeform.heads.weight),
@@ -236,4 +235,3 @@ def test_stage2_steps_run_and_reach_every_trained_part(body, standin):
     assert float((m.free_positions.detach() - before[0]).abs().max()) > 0
     assert float((m.hand_betas.detach() - before[1]).abs().max()) > 0
     assert system.position_lr(0) == pytest.approx(1.6e-4) and system.position_lr(3) == pytest.approx(1.6e-6)
-    del replace

@@ -61,6 +61,7 @@ class H3GA(nn.Module):
                  init_scale: float = 0.001):
         super().__init__()
         self._body = [body]
+        self.parents = [int(j) for j in body.parents.cpu()]
         self.field = field
         self.nrdeform = nrdeform
         dev = body.v_template.device
@@ -79,7 +80,7 @@ class H3GA(nn.Module):
         self.register_buffer("rest_joints", rest)
         pose = torch.zeros(1, 55, 3, dtype=torch.float64, device=dev)
         pose[0, 1:22] = self.canonical_pose.double().reshape(21, 3)
-        bind = forward_kinematics(rodrigues(pose), rest, body._parents)[0]
+        bind = forward_kinematics(rodrigues(pose), rest, self.parents)[0]
         bind[:, :3, 3] += self.canonical_transl.double()
         self.register_buffer("bind_inverse", torch.linalg.inv(bind))
 
@@ -153,7 +154,7 @@ class H3GA(nn.Module):
     def forward(self, params: dict) -> PosedGaussians:
         p, F = self._params(params)
         pose = torch.cat([p[n] for n in POSE_KEYS], 1).reshape(F, -1, 3)
-        _, S64 = skinning_transforms(pose, self.rest_joints, self.bind_inverse, self.body._parents)
+        _, S64 = skinning_transforms(pose, self.rest_joints, self.bind_inverse, self.parents)
         S = S64.to(torch.float32)
         t = p["transl"][:, None, :]
 
