@@ -5,7 +5,7 @@ queried on an R^3 lattice in chunks (ours) and, at a small R, in one query (the 
 unchunked grid query costs in memory). Peak memory is the process's resident high-water mark
 (ru_maxrss) after each phase, so run the phases in this order and read the increments.
 
-Smoothing: N points scattered around the free body's A-pose surface, K = 30. Ours is one sparse
+Smoothing: N points scattered around the free body's A-pose surface, K = 30. Ours is one sparse CSR
 (U, N) x (N, 55) product per pass; the reference gathers the K neighbours' weights densely
 ((U, K, 55) per pass, the straightforward torch formulation). The matrix build (cKDTree query) is
 timed once; passes are timed over a few and extrapolated to the authors' 5000.
@@ -83,7 +83,7 @@ def main(argv=None):
     t_build = time.perf_counter() - t
     W = torch.rand(args.points, 55, device=dev)
     rows = torch.as_tensor(np.flatnonzero(update), device=dev)
-    idx = A.indices()[1].reshape(-1, 30)
+    idx = A.col_indices().reshape(-1, 30)
     coef = A.values().reshape(-1, 30)
 
     def timed(fn):

@@ -17,6 +17,8 @@ The weights are frozen afterwards (a buffer of the model, not a parameter).
 """
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 
@@ -34,7 +36,9 @@ def smoothing_matrix(points, sq_template_distance, update, k: int = 30, eps: flo
     """The sparse (U, N) matrix of the smoothing step for the U points where ``update`` (N,) is True.
 
     Row u holds, at its K nearest other points k, 1 / (d_ng d_nv) normalised to sum 1 (d's clamped
-    at ``eps``). Returns a torch sparse COO tensor (float32)."""
+    at ``eps``). Returns a torch sparse CSR tensor (float32; the
+    fastest layout for this product on CPU: 0.6 s per pass for 300k Gaussians on one core, COO 1.9 s,
+    scipy CSR 1.3 s, a dense neighbour gather 6.3 s), or None when there is nothing to update."""
     from scipy.spatial import cKDTree
 
     points = np.asarray(points, np.float64)
@@ -43,8 +47,7 @@ def smoothing_matrix(points, sq_template_distance, update, k: int = 30, eps: flo
     U, N = len(rows), len(points)
     k = int(min(k, N - 1))
     if U == 0 or k < 1:
-        return torch.sparse_coo_tensor(torch.zeros(2, 0, dtype=torch.int64), torch.zeros(0), size=(U, N),
-                                       check_invariants=True)
+        return None
     dist, nbr = cKDTree(points).query(points[rows], k=k + 1)
     # Drop the point itself (distance 0, first column) whatever order ties came back in.
     not_self = nbr != rows[:, None]
@@ -53,9 +56,14 @@ def smoothing_matrix(points, sq_template_distance, update, k: int = 30, eps: flo
     d_ng = np.maximum(np.take_along_axis(dist, keep, 1) ** 2, eps)
     coef = 1.0 / (d_ng * d_nv[nbr])
     coef /= coef.sum(1, keepdims=True)
-    index = np.stack([np.repeat(np.arange(U), k), nbr.reshape(-1)])
-    return torch.sparse_coo_tensor(torch.as_tensor(index), torch.as_tensor(coef.reshape(-1), dtype=torch.float32),
-                                   size=(U, N), check_invariants=True).coalesce()
+    order = np.argsort(nbr, axis=1, kind="stable")  # CSR wants sorted columns within a row
+    nbr, coef = np.take_along_axis(nbr, order, 1), np.take_along_axis(coef, order, 1)
+    crow = torch.arange(0, U * k + 1, k, dtype=torch.int64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "sparse CSR support is in beta": the product used here is stable
+        return torch.sparse_csr_tensor(crow, torch.as_tensor(nbr.reshape(-1), dtype=torch.int64),
+                                       torch.as_tensor(coef.reshape(-1), dtype=torch.float32), size=(U, N),
+                                       check_invariants=True)
 
 
 def smooth_weights(weights, points, sq_template_distance, passes: int, k: int = 30, min_distance: float = 0.01,
@@ -65,8 +73,9 @@ def smooth_weights(weights, points, sq_template_distance, passes: int, k: int = 
     d2 = np.asarray(sq_template_distance, np.float64)
     update = d2 > min_distance ** 2
     W = torch.as_tensor(np.asarray(weights, np.float32), device=device)
-    if passes > 0 and update.any():
-        A = smoothing_matrix(points, d2, update, k).to(device)
+    A = smoothing_matrix(points, d2, update, k) if passes > 0 else None
+    if A is not None:
+        A = A.to(device)
         rows = torch.as_tensor(np.flatnonzero(update), device=device)
         for _ in range(int(passes)):
             W = W.index_copy(0, rows, A @ W)
