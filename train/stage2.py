@@ -34,7 +34,10 @@ class LBSConfig:
 
     k: int = 30  # neighbours per Gaussian in the smoothing
     # Smoothing passes. The authors run 5000; each pass costs K x 55 multiply-adds per updated
-    # Gaussian (300k Gaussians: 5e8 per pass), so 5000 passes are ~2.5e12.
+    # Gaussian (300k Gaussians: 5e8 per pass, 0.6 s on one CPU core), so 5000 passes are ~2.5e12.
+    # Measured on 20k Gaussians scattered 3 cm around the free body: after 100 passes the weights are
+    # within 1.6e-2 (total variation, worst Gaussian) of 5000 passes, after 300 within 1e-4; a cloud
+    # reaching further from the skin (loose clothes) propagates over more hops and needs more.
     passes: int = 1000
     min_distance: float = 0.01  # metres: Gaussians closer than this to the template keep the template's weights
 
@@ -61,16 +64,16 @@ class Stage2Optim:
 class Stage2Config:
     """Stage II, with the paper's settings by default."""
 
-    prompt: str = ""
-    seed: int = 0
+    prompt: str = ""  # the avatar's text prompt (view words are appended per camera)
+    seed: int = 0  # seeds poses, cameras, backgrounds, SDS noise and NRDeform's initialisation
     device: str = "auto"  # auto | cpu | cuda
-    steps: int = 15000
-    resolution: int = 512  # render size (square)
+    steps: int = 15000  # paper: 15k; also the length of the position learning-rate decay
+    resolution: int = 512  # render size (square); the paper keeps 512 throughout Stage II
     background: str = "random"  # random | white | black, behind the SDS renders
     expressions: bool = True  # train random expressions; binds Gaussians to the face mesh too
     vposer_dir: str = ""  # VPoser v2 folder for random body poses; empty: the joint-limit sampler
     init_scale: float = 0.001  # initial free Gaussian scale (metres, all axes)
-    curriculum: Curriculum = field(default_factory=Curriculum)
+    curriculum: Curriculum = field(default_factory=Curriculum)  # A-pose, canonical variants, random poses
     extraction: ExtractionConfig = field(default_factory=ExtractionConfig)
     lbs: LBSConfig = field(default_factory=LBSConfig)
     nrdeform: NRDeformConfig = field(default_factory=NRDeformConfig)
