@@ -23,10 +23,9 @@ import torch
 from dwg.runtime.rotations import quat_from_rotmat, triangle_frames
 from dwg.runtime.smplx_tables import SMPLX_JOINT_NAMES, SMPLX_PARENTS
 from dwg.runtime.splat import SH_C0
+from dwg.train.avatar.bound import BOUND_BARYCENTRICS
 from dwg.usd import FREE_INFLUENCES, AvatarAsset, BoundGaussians, FreeGaussians, PartMesh, Skeleton
 
-BOUND_BARYCENTRICS = np.array([[2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3],
-                               [1 / 6, 5 / 12, 5 / 12], [5 / 12, 1 / 6, 5 / 12], [5 / 12, 5 / 12, 1 / 6]])
 PART_PRIMS = {"left_hand": "LeftHand", "right_hand": "RightHand", "face": "Face"}
 
 # Colour by the strongest joint's group: reads well in motion (limbs contrast with the torso).

@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from dwg.export.cli import main as export_main
-from dwg.export.skinning import Skinning, forward_kinematics, rodrigues, skinning_inputs
+from dwg.export.skinning import skinning_inputs
 from dwg.export.template_avatar import template_avatar
+from dwg.train.avatar.posing import Skinning, forward_kinematics, rodrigues
 from dwg.runtime.avatar import Avatar
 from dwg.runtime.graphs import PARAM_SIZES
 from dwg.train.body import load_body_model
