@@ -35,6 +35,7 @@ from typing import Callable, Iterable, Iterator, Union
 import numpy as np
 
 from dwg.runtime.cameras import Camera, intrinsics, look_at
+from dwg.runtime.smplx_tables import SMPLX_JOINT_NAMES
 
 WHITE = (1.0, 1.0, 1.0)
 _END = object()  # what next() returns when cameras or backgrounds run out
@@ -137,6 +138,26 @@ def following_camera(avatar, size: int, fovy_deg: float = 30.0, anchor=None) -> 
         shift = joints[0] - origin
         tgt = target + np.array([shift[0], 0.0, shift[2]])
         return Camera(look_at(tgt + np.array([0.0, 0.0, dist]), tgt), K, size, size)
+
+    return camera
+
+
+def face_camera(size: int, fovy_deg: float = 20.0, height: float = 0.32) -> Callable[[int, np.ndarray], Camera]:
+    """A camera framing the head (``height`` metres of it) from in front of the face, following it:
+    the ``cameras`` callable ``(frame_index, joints (144, 3)) -> Camera``. It looks at the middle of
+    the jaw and eye joints along the face's horizontal facing direction (left eye minus right eye,
+    crossed with up), so it stays in front of a face that turns or walks."""
+    K = intrinsics(fovy_deg, size, size)
+    dist = 0.5 * height / np.tan(0.5 * np.radians(fovy_deg))
+    jaw, leye, reye = (SMPLX_JOINT_NAMES.index(n) for n in ("jaw", "left_eye", "right_eye"))
+
+    def camera(frame: int, joints: np.ndarray) -> Camera:
+        target = joints[[jaw, leye, reye]].astype(np.float64).mean(0)
+        across = (joints[leye] - joints[reye]).astype(np.float64)
+        forward = np.cross(across, [0.0, 1.0, 0.0])
+        n = np.linalg.norm(forward)
+        forward = forward / n if n > 1e-9 else np.array([0.0, 0.0, 1.0])
+        return Camera(look_at(target + dist * forward, target), K, size, size)
 
     return camera
 
