@@ -80,6 +80,15 @@ def sample_surface(verts: np.ndarray, faces: np.ndarray, n: int, rng) -> tuple[n
     return ids, bary
 
 
+def _expression_names(meta: dict, E: int) -> tuple:
+    """The body's own names for its E expression blend shapes (the free body's ARKit facial actions),
+    or expression000.. for a body that names none (SMPL-X's are FLAME's unnamed components)."""
+    names = meta.get("expression_names")
+    if isinstance(names, (list, tuple)) and len(names) >= E and len(set(names[:E])) == E:
+        return tuple(str(n) for n in names[:E])
+    return tuple(f"expression{e:03d}" for e in range(E))
+
+
 def template_avatar(model, num_free: int = 20000, seed: int = 0, prompt: str = "", betas=None,
                     graphs: dict | None = None) -> AvatarAsset:
     """Build the template AvatarAsset from a loaded ``BodyModel`` (graphs exported unless given)."""
@@ -165,7 +174,7 @@ def template_avatar(model, num_free: int = 20000, seed: int = 0, prompt: str = "
             sh=rgb_to_sh0(cat["rgb"]), triangles=cat["tri"].astype(np.int32),
             barycentrics=cat["bary"].astype(np.float32)),
         parts=tuple(part_meshes),
-        expression_names=tuple(f"expression{e:03d}" for e in range(E)), graphs=graphs or {},
+        expression_names=_expression_names(meta, E), graphs=graphs or {},
         sh_degree=0, prompt=prompt, body_model=str(meta.get("name", "")),
         body_model_is_free=not bool(meta.get("is_smplx", False)), body_source=str(meta.get("source", "")),
         betas=np.zeros(0, np.float32) if betas is None else np.asarray(betas, np.float32).reshape(-1),

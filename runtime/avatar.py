@@ -65,9 +65,23 @@ def hand_mean(asset: AvatarAsset):
 def motion_params(asset: AvatarAsset, motion, start: int, stop: int | None, num_expression: int) -> dict:
     """Frames [start, stop) of ``motion`` as the skinning graph's parameters for ``asset``: expression
     cut to ``num_expression``, the root of a converted (e.g. Z-up) motion turned about the asset's
-    rest pelvis, relative hands on the asset's hand mean."""
-    return motion.params(start, stop, num_expression, rest_pelvis=asset.skeleton.rest_joints[0],
-                         hand_mean=hand_mean(asset))
+    rest pelvis, relative hands on the asset's hand mean.
+
+    Motions carry SMPL-X/FLAME expression coefficients (TalkSHOW, AMASS stage-ii, Motion-X): on an
+    SMPL-X avatar they weight its expression blend shapes, on the free body (whose blend shapes are
+    ARKit facial actions, with no published linear map from FLAME) they are not applied; the jaw
+    and eye rotations still are (:func:`expression_note` says so)."""
+    return motion.params(start, stop, 0 if asset.body_model_is_free else num_expression,
+                         rest_pelvis=asset.skeleton.rest_joints[0], hand_mean=hand_mean(asset))
+
+
+def expression_note(asset: AvatarAsset, motion) -> str | None:
+    """The line a player says when ``motion``'s expression coefficients cannot drive ``asset``."""
+    if asset.body_model_is_free and motion.expression.size and np.abs(motion.expression).max() > 0:
+        return (f"expression: the motion's {motion.expression.shape[1]} FLAME expression coefficients have no "
+                "meaning on the free body's ARKit blend shapes and are not applied; jaw and eyes still play "
+                "(an SMPL-X avatar shows them)")
+    return None
 
 
 @dataclass
