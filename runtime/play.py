@@ -1,8 +1,13 @@
 """``dwg-play``: render an avatar driven by a motion file to an H.264 mp4 (or PNGs) on the CPU.
 
-    dwg-play AVATAR.usdz MOTION -o out.mp4 [--size 512] [--fps 30] [--camera front|orbit|follow]
+    dwg-play AVATAR.usdz MOTION -o out.mp4 [--size 512] [--fps 30] [--camera front|orbit|follow|face]
              [--background white|#rrggbb|r,g,b|IMAGE] [--png-dir DIR] [--motion-fps F] [--sample]
              [--person N] [--motion-frame world|camera]
+    dwg-play --scene scene.ply --avatar A.usdz MOTION [--place x,y,z,yaw,scale] [--avatar B.usdz MOTION2 ...]
+             [--ground auto] [--scene-up -y] [--scene-scale S] [--camera orbit|follow|camera_path.json] -o out.mp4
+
+Several avatars (``--avatar``, each with its own motion and the ``--place`` after it) play together,
+with or without a 3DGS scene, in one depth-sorted splat (``dwg.runtime.scene``).
 
 This module parses and checks the options; ``dwg.runtime.player.play`` runs the loop (it streams:
 the motion is posed ``--chunk`` frames at a time and each frame goes straight to the encoder, so
@@ -22,13 +27,13 @@ from importlib import resources
 import numpy as np
 
 from dwg.runtime import player
-from dwg.runtime.motion import MotionError, load_motion, resample
-from dwg.runtime.video import Mp4Writer, PngWriter, VideoError
-from dwg.usd import AssetError
+from dwg.runtime.motion import load_motion, resample
+from dwg.runtime.video import Mp4Writer, PngWriter
 from dwg.usd.errors import DwgError
 
 SAMPLE_AVATAR = "sample_avatar.usdz"
 SAMPLE_MOTION = "sample_motion.npz"
+SCENE_UPS = ("y", "-y", "z", "-z", "x", "-x")
 NAMED_COLOURS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "grey": (0.5, 0.5, 0.5),
                  "gray": (0.5, 0.5, 0.5), "green": (0.0, 1.0, 0.0), "blue": (0.0, 0.0, 1.0)}
 
@@ -70,14 +75,57 @@ def parse_background(value: str, size: int):
     raise PlayError(f"--background: {value!r} is neither a colour (white, #rrggbb, r,g,b) nor an image file")
 
 
+CAMERAS = ("front", "orbit", "follow", "face")
+
+
 def camera_path(kind: str, avatar, num_frames: int, size: int, anchor=None):
-    """--camera front|orbit|follow as the player's ``cameras`` argument (dwg.runtime.player),
+    """--camera front|orbit|follow|face as the player's ``cameras`` argument (dwg.runtime.player),
     anchored where the clip puts the body (``player.motion_anchor``)."""
     if kind == "front":
         return player.front_cameras(avatar, size, anchor=anchor)
     if kind == "orbit":
         return player.circling_cameras(avatar, num_frames, size, anchor=anchor)
+    if kind == "face":
+        return player.face_camera(size)
     return player.following_camera(avatar, size, anchor=anchor)
+
+
+def camera_option(value: str) -> str:
+    """--camera: a camera name, or a nerfstudio camera_path.json."""
+    if value in CAMERAS or value.lower().endswith(".json"):
+        return value
+    raise argparse.ArgumentTypeError(f"{value!r}: use {', '.join(CAMERAS)} or a nerfstudio camera_path.json")
+
+
+def motion_notes(avatar, motion) -> list:
+    """What a player says once about playing ``motion`` on ``avatar``."""
+    from dwg.runtime.avatar import expression_note
+
+    notes = list(motion.notes)
+    if motion.hands == "relative" and avatar.hand_mean is None:
+        notes.append("hands: the motion's hand poses are relative to the SMPL-X hand mean, which this avatar "
+                     "does not carry; they play without it")
+    note = expression_note(avatar.asset, motion)
+    return notes + ([note] if note else [])
+
+
+class _AddAvatar(argparse.Action):
+    """--avatar A.usdz MOTION: one more avatar of the scene; a --place after it places it."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        namespace.avatars = (namespace.avatars or []) + [{"avatar": values[0], "motion": values[1], "place": None}]
+
+
+class _Place(argparse.Action):
+    def __call__(self, parser, namespace, values, option_string=None):
+        if namespace.avatars:
+            if namespace.avatars[-1]["place"] is not None:
+                parser.error(f"--place {values}: the avatar before it is placed already; one --place per --avatar")
+            namespace.avatars[-1]["place"] = values
+        elif namespace.place is None:
+            namespace.place = values  # the positional avatar's
+        else:
+            parser.error(f"--place {values}: give one --place after each --avatar")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -87,12 +135,14 @@ def build_parser() -> argparse.ArgumentParser:
                    "AIST++/3DPW/TalkSHOW .pkl, TRAM hps_track_<k>.npy")
     p.add_argument("-o", "--output", help="output .mp4 (H.264)")
     p.add_argument("--size", type=int, default=512, help="frame width and height in pixels (even)")
-    p.add_argument("--fps", type=float, default=30.0, help="output frame rate; the motion is resampled to it")
+    p.add_argument("--fps", type=float, default=None,
+                   help="output frame rate (default 30, or a camera path's); the motion is resampled to it")
     p.add_argument("--motion-fps", type=float, default=None, help="frame rate of a motion file that has none (Motion-X, TRAM)")
     p.add_argument("--person", type=int, default=None, help="which person of a 3DPW sequence (default 0)")
     p.add_argument("--motion-frame", choices=("world", "camera"), default=None,
                    help="TRAM tracks: the SLAM world (default when camera.npy is there) or the camera frame")
-    p.add_argument("--camera", choices=("front", "orbit", "follow"), default="front")
+    p.add_argument("--camera", type=camera_option, default="front",
+                   help="front, orbit, follow, face (frames the head) or a nerfstudio camera_path.json")
     p.add_argument("--background", default="white", help="colour (white, #rrggbb, r,g,b) or an image file")
     p.add_argument("--png-dir", default=None, help="also/instead write frame_NNNNNN.png into this new folder")
     p.add_argument("--sample", action="store_true", help="play the built-in sample avatar and motion")
@@ -100,6 +150,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    s = p.add_argument_group("scenes and several avatars")
+    s.add_argument("--scene", default=None, help="a 3DGS .ply scene (Inria layout, SH degree 0-3)")
+    s.add_argument("--avatar", nargs=2, metavar=("AVATAR", "MOTION"), action=_AddAvatar, dest="avatars",
+                   default=None, help="one more avatar and its motion (repeat for more)")
+    s.add_argument("--place", action=_Place, default=None, metavar="X,Y,Z[,YAW[,SCALE]]",
+                   help="where the avatar before it stands in the scene: metres, yaw degrees about +Y, scale")
+    s.add_argument("--ground", choices=("none", "auto"), default="none",
+                   help="auto: stand each avatar on the scene's floor below it")
+    s.add_argument("--scene-up", choices=SCENE_UPS, default="-y",
+                   help="the scene file's up axis (COLMAP-framed scenes: -y)")
+    s.add_argument("--scene-scale", type=float, default=1.0, help="metres per scene unit")
     return p
 
 
@@ -107,6 +168,15 @@ def play(args, out=sys.stderr) -> dict:
     """Run the player for parsed ``args``; return per-stage seconds and the frame count."""
     from dwg.runtime.avatar import Avatar
 
+    if args.fps is not None and (not np.isfinite(args.fps) or args.fps <= 0):
+        raise PlayError(f"--fps: {args.fps} must be a positive number")
+    if args.scene or args.avatars or args.camera.lower().endswith(".json"):
+        from dwg.runtime.scene_play import play_scene
+        return play_scene(args, out)
+    if args.fps is None:
+        args.fps = 30.0
+    if args.place is not None or args.ground != "none":
+        raise PlayError("--place/--ground: they place avatars in a scene; add --scene (or --avatar)")
     if args.sample:
         s_avatar, s_motion = sample_paths()
         args.avatar = args.avatar or s_avatar
@@ -133,11 +203,7 @@ def play(args, out=sys.stderr) -> dict:
     avatar = Avatar.load(args.avatar, threads=args.threads)
     n = motion.num_frames if args.max_frames is None else min(motion.num_frames, args.max_frames)
     backgrounds = colour if image is None else itertools.repeat(image)
-    notes = list(motion.notes)
-    if motion.hands == "relative" and avatar.hand_mean is None:
-        notes.append("hands: the motion's hand poses are relative to the SMPL-X hand mean, which this avatar "
-                     "does not carry; they play without it")
-    for note in notes:
+    for note in motion_notes(avatar, motion):
         print(f"dwg-play: note: {note}", file=out)
 
     cameras = camera_path(args.camera, avatar, n, args.size, anchor=player.motion_anchor(avatar, motion))
@@ -160,11 +226,21 @@ def play(args, out=sys.stderr) -> dict:
     return {"motion parse": parse, **stats}
 
 
+def _attach_values(argv):
+    """``--place -1,0,2`` as ``--place=-1,0,2``: argparse takes a value that starts with '-' (and is
+    not one number) for an option."""
+    out, it = [], iter(argv)
+    for tok in it:
+        nxt = next(it, None) if tok == "--place" else None
+        out.append(tok if nxt is None else f"{tok}={nxt}")
+    return out
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(_attach_values(sys.argv[1:] if argv is None else list(argv)))
     try:
         play(args)
-    except (PlayError, MotionError, AssetError, VideoError) as e:
+    except DwgError as e:
         print(f"dwg-play: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

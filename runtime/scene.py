@@ -177,10 +177,11 @@ class Scene:
 
     # ------------------------------------------------------------------ frames
 
-    def render_frames(self, cameras, backgrounds=WHITE, *, chunk: int = 8,
-                      max_frames: int | None = None) -> Iterator[np.ndarray]:
-        """Yield the frames (H, W, 3) uint8 (arguments as :func:`dwg.runtime.player.render_frames`)."""
-        n = self.num_frames if self.members else 1
+    def render_frames(self, cameras, backgrounds=WHITE, *, chunk: int = 8, max_frames: int | None = None,
+                      num_frames: int | None = None) -> Iterator[np.ndarray]:
+        """Yield the frames (H, W, 3) uint8 (arguments as :func:`dwg.runtime.player.render_frames`);
+        ``num_frames``: how many (default the longest clip; a camera path's length, say)."""
+        n = num_frames or (self.num_frames if self.members else 1)
         if max_frames is not None:
             if int(max_frames) != max_frames or max_frames < 1:
                 raise ValueError(f"max_frames: {max_frames!r} must be a positive whole number of frames (or None)")
@@ -203,14 +204,15 @@ class Scene:
                 yield self.render(cam, colour, img)
 
     def play(self, cameras, backgrounds=WHITE, sinks: Iterable = (), *, chunk: int = 8,
-             max_frames: int | None = None, on_frame=None) -> dict:
+             max_frames: int | None = None, num_frames: int | None = None, on_frame=None) -> dict:
         """Frames into every sink (as :func:`dwg.runtime.player.play`); returns seconds per stage
         ("pose", "merge", "splat", "encode") and "frames"."""
         sinks = list(sinks)
         before = dict(self.timings)
         encode, frames = 0.0, 0
         try:
-            for rgb in self.render_frames(cameras, backgrounds, chunk=chunk, max_frames=max_frames):
+            for rgb in self.render_frames(cameras, backgrounds, chunk=chunk, max_frames=max_frames,
+                                          num_frames=num_frames):
                 t = time.perf_counter()
                 for s in sinks:
                     s.write(rgb)
