@@ -128,6 +128,23 @@ class _Place(argparse.Action):
             parser.error(f"--place {values}: give one --place after each --avatar")
 
 
+def open_sinks(args, width: int, height: int, fps: float, n: int, out):
+    """The -o mp4 and --png-dir sinks and a progress bar over ``n`` frames."""
+    sinks = []
+    try:  # player.play aborts the sinks on any error; until it has them, this does
+        if args.output:
+            sinks.append(Mp4Writer(args.output, width, height, fps))
+        if args.png_dir:
+            sinks.append(PngWriter(args.png_dir))
+        from tqdm import tqdm
+        bar = tqdm(total=n, unit="frame", file=out, disable=args.quiet, desc="dwg-play")
+    except BaseException:
+        for s in sinks:
+            s.abort()
+        raise
+    return sinks, bar
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dwg-play", description="Render a dwg avatar driven by an SMPL-X motion to video.")
     p.add_argument("avatar", nargs="?", help="avatar .usdz (from dwg-export or dwg-train)")
@@ -208,18 +225,7 @@ def play(args, out=sys.stderr) -> dict:
 
     cameras = camera_path(args.camera, avatar, n, args.size, anchor=player.motion_anchor(avatar, motion))
 
-    sinks = []
-    try:  # player.play aborts the sinks on any error; until it has them, this does
-        if args.output:
-            sinks.append(Mp4Writer(args.output, args.size, args.size, args.fps))
-        if args.png_dir:
-            sinks.append(PngWriter(args.png_dir))
-        from tqdm import tqdm
-        bar = tqdm(total=n, unit="frame", file=out, disable=args.quiet, desc="dwg-play")
-    except BaseException:
-        for s in sinks:
-            s.abort()
-        raise
+    sinks, bar = open_sinks(args, args.size, args.size, args.fps, n, out)
     stats = player.play(avatar, motion, cameras, backgrounds, sinks, chunk=args.chunk, max_frames=n,
                         on_frame=lambda i: bar.update(1))
     bar.close()

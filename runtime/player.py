@@ -72,18 +72,29 @@ def play(avatar, motion, cameras: Cameras, backgrounds=WHITE, sinks: Iterable = 
     Returns {"deformation", "skinning", "splat", "encode": seconds this run spent in each,
     "frames": frames written}; "encode" is the time inside the sinks' write and close.
     """
-    sinks = list(sinks)
     before = {k: avatar.timings[k] for k in STAGES}
-    encode, frames = 0.0, 0
+    encode, frames = to_sinks(lambda: render_frames(avatar, motion, cameras, backgrounds, chunk=chunk,
+                                                    max_frames=max_frames), sinks, on_frame)
+    stats = {k: avatar.timings[k] - before[k] for k in STAGES}
+    stats.update(encode=encode, frames=frames)
+    return stats
+
+
+def to_sinks(frames: Callable[[], Iterable[np.ndarray]], sinks: Iterable = (), on_frame=None) -> tuple[float, int]:
+    """Write every frame of ``frames()`` to every sink, then close them; on any error (the argument
+    checks ``frames()`` makes included) abort them all and re-raise. Returns (seconds inside the
+    sinks, frames written). The loop :func:`play` and ``dwg.runtime.scene.Scene.play`` share."""
+    sinks = list(sinks)
+    encode, count = 0.0, 0
     try:
-        for rgb in render_frames(avatar, motion, cameras, backgrounds, chunk=chunk, max_frames=max_frames):
+        for rgb in frames():
             t = time.perf_counter()
             for s in sinks:
                 s.write(rgb)
             encode += time.perf_counter() - t
             if on_frame is not None:
-                on_frame(frames)
-            frames += 1
+                on_frame(count)
+            count += 1
         t = time.perf_counter()
         for s in sinks:
             s.close()
@@ -92,9 +103,7 @@ def play(avatar, motion, cameras: Cameras, backgrounds=WHITE, sinks: Iterable = 
         for s in sinks:
             s.abort()
         raise
-    stats = {k: avatar.timings[k] - before[k] for k in STAGES}
-    stats.update(encode=encode, frames=frames)
-    return stats
+    return encode, count
 
 
 # --------------------------------------------------------------------------- camera paths

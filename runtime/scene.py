@@ -31,7 +31,7 @@ import numpy as np
 
 from dwg.runtime.cameras import Camera, intrinsics, look_at
 from dwg.runtime.gaussians import GaussianCloud, pad_sh, quat_multiply, rotate_sh
-from dwg.runtime.player import _END, WHITE, _background_source, _camera_source, _image
+from dwg.runtime.player import _END, WHITE, _background_source, _camera_source, _image, to_sinks
 from dwg.runtime.rotations import quat_from_rotmat
 from dwg.runtime.splat import splat
 from dwg.usd.errors import DwgError
@@ -207,27 +207,9 @@ class Scene:
              max_frames: int | None = None, num_frames: int | None = None, on_frame=None) -> dict:
         """Frames into every sink (as :func:`dwg.runtime.player.play`); returns seconds per stage
         ("pose", "merge", "splat", "encode") and "frames"."""
-        sinks = list(sinks)
         before = dict(self.timings)
-        encode, frames = 0.0, 0
-        try:
-            for rgb in self.render_frames(cameras, backgrounds, chunk=chunk, max_frames=max_frames,
-                                          num_frames=num_frames):
-                t = time.perf_counter()
-                for s in sinks:
-                    s.write(rgb)
-                encode += time.perf_counter() - t
-                if on_frame is not None:
-                    on_frame(frames)
-                frames += 1
-            t = time.perf_counter()
-            for s in sinks:
-                s.close()
-            encode += time.perf_counter() - t
-        except BaseException:
-            for s in sinks:
-                s.abort()
-            raise
+        encode, frames = to_sinks(lambda: self.render_frames(cameras, backgrounds, chunk=chunk, max_frames=max_frames,
+                                                             num_frames=num_frames), sinks, on_frame)
         stats = {k: self.timings[k] - before[k] for k in STAGES}
         stats.update(encode=encode, frames=frames)
         return stats

@@ -10,9 +10,8 @@ import time
 import numpy as np
 
 from dwg.runtime.motion import load_motion, resample
-from dwg.runtime.play import PlayError, motion_notes, parse_background
+from dwg.runtime.play import PlayError, motion_notes, open_sinks, parse_background
 from dwg.runtime.scene import Placement, Scene, scene_cameras
-from dwg.runtime.video import Mp4Writer, PngWriter
 
 
 def parse_place(value: str | None) -> Placement:
@@ -102,18 +101,7 @@ def play_scene(args, out=sys.stderr) -> dict:
         import cv2
         image = cv2.resize(image, (W, H), interpolation=cv2.INTER_AREA)
     backgrounds = colour if image is None else itertools.repeat(image)
-    sinks = []
-    try:
-        if args.output:
-            sinks.append(Mp4Writer(args.output, W, H, fps))
-        if args.png_dir:
-            sinks.append(PngWriter(args.png_dir))
-        from tqdm import tqdm
-        bar = tqdm(total=n, unit="frame", file=out, disable=args.quiet, desc="dwg-play")
-    except BaseException:
-        for s in sinks:
-            s.abort()
-        raise
+    sinks, bar = open_sinks(args, W, H, fps, n, out)
     stats = scene.play(cameras, backgrounds, sinks, chunk=args.chunk, max_frames=n, num_frames=n,
                        on_frame=lambda i: bar.update(1))
     bar.close()
