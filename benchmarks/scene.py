@@ -2,7 +2,8 @@
 
     .venv/bin/python benchmarks/scene.py [--frames 4] [--sizes 512,1024] [--scene 1000000] [--avatar 100000]
 
-A synthetic room of --scene Gaussians (SH degree 3: a checkered floor, two walls, bushes) with two
+A synthetic room of --scene Gaussians (SH degree 3: a checkered floor, two walls, bushes, one
+in front of an avatar) with two
 --avatar-Gaussian avatars (the sample's free Gaussians tiled up to that count, as benchmarks/play.py
 does), each with its own placement, played for --frames frames at each size into an mp4. Prints
 milliseconds per frame per stage (pose: both avatars' graphs; merge: placing the posed Gaussians into
@@ -41,7 +42,7 @@ def synthetic_room(n: int, seed: int = 0):
     left = np.c_[np.full(n_wall, -3.5), rng.uniform(0, 3, n_wall), rng.uniform(-4, 4, n_wall)]
     wall_rgb = np.r_[np.tile([0.55, 0.65, 0.8], (n_wall, 1)), np.tile([0.8, 0.7, 0.55], (n_wall, 1))]
     wall_rgb = wall_rgb * (0.8 + 0.2 * np.r_[back[:, 1], left[:, 1]] / 3)[:, None]
-    centres = np.array([[-2.5, 0.0, -2.4], [2.5, 0.0, -2.2], [-3.0, 0.0, 1.0], [1.6, 0.0, 1.8]])
+    centres = np.array([[-2.5, 0.0, -2.4], [2.5, 0.0, -2.2], [-3.0, 0.0, 1.0], [0.9, -0.2, 1.4]])  # the last in front
     which = rng.integers(0, len(centres), n_bush)
     d = rng.normal(size=(n_bush, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)

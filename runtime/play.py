@@ -173,6 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
                    default=None, help="one more avatar and its motion (repeat for more)")
     s.add_argument("--place", action=_Place, default=None, metavar="X,Y,Z[,YAW[,SCALE]]",
                    help="where the avatar before it stands in the scene: metres, yaw degrees about +Y, scale")
+    s.add_argument("--people", action="store_true",
+                   help="every person of a several-person sequence (3DPW) plays, each with its --avatar")
     s.add_argument("--ground", choices=("none", "auto"), default="none",
                    help="auto: stand each avatar on the scene's floor below it")
     s.add_argument("--scene-up", choices=SCENE_UPS, default="-y",
@@ -187,7 +189,7 @@ def play(args, out=sys.stderr) -> dict:
 
     if args.fps is not None and (not np.isfinite(args.fps) or args.fps <= 0):
         raise PlayError(f"--fps: {args.fps} must be a positive number")
-    if args.scene or args.avatars or args.camera.lower().endswith(".json"):
+    if args.scene or args.avatars or args.people or args.camera.lower().endswith(".json"):
         return play_scene(args, out)
     if args.fps is None:
         args.fps = 30.0
@@ -291,14 +293,21 @@ def play_scene(args, out=sys.stderr) -> dict:
         path = read_camera_path(args.camera, rotation, args.scene_scale)
     fps = args.fps if args.fps is not None else (30.0 if path is None else path.fps)
     scene = Scene(cloud)
-    for i, e in enumerate(entries):
+    if args.people and args.person is not None:
+        raise PlayError("--people/--person: --people plays every person of a sequence; leave out --person")
+    for e in entries:
         placement = parse_place(e["place"])
-        motion = resample(load_motion(e["motion"], fps=args.motion_fps, person=args.person, frame=args.motion_frame),
-                          fps)
+        if args.people:
+            from dwg.runtime.readers import load_people
+            motions = load_people(e["motion"], fps=args.motion_fps)
+        else:
+            motions = [load_motion(e["motion"], fps=args.motion_fps, person=args.person, frame=args.motion_frame)]
         avatar = Avatar.load(e["avatar"], threads=args.threads)
-        for note in motion_notes(avatar, motion):
-            print(f"dwg-play: note: avatar {i}: {note}", file=out)
-        scene.add(avatar, motion, placement)
+        for motion in motions:
+            motion = resample(motion, fps)
+            for note in motion_notes(avatar, motion):
+                print(f"dwg-play: note: avatar {len(scene.members)}: {note}", file=out)
+            scene.add(avatar, motion, placement)
     if args.ground == "auto":
         scene.ground()
     parse = time.perf_counter() - t

@@ -216,3 +216,23 @@ def test_dwg_play_scene_with_two_avatars_and_a_camera_path(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and msg in err[0], err
         assert not (tmp_path / "bad.mp4").exists()
+
+
+def test_people_plays_every_person_of_a_3dpw_sequence(tmp_path, monkeypatch):
+    import pickle
+
+    F = 3
+    poses = [np.zeros((F, 72)), np.zeros((F, 72))]
+    poses[1][:, 3 * 4] = 0.8
+    d = {"poses": poses, "trans": [np.tile([0.0, 0.0, 0.0], (F, 1)), np.tile([1.0, 0.0, 0.0], (F, 1))],
+         "betas": [np.zeros(10), np.zeros(10)], "cam_poses": np.tile(np.eye(4), (F, 1, 1))}
+    with open(tmp_path / "seq.pkl", "wb") as f:
+        pickle.dump(d, f, protocol=2)
+    added = []
+    real_add = Scene.add
+    monkeypatch.setattr(Scene, "add", lambda self, av, mo, pl=None: added.append(mo) or real_add(self, av, mo, pl))
+    a = sample_paths()[0]
+    assert main(["--avatar", a, str(tmp_path / "seq.pkl"), "--people", "--size", "32", "--png-dir",
+                 str(tmp_path / "png"), "--quiet"]) == 0
+    assert len(added) == 2 and np.allclose(added[1].body_pose[:, 9], 0.8) and not added[0].body_pose.any()
+    assert len(os.listdir(tmp_path / "png")) == F
