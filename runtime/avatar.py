@@ -71,8 +71,11 @@ def motion_params(asset: AvatarAsset, motion, start: int, stop: int | None, num_
     SMPL-X avatar they weight its expression blend shapes, on the free body (whose blend shapes are
     ARKit facial actions, with no published linear map from FLAME) they are not applied; the jaw
     and eye rotations still are (:func:`expression_note` says so)."""
-    return motion.params(start, stop, 0 if asset.body_model_is_free else num_expression,
-                         rest_pelvis=asset.skeleton.rest_joints[0], hand_mean=hand_mean(asset))
+    p = motion.params(start, stop, num_expression, rest_pelvis=asset.skeleton.rest_joints[0],
+                      hand_mean=hand_mean(asset))
+    if asset.body_model_is_free:
+        p["expression"] = np.zeros_like(p["expression"])
+    return p
 
 
 def expression_note(asset: AvatarAsset, motion) -> str | None:

@@ -68,7 +68,8 @@ def test_flame_expressions_weight_the_smplx_blend_shapes_and_not_the_free_body(t
     got = (posed.means - base.means)[0, asset.num_free:]
     assert np.abs(want).max() > 1e-3 and np.allclose(got, want, atol=2e-5)
     # The free body's blend shapes are ARKit actions: FLAME coefficients are not applied, and a note says so.
-    assert not avatar.motion_params(m, 0, 1)["expression"].any()
+    free_params = avatar.motion_params(m, 0, 1)["expression"]
+    assert free_params.shape == (1, avatar.num_expression) and not free_params.any()  # the graph's width kept
     free = avatar.pose(avatar.motion_params(m, 0, 1))
     assert np.allclose(free.means, avatar.pose({"global_orient": np.zeros((1, 3), np.float32)}).means, atol=1e-6)
     assert "FLAME" in expression_note(asset, m) and expression_note(smplx.asset, m) is None
