@@ -186,16 +186,23 @@ class Avatar:
     def render(self, posed: PosedGaussians, frame: int, camera: Camera, background=(1.0, 1.0, 1.0),
                image: np.ndarray | None = None) -> np.ndarray:
         """One frame as (H, W, 3) uint8 RGB; ``image`` (H, W, 3) float in [0, 1] composites behind it."""
+        rgba = self.render_rgba(posed, frame, camera, np.zeros(3) if image is not None else background)
         t0 = time.perf_counter()
-        rgba = splat(posed.means[frame], posed.quats[frame], posed.scales[frame], posed.opacities, posed.colors,
-                     camera.viewmat, camera.K, camera.width, camera.height,
-                     background=np.zeros(3) if image is not None else np.asarray(background, np.float64),
-                     sh_degree=posed.sh_degree)
         rgb = rgba[..., :3]
         if image is not None:
             rgb = rgb + (1.0 - rgba[..., 3:4]) * image
         self.timings["splat"] += time.perf_counter() - t0
         return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+    def render_rgba(self, posed: PosedGaussians, frame: int, camera: Camera, background=(0.0, 0.0, 0.0)) -> np.ndarray:
+        """One frame as the splatter's (H, W, 4) float32 RGBA: on black, RGB is premultiplied by alpha
+        (for callers that composite or keep the alpha themselves)."""
+        t0 = time.perf_counter()
+        rgba = splat(posed.means[frame], posed.quats[frame], posed.scales[frame], posed.opacities, posed.colors,
+                     camera.viewmat, camera.K, camera.width, camera.height,
+                     background=np.asarray(background, np.float64), sh_degree=posed.sh_degree)
+        self.timings["splat"] += time.perf_counter() - t0
+        return rgba
 
     def front_camera(self, size: int, fovy_deg: float = 30.0) -> Camera:
         """A camera on +Z looking at the canonical body's centre, framing its height."""

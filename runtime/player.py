@@ -45,11 +45,13 @@ Cameras = Union[Iterable[Camera], Callable[[int, np.ndarray], Camera]]
 
 
 def render_frames(avatar, motion, cameras: Cameras, backgrounds=WHITE, *, chunk: int = 8,
-                  max_frames: int | None = None) -> Iterator[np.ndarray]:
+                  max_frames: int | None = None, rgba: bool = False) -> Iterator[np.ndarray]:
     """Yield the composited frames of ``motion`` played by ``avatar`` (see the module docstring).
 
     avatar: a :class:`~dwg.runtime.avatar.Avatar`; motion: a :class:`~dwg.runtime.motion.Motion`
     already at the output frame rate; max_frames: stop after this many (default: all).
+    rgba: yield each frame's (H, W, 4) float32 render on black (RGB premultiplied by alpha) and
+    leave compositing to the caller (``backgrounds`` is then not used; dwg.runtime.reenact does this).
     The arguments are checked here, before the first frame; the frames come lazily.
     """
     n = _frame_count(motion, max_frames)
@@ -57,7 +59,7 @@ def render_frames(avatar, motion, cameras: Cameras, backgrounds=WHITE, *, chunk:
         raise ValueError(f"chunk: {chunk!r} must be a positive whole number of frames")
     camera_at = _camera_source(cameras, n)
     colour, images = _background_source(backgrounds, n)
-    return _frames(avatar, motion, n, int(chunk), camera_at, colour, images)
+    return _frames(avatar, motion, n, int(chunk), camera_at, colour, None if rgba else images, rgba)
 
 
 def play(avatar, motion, cameras: Cameras, backgrounds=WHITE, sinks: Iterable = (), *, chunk: int = 8,
@@ -154,13 +156,15 @@ def _framing(avatar, size, fovy_deg, anchor=None):
 # --------------------------------------------------------------------------- the loop and its checks
 
 
-def _frames(avatar, motion, n, chunk, camera_at, colour, images):
+def _frames(avatar, motion, n, chunk, camera_at, colour, images, rgba=False):
     for start in range(0, n, chunk):
         stop = min(n, start + chunk)
         posed = avatar.pose(avatar.motion_params(motion, start, stop))
         for f in range(stop - start):
             cam = camera_at(start + f, posed.joints[f])
-            if images is None:
+            if rgba:
+                yield avatar.render_rgba(posed, f, cam)
+            elif images is None:
                 yield avatar.render(posed, f, cam, background=colour)
             else:
                 yield avatar.render(posed, f, cam, image=_image(next(images, _END), start + f, n, cam))

@@ -50,8 +50,9 @@ def _fill_gaps(frames, rot, vecs):
     return full, r, [(1 - w) * v[i0] + w * v[i1] for v in vecs]
 
 
-def read_tram(path, d, fps=None, frame=None, camera=None):
-    """A TRAM track as a Y-up SMPL-X motion; ``camera``: the camera.npy dict (found beside hps/ if None)."""
+def tram_track_arrays(path, d):
+    """The checked arrays of a TRAM ``hps_track_<k>.npy`` dict: pred_rotmat (T, 24, 3, 3), pred_trans
+    (T, 3), pred_shape (T, 10) float64 and frame (T,) int64 (increasing video frame indices)."""
     rotmat = _numbers(path, d, "pred_rotmat", (24, 3, 3))
     T = rotmat.shape[0]
     trans = _numbers(path, d, "pred_trans", (1, 3)).reshape(-1, 3)
@@ -64,6 +65,13 @@ def read_tram(path, d, fps=None, frame=None, camera=None):
     frames = frames.astype(np.int64)
     if (np.diff(frames) <= 0).any() or frames[0] < 0:
         raise _fail(path, "frame", "video frame indices must increase", "pass TRAM's hps_track_<k>.npy")
+    return rotmat, trans, shape, frames
+
+
+def read_tram(path, d, fps=None, frame=None, camera=None):
+    """A TRAM track as a Y-up SMPL-X motion; ``camera``: the camera.npy dict (found beside hps/ if None)."""
+    rotmat, trans, shape, frames = tram_track_arrays(path, d)
+    T = rotmat.shape[0]
     if fps is None:
         raise _fail(path, "frame rate", "TRAM tracks carry none (it is the video's)", "pass --motion-fps")
     rate = _fps(path, fps, "--motion-fps")

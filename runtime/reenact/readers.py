@@ -15,9 +15,15 @@
   frame, hands are relative to the hand mean. Its demo numbers frames from 1 (ffmpeg's
   ``%06d.jpg``), so entry frame = file number - ``first_frame``. Box ids are per frame; one person
   is followed across frames by box overlap (:func:`follow_person`).
+- TRAM (its ``scripts/estimate_humans.py``): an output folder with ``camera.npy`` (img_focal,
+  img_center, world_cam_R/T camera -> world per video frame) and ``hps/hps_track_<k>.npy`` (one
+  per tracked person: SMPL pred_rotmat (T, 24, 3, 3) in the camera frame, pred_shape, pred_trans,
+  frame). Read as a camera-frame track (identity extrinsics, K from img_focal and img_center);
+  world_cam_R/T only tell whether the real camera moved. SMPL joints 1..21 are SMPL-X body_pose,
+  the hands rest; betas are SMPL's (kept, not applied); transl is SMPL's root translation (the
+  SMPL and SMPL-X pelvises differ by a few centimetres: said in a note). Late starts and gaps stay
+  gaps. The optional ``masks.npy`` (COCO RLE per frame) is read by :mod:`dwg.runtime.reenact.rle`.
 - dwg's own track ``.npz`` (:func:`dwg.runtime.reenact.track.read_track_npz`).
-
-TRAM output folders are read by the motion readers' TRAM support once it lands (not here).
 """
 from __future__ import annotations
 
@@ -267,18 +273,91 @@ def read_smplerx(folder, person="auto", first_frame: int = 1) -> Track:
     return t
 
 
+# --------------------------------------------------------------------------- TRAM
+
+TRAM_TRACK = re.compile(r"^hps_track_(\d+)\.npy$")
+
+
+def read_tram_track(folder, person="auto") -> Track:
+    """A TRAM output folder (``camera.npy``, ``hps/hps_track_<k>.npy``) as a camera-frame track;
+    ``person``: "auto" (the track with the most frames) or k."""
+    from dwg.runtime.readers.safepickle import load_pickled_npy
+    from dwg.runtime.readers.tram import tram_track_arrays
+    from dwg.runtime.readers.world import rotmat_to_axis_angle
+
+    folder = os.fspath(folder)
+    hps = os.path.join(folder, "hps")
+    tracks = {int(m.group(1)): n for n in (os.listdir(hps) if os.path.isdir(hps) else ())
+              if (m := TRAM_TRACK.match(n))}
+    if not tracks:
+        raise TrackError.at(hps, "hps_track_<k>.npy", "no TRAM person tracks", "pass the folder TRAM wrote")
+    cam_path = os.path.join(folder, "camera.npy")
+    if not os.path.isfile(cam_path):
+        raise TrackError.at(cam_path, "file", "missing", "pass the folder TRAM wrote (camera.npy beside hps/)")
+    cam = load_pickled_npy(cam_path)
+    if not isinstance(cam, dict):
+        raise TrackError.at(cam_path, "file", f"holds a {type(cam).__name__}, not TRAM's camera dict", "pass TRAM's camera.npy")
+    for key in ("img_focal", "img_center"):
+        if key not in cam:
+            raise TrackError.at(cam_path, key, "missing", "pass TRAM's camera.npy")
+    focal = np.asarray(cam["img_focal"], np.float64).reshape(-1)
+    centre = np.asarray(cam["img_center"], np.float64).reshape(-1)
+    if focal.size != 1 or centre.size != 2 or not np.isfinite(np.r_[focal, centre]).all() or focal[0] <= 0:
+        raise TrackError.at(cam_path, "img_focal", f"focal {focal.tolist()} and centre {centre.tolist()} are not a "
+                            "positive focal length and a 2D point", "pass TRAM's camera.npy")
+    if person == "auto":
+        sizes = {}
+        for k, n in tracks.items():
+            sizes[k] = tram_track_arrays(os.path.join(hps, n), load_pickled_npy(os.path.join(hps, n)))
+        k = max(sizes, key=lambda k: (sizes[k][0].shape[0], -k))
+        rotmat, trans, shape, frames = sizes[k]
+    else:
+        k = int(person)
+        if k not in tracks:
+            raise TrackError.at(hps, "--person", f"no hps_track_{k}.npy (tracks: {sorted(tracks)})", "pick one of them")
+        p = os.path.join(hps, tracks[k])
+        d = load_pickled_npy(p)
+        if not isinstance(d, dict):
+            raise TrackError.at(p, "file", f"holds a {type(d).__name__}, not a TRAM track dict", "pass TRAM's output")
+        rotmat, trans, shape, frames = tram_track_arrays(p, d)
+    T = rotmat.shape[0]
+    aa = rotmat_to_axis_angle(rotmat[:, :22]).reshape(T, 66)  # SMPL joints 0..21; the hand joints are dropped
+    fx = float(focal[0])
+    K = np.tile(np.array([[fx, 0.0, centre[0]], [0.0, fx, centre[1]], [0.0, 0.0, 1.0]]), (T, 1, 1))
+    static = None
+    if "world_cam_R" in cam and "world_cam_T" in cam:
+        R = np.asarray(cam["world_cam_R"], np.float64)
+        t = np.asarray(cam["world_cam_T"], np.float64).reshape(len(R), -1) if np.ndim(cam["world_cam_T"]) else None
+        if R.ndim == 3 and t is not None and np.isfinite(R).all() and np.isfinite(t).all() and len(R):
+            static = bool(np.allclose(R, R[0], atol=1e-4) and np.allclose(t, t[0], atol=1e-4))
+    z = np.zeros((T, 45))
+    notes = [f"TRAM: person track {k} of {len(tracks)}, video frames {frames[0]}..{frames[-1]} ({T} fitted)",
+             "TRAM: transl is the SMPL root's; the SMPL and SMPL-X pelvises differ by a few centimetres, "
+             "which shifts the avatar that much"]
+    return Track(frame=frames, valid=np.ones(T, bool), K=K, viewmat=np.tile(np.eye(4), (T, 1, 1)),
+                 global_orient=aa[:, :3], body_pose=aa[:, 3:], left_hand_pose=z, right_hand_pose=z,
+                 jaw_pose=np.zeros((T, 3)), transl=trans, expression=np.zeros((T, 0)), betas=shape, hands="flat",
+                 source=os.path.join(hps, tracks[k]), notes=notes, static_camera=static)
+
+
+def tram_masks(folder) -> str | None:
+    """TRAM's ``masks.npy`` in ``folder`` when there is one."""
+    p = os.path.join(os.fspath(folder), "masks.npy")
+    return p if os.path.isfile(p) else None
+
+
 # --------------------------------------------------------------------------- any of them
 
 def load_track(path, clip: str | None = None, person="auto") -> Track:
     """Read any supported track: a dwg track ``.npz``, a Motion-X ReEnact JSON or zip (+ ``clip``),
-    or a SMPLer-X output folder (``person``: "auto" or the box id to follow)."""
+    a SMPLer-X output folder (``person``: "auto" or the box id to follow) or a TRAM output folder
+    (``person``: "auto" or the track number k)."""
     path = os.fspath(path)
     if os.path.isdir(path):
         if os.path.isdir(os.path.join(path, "smplx")) and os.path.isdir(os.path.join(path, "meta")):
             return read_smplerx(path, person)
         if os.path.isfile(os.path.join(path, "camera.npy")) and os.path.isdir(os.path.join(path, "hps")):
-            raise TrackError.at(path, "TRACK", "TRAM output folders are not read by this version",
-                       "convert the TRAM track to a dwg track .npz")
+            return read_tram_track(path, person)
         raise TrackError.at(path, "TRACK", "a folder that is neither SMPLer-X output (smplx/, meta/) nor TRAM output",
                    "pass a track file or a tracker's output folder")
     if not os.path.isfile(path):

@@ -35,6 +35,8 @@ global_orient ...     (N, w) f32     the SMPL-X fields above (expression and bet
 hands                 () str         "flat" or "relative"
 fps                   () float       the tracked video's frame rate, 0 if unknown
 length                () int64       frames in the tracked video, 0 if unknown (optional key)
+static_camera         () int64       1: the real camera stood still, 0: it moved, -1 unknown
+                                     (judged from viewmat) (optional key)
 ====================  =============  ==========================================================
 """
 from __future__ import annotations
@@ -94,6 +96,7 @@ class Track:
     length: int | None = None
     source: str = "<track>"
     notes: list = field(default_factory=list)
+    static_camera: bool | None = None  # what the tracker knows (TRAM's SLAM); None: judged from viewmat
 
     def __post_init__(self):
         check_track(self)
@@ -155,7 +158,10 @@ class Track:
                        right_hand_pose=self.right_hand_pose + sign * rm, hands=hands, notes=list(self.notes))
 
     def is_static_camera(self, atol: float = 1e-6) -> bool:
-        """True when every valid entry has the same intrinsics and extrinsics (to ``atol``)."""
+        """True when the tracker says the camera stood still (``static_camera``), else when every valid
+        entry has the same intrinsics and extrinsics (to ``atol``)."""
+        if self.static_camera is not None:
+            return bool(self.static_camera)
         v = np.nonzero(self.valid)[0]
         if v.size < 2:
             return True
@@ -233,6 +239,7 @@ def save_track(track: Track, path) -> None:
             np.savez(f, dwg_track_version=np.int64(TRACK_VERSION), frame=track.frame, valid=track.valid,
                      K=track.K, viewmat=track.viewmat, hands=np.str_(track.hands),
                      fps=np.float64(track.fps or 0.0), length=np.int64(track.length or 0),
+                     static_camera=np.int64(-1 if track.static_camera is None else int(track.static_camera)),
                      **{n: getattr(track, n) for n in PARAM_NAMES})
 
 
@@ -290,6 +297,7 @@ def read_track_npz(path) -> Track:
         f = {k: read_npz_member(path, data, k, max(1, N) * per_entry) for k in need}
         fps = float(read_npz_member(path, data, "fps", 1)) if "fps" in keys else 0.0
         length = int(read_npz_member(path, data, "length", 1)) if "length" in keys else 0
+        static = int(read_npz_member(path, data, "static_camera", 1)) if "static_camera" in keys else -1
     hands = f.pop("hands")
     if hands.shape != () or hands.dtype.kind != "U":
         raise TrackError.at(path, "hands", f"expected a string, got {hands.dtype} {hands.shape}", "store 'flat' or 'relative'")
@@ -297,4 +305,7 @@ def read_track_npz(path) -> Track:
         raise TrackError.at(path, "fps", f"{fps} is not a frame rate", "store 0 when unknown")
     if length < 0:
         raise TrackError.at(path, "length", f"{length} is not a frame count", "store 0 when unknown")
-    return Track(**f, hands=str(hands), fps=fps or None, length=length or None, source=path)
+    if static not in (-1, 0, 1):
+        raise TrackError.at(path, "static_camera", f"{static} is not -1, 0 or 1", "store -1 when unknown")
+    return Track(**f, hands=str(hands), fps=fps or None, length=length or None, source=path,
+                 static_camera=None if static < 0 else bool(static))
