@@ -326,7 +326,7 @@ def test_smplerx_missing_key_and_meta_are_named(tmp_path):
 def test_load_track_names_unsupported_inputs(tmp_path):
     (tmp_path / "tram" / "hps").mkdir(parents=True)
     np.save(tmp_path / "tram" / "camera.npy", np.zeros(3))
-    with pytest.raises(TrackError, match="TRAM output folders are not read"):
+    with pytest.raises(TrackError, match="hps_track_<k>.npy: no TRAM person tracks"):
         load_track(tmp_path / "tram")
     (tmp_path / "x.bin").write_bytes(b"\x00\x01junk")
     with pytest.raises(TrackError, match=r"x.bin: TRACK: not a track"):
