@@ -21,8 +21,22 @@ def over(rgba: np.ndarray, background: np.ndarray) -> np.ndarray:
     bg = np.asarray(background)
     if rgba.shape[:2] != bg.shape[:2] or rgba.shape[2:] != (4,) or bg.shape[2:] != (3,):
         raise ValueError(f"over: rgba {rgba.shape} and background {bg.shape} must be (H, W, 4) and (H, W, 3)")
+    if bg.dtype != np.uint8:  # a float background: the whole frame in float
+        return _over(rgba, bg.astype(np.float32) * 255.0)
+    bg8 = bg
+    # Only the avatar's box needs arithmetic; elsewhere alpha is 0 and the background shows as is.
+    a = rgba[..., 3]
+    rows, cols = np.flatnonzero(a.any(1)), np.flatnonzero(a.any(0))
+    out = bg8.copy()
+    if rows.size:
+        box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+        out[box] = _over(rgba[box], bg8[box])
+    return out
+
+
+def _over(rgba, bg):
     # In 0..255 units, in place: three passes over the frame instead of six.
-    out = (1.0 - rgba[..., 3:4]) * (bg if bg.dtype == np.uint8 else bg.astype(np.float32) * 255.0)
+    out = (1.0 - rgba[..., 3:4]) * bg
     out += rgba[..., :3] * 255.0
     out += 0.5
     np.clip(out, 0.0, 255.0, out=out)

@@ -124,7 +124,8 @@ def reenact(avatar, track: Track, frames, size, *, num_frames: int, backgrounds:
     """Yield ``num_frames`` composited (H, W, 3) uint8 frames (module docstring for the whole story).
 
     frames: the video's (H, W, 3) uint8 RGB frames, frame k being the track's frame k: an iterable,
-    or (needed for static-camera removal without ``backgrounds``) a callable returning a fresh one.
+    or (needed for static-camera removal without ``backgrounds``) a callable returning a fresh one;
+    not read when ``backgrounds`` are given.
     size: (width, height). backgrounds: clean frames (uint8, same size), one per frame. masks: (H, W)
     bool person masks, one per frame, united with the silhouettes. silhouette: "auto" (the body
     mesh when the asset carries one, else the avatar's own posed Gaussians as an approximation),
@@ -152,10 +153,12 @@ def reenact(avatar, track: Track, frames, size, *, num_frames: int, backgrounds:
                          "the tracked person's silhouette (dilated more); give --masks or --background for a "
                          "person of another build")
     two_pass = backgrounds is None and static
-    if two_pass and not callable(frames):
+    if backgrounds is not None:
+        frames = None
+    elif two_pass and not callable(frames):
         raise TypeError("frames: static-camera removal reads the frames twice; pass a callable returning a fresh "
                         "iterable of them (or backgrounds)")
-    if not two_pass and callable(frames):
+    elif not two_pass and callable(frames):
         frames = frames()
 
     def renders():
@@ -201,9 +204,11 @@ def reenact(avatar, track: Track, frames, size, *, num_frames: int, backgrounds:
         timings["composite"] = timings.get("composite", 0.0) + time.perf_counter() - t
         return out
 
-    if backgrounds is not None:
+    if backgrounds is not None:  # the video's own frames are not needed
         bgs = _take(_timed(backgrounds, timings, "decode"), n, "backgrounds")
-        for frame, rgba, e, m in person_masks(frames, renders(), None):
+        render_iter = renders()
+        for i in range(n):
+            rgba = next(render_iter) if entry[i] >= 0 else None
             bg = next(bgs)
             if bg.shape != (H, W, 3):
                 raise ValueError(f"backgrounds: frame is {bg.shape}, the video {H}x{W}; pass frames of the video's size")

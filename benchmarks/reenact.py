@@ -1,0 +1,127 @@
+"""dwg-reenact speed per stage at 1280x720 with a 100k-Gaussian avatar (CPU, no torch).
+
+    .venv/bin/python benchmarks/reenact.py [--frames 16] [--size 1280x720] [--gaussians 100000]
+
+Makes a synthetic clip (textured background, the sample avatar walking across it, AAC audio) and a
+clean plate, then runs dwg-reenact's work (dwg.runtime.reenact.cli.run) twice: with --background,
+and self-contained (static camera: two passes, the silhouette from the avatar's own Gaussians while
+the asset carries no body mesh). Prints fps and ms per frame per stage: decode, pose (deformation +
+skinning), splat, removal, composite, encode. Also writes benchmarks/figures/reenact_before_after.png
+(a frame of the e2e test's scene: source frame | reenacted).
+"""
+from __future__ import annotations
+
+import argparse
+import argparse as _ap
+import importlib.util
+import os
+import sys
+import tempfile
+import time
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).parents[1]
+
+
+def _load(name, path):
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def make_inputs(tmp, W, H, n, gaussians):
+    from dwg.runtime.avatar import Avatar
+    from dwg.runtime.cameras import intrinsics, look_at
+    from dwg.runtime.play import sample_paths
+    from dwg.runtime.reenact import Track, save_track, track_motion
+    from dwg.usd import read_avatar, write_avatar
+
+    tests = _load("test_reenact", ROOT / "tests" / "test_reenact.py")
+    play = _load("bench_play", ROOT / "benchmarks" / "play.py")
+    asset = read_avatar(sample_paths()[0])
+    big = os.path.join(tmp, "big.usdz")
+    write_avatar(play.scaled_asset(asset, gaussians), big)
+    t = np.arange(n) / max(n - 1, 1)
+    vm = look_at([0.0, -0.4, 4.5], [0.0, -0.4, 0.0])
+    track = Track(frame=np.arange(n), valid=np.ones(n, bool), K=np.tile(intrinsics(30.0, W, H), (n, 1, 1)) - [[0, 0, .5], [0, 0, .5], [0, 0, 0]],
+                  viewmat=np.tile(vm, (n, 1, 1)), global_orient=np.zeros((n, 3)), body_pose=np.zeros((n, 63)),
+                  left_hand_pose=np.zeros((n, 45)), right_hand_pose=np.zeros((n, 45)), jaw_pose=np.zeros((n, 3)),
+                  transl=np.stack([-0.8 + 1.6 * t, np.zeros(n), np.zeros(n)], 1), expression=np.zeros((n, 0)),
+                  betas=np.zeros((n, 10)), hands="flat", fps=30.0)
+    save_track(track, os.path.join(tmp, "track.npz"))
+    yy, xx = np.mgrid[0:H, 0:W]
+    bg = np.stack([(xx // 3) % 256, (yy // 2) % 256, ((xx + yy) // 4) % 256], -1).astype(np.uint8)
+    src = Avatar(asset)
+    posed = src.pose(src.motion_params(track_motion(track, np.arange(n)), 0, None))
+    frames = [src.render(posed, i, track.camera(i, W, H), image=bg.astype(np.float32) / 255) for i in range(n)]
+    tests._source_clip(os.path.join(tmp, "video.mp4"), n, Fraction(30), (W, H), frame=lambda i: frames[i])
+    tests._source_clip(os.path.join(tmp, "clean.mp4"), n, Fraction(30), (W, H), frame=lambda i: bg)
+    return big
+
+
+def run(tmp, big, background):
+    from dwg.runtime.reenact.cli import build_parser, run as cli_run
+    argv = [big, os.path.join(tmp, "video.mp4"), os.path.join(tmp, "track.npz"), "-o",
+            os.path.join(tmp, f"out{int(background)}.mp4"), "--quiet"]
+    if background:
+        argv += ["--background", os.path.join(tmp, "clean.mp4")]
+    out = os.path.join(tmp, f"out{int(background)}.mp4")
+    if os.path.exists(out):
+        os.unlink(out)
+    return cli_run(build_parser().parse_args(argv))
+
+
+def report(name, st):
+    n = st["frames"]
+    ms = {"decode": st.get("decode", 0), "pose": st["deformation"] + st["skinning"], "splat": st["splat"],
+          "removal": st.get("removal", 0), "composite": st.get("composite", 0), "encode": st.get("encode", 0)}
+    other = st["wall"] - sum(ms.values())
+    cells = "  ".join(f"{k} {1e3 * v / n:7.1f}" for k, v in ms.items())
+    print(f"{name:<34} {n / st['wall']:6.2f} fps | ms/frame: {cells}  other {1e3 * other / n:6.1f}")
+
+
+def figure():
+    """Source frame | reenacted frame of the e2e test's static scene, 4x nearest-neighbour."""
+    import cv2
+    e2e = _load("test_reenact_e2e", ROOT / "tests" / "test_reenact_e2e.py")
+    from dwg.runtime.avatar import Avatar
+    from dwg.runtime.reenact import reenact
+    src_asset, new_asset = e2e.assets.__wrapped__()
+    src, new = Avatar(src_asset), Avatar(new_asset)
+    tr = e2e._scene_track(False)
+    bgs = e2e._backgrounds(False)
+    _, frames = e2e._render(src, tr, bgs)
+    out = list(reenact(new, tr, lambda: iter(frames), (e2e.W, e2e.H), num_frames=e2e.N,
+                       silhouette=e2e._source_silhouette(src, tr)))
+    k = 6
+    img = np.concatenate([frames[k], np.full((e2e.H, 2, 3), 255, np.uint8), out[k]], 1)
+    img = cv2.resize(img, (img.shape[1] * 4, img.shape[0] * 4), interpolation=cv2.INTER_NEAREST)
+    os.makedirs(ROOT / "benchmarks" / "figures", exist_ok=True)
+    cv2.imwrite(str(ROOT / "benchmarks" / "figures" / "reenact_before_after.png"), img[..., ::-1])
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--size", default="1280x720")
+    ap.add_argument("--gaussians", type=int, default=100_000)
+    ap.add_argument("--no-figure", action="store_true")
+    a = ap.parse_args()
+    W, H = (int(x) for x in a.size.split("x"))
+    with tempfile.TemporaryDirectory() as tmp:
+        big = make_inputs(tmp, W, H, a.frames, a.gaussians)
+        run(tmp, big, True)  # warm-up: numba caches, onnxruntime
+        print(f"dwg-reenact at {W}x{H}, {a.frames} frames, {a.gaussians} Gaussians, {os.cpu_count()} cores")
+        report("with --background", run(tmp, big, True))
+        report("self-contained (static, 2 passes)", run(tmp, big, False))
+    if not a.no_figure:
+        figure()
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT))
+    main()
