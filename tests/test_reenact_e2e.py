@@ -401,3 +401,43 @@ def test_silhouette_matches_a_brute_force_point_in_triangle_reference():
     ref = ref.reshape(H, W)
     assert ref.sum() > 200
     assert (got != ref).sum() <= 2
+
+
+class _BoxBodyAvatar:
+    """An avatar whose asset "carries a body mesh": a box around the posed pelvis big enough for the
+    source person (what the template body mesh gives once assets carry one; the POSING contract:
+    ``pose(params, betas=None).body_vertices`` (F, V, 3), ``body_faces`` (Fb, 3))."""
+
+    def __init__(self, avatar):
+        self._a = avatar
+        lo, hi = np.array([-0.75, -1.0, -0.25]), np.array([0.75, 0.9, 0.25])  # about the pelvis
+        self._corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        q = [(0, 1, 3, 2), (4, 5, 7, 6), (0, 1, 5, 4), (2, 3, 7, 6), (0, 2, 6, 4), (1, 3, 7, 5)]
+        self.body_faces = np.array([t for a, b, c, d in q for t in ((a, b, c), (a, c, d))], np.int32)
+        self.poses = 0
+
+    def __getattr__(self, name):
+        return getattr(self._a, name)
+
+    def pose(self, params, betas=None):
+        posed = self._a.pose(params)
+        self.poses += 1
+        R = np.stack([_rot(v) for v in params["global_orient"]])
+        posed.body_vertices = posed.joints[:, :1] + np.einsum("fij,vj->fvi", R, self._corners)
+        return posed
+
+
+def test_body_mesh_silhouette_removes_the_person_without_help(avatars, scenes):
+    src, new = avatars
+    tr, bgs, frames, src_alpha = scenes[False]
+    boxed = _BoxBodyAvatar(new)
+    notes = []
+    out = list(reenact(boxed, tr, lambda: iter(frames), (W, H), num_frames=N, notes=notes))
+    assert boxed.poses > 0 and not any("no template body mesh" in n for n in notes)
+    direct_rgba, direct = _render(new, tr, bgs)
+    for k in range(N):
+        a = direct_rgba[k][..., 3]
+        stood = (src_alpha[k] > 0.5) & (a < 0.01)
+        assert np.abs(out[k].astype(np.float64) - bgs[k])[stood].mean() <= 3.0, k
+        # the box is far bigger than the body: a few pixels it covers in every frame are inpainted
+        assert _psnr(out[k], direct[k], a > 0.5) >= 35.0, k
