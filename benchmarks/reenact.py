@@ -75,6 +75,23 @@ def run(tmp, big, background):
     return cli_run(build_parser().parse_args(argv))
 
 
+def player_floor(tmp, big, W, H, n):
+    """The reference: the player's loop alone (render_frames composited over float frames; no video
+    I/O, no removal): what posing and splatting cost at this size."""
+    from dwg.runtime.avatar import Avatar
+    from dwg.runtime.player import render_frames
+    from dwg.runtime.reenact import read_track_npz, track_motion
+    tr = read_track_npz(os.path.join(tmp, "track.npz"))
+    avatar = Avatar.load(big)
+    bg = np.full((H, W, 3), 0.5, np.float32)
+    t0 = time.perf_counter()
+    for _ in render_frames(avatar, track_motion(tr, np.arange(n)), [tr.camera(i, W, H) for i in range(n)],
+                           (bg for _ in range(n))):
+        pass
+    st = dict(avatar.timings, frames=n, wall=time.perf_counter() - t0)
+    return st
+
+
 def report(name, st):
     n = st["frames"]
     ms = {"decode": st.get("decode", 0), "pose": st["deformation"] + st["skinning"], "splat": st["splat"],
@@ -118,6 +135,7 @@ def main():
         print(f"dwg-reenact at {W}x{H}, {a.frames} frames, {a.gaussians} Gaussians, {os.cpu_count()} cores")
         report("with --background", run(tmp, big, True))
         report("self-contained (static, 2 passes)", run(tmp, big, False))
+        report("reference: player loop alone", player_floor(tmp, big, W, H, a.frames))
     if not a.no_figure:
         figure()
 
