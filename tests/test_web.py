@@ -64,7 +64,7 @@ def open_page(driver, url):
 
 def capture(driver, frame, camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:
     driver.execute_script("const [k, v, K, w, h, bg] = arguments; dwg.setBackground(bg); dwg.setFrame(k);"
-                          " dwg.setCamera(v, K, w, h);", frame, camera.viewmat.ravel().tolist(),
+                          " return dwg.setCamera(v, K, w, h);", frame, camera.viewmat.ravel().tolist(),
                           camera.K.ravel().tolist(), camera.width, camera.height, list(background))
     return capture_current(driver)
 
@@ -84,8 +84,9 @@ def psnr(a, b) -> float:
 def test_folder_is_self_contained(served):
     folder, _ = served
     manifest = json.load(open(os.path.join(folder, "avatar.json")))
-    assert sorted(os.listdir(folder)) == ["avatar.bin", "avatar.json", "index.html", "motions", "player.js"]
-    html = open(os.path.join(folder, "index.html")).read() + open(os.path.join(folder, "player.js")).read()
+    assert sorted(os.listdir(folder)) == ["avatar.bin", "avatar.json", "index.html", "motions", "player.js", "skin.js",
+                                          "worker.js"]
+    html = "".join(open(os.path.join(folder, f)).read() for f in ("index.html", "player.js", "skin.js", "worker.js"))
     assert "http://" not in html and "https://" not in html  # nothing fetched from elsewhere
     motion = resample(load_motion(sample_paths()[1]), manifest["fps"])
     assert manifest["motions"][0]["frames"] == motion.num_frames
@@ -172,7 +173,7 @@ def test_mouse_orbit_zoom_play_and_background(browser, served):
     from dwg.runtime.avatar import Avatar
     _, url = served
     open_page(browser, url)
-    browser.execute_script("dwg.setFrame(arguments[0])", FRAME)
+    browser.execute_script("return dwg.setFrame(arguments[0])", FRAME)
     start = browser.execute_script("return Object.assign({}, dwg.orbit)")
     canvas = browser.find_element(By.ID, "view")
     ActionChains(browser).move_to_element(canvas).click_and_hold().move_by_offset(-100, 30).release().perform()

@@ -40,8 +40,8 @@ from dwg.usd import AssetError, AvatarAsset, read_avatar
 
 PAGE_FPS = 30.0
 MANIFEST = "avatar.json"
-STATIC_FILES = ("index.html", "player.js")
-WEB_FORMAT = 1  # bumped with every change of the folder layout that player.js reads
+STATIC_FILES = ("index.html", "player.js", "skin.js", "worker.js")
+WEB_FORMAT = 2  # bumped with every change of the folder layout that player.js reads
 
 
 def _top_k(dense: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -55,16 +55,13 @@ def web_arrays(asset: AvatarAsset) -> tuple[dict, dict]:
     """The page's arrays and metadata from an avatar (the one place that reads the asset's fields).
 
     Returns (arrays, meta): arrays name -> numpy array in its stored dtype; meta small JSON values.
-    Colours are stored as the degree-0 SH coefficient (N, 3); the page turns it into RGB with
-    dwg.runtime's max(0, 0.5 + SH_C0 dc).
+    Colours are stored as the SH coefficients (N, (degree + 1)^2, 3), DC first; the page evaluates
+    them every frame towards the camera centre with dwg.runtime's max(0, 0.5 + SH).
     """
     free = (asset.free.positions, asset.free.orientations, asset.free.scales, asset.free.opacities, asset.free.sh)
     bound = (asset.bound.positions, asset.bound.orientations, asset.bound.scales, asset.bound.opacities,
              asset.bound.sh)
     parents, sh_degree, prompt = asset.skeleton.parents, int(asset.sh_degree), asset.prompt
-    if sh_degree != 0:
-        raise AssetError(f"dwg:sh_degree: the web player draws degree-0 colour only, the avatar has "
-                         f"degree {sh_degree}; export a degree-0 avatar (view-dependent SH in the page is to come)")
     J = len(parents)
     if J > 255:
         raise AssetError(f"Skeleton.joints: {J} joints do not fit the page's uint8 joint indices; use <= 255")
@@ -79,7 +76,7 @@ def web_arrays(asset: AvatarAsset) -> tuple[dict, dict]:
         "free_rotations": free[1].astype(f16),
         "free_scales": free[2].astype(f16),
         "free_opacities": free[3].astype(f16),
-        "free_sh_dc": free[4][:, 0].astype(f16),
+        "free_sh": free[4].astype(f16),
         "free_joint_indices": free_idx,
         "free_joint_weights": free_w,
         "part_points": feeds["part_points"],
@@ -92,12 +89,12 @@ def web_arrays(asset: AvatarAsset) -> tuple[dict, dict]:
         "bound_local_rotations": feeds["bound_local_rotations"].astype(f16),
         "bound_scales": bound[2].astype(f16),
         "bound_opacities": bound[3].astype(f16),
-        "bound_sh_dc": bound[4][:, 0].astype(f16),
+        "bound_sh": bound[4].astype(f16),
     }
     lo, hi = free[0].min(0), free[0].max(0)
     meta = {"joints": J, "parents": [int(p) for p in parents], "num_free": int(free[0].shape[0]),
             "num_bound": int(bound[0].shape[0]), "num_expression": int(feeds["part_exprdirs"].shape[0]),
-            "bounds": [lo.tolist(), hi.tolist()], "prompt": prompt}
+            "bounds": [lo.tolist(), hi.tolist()], "prompt": prompt, "sh_degree": sh_degree}
     return arrays, meta
 
 
