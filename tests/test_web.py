@@ -43,15 +43,30 @@ def browser():
     driver.quit()
 
 
+def serve(folder):
+    server = make_server(folder, port=0)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server, f"http://127.0.0.1:{server.server_address[1]}/index.html"
+
+
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
     avatar, motion = sample_paths()
     folder = export_web(tmp_path_factory.mktemp("web") / "site", avatar, [motion])
-    server = make_server(folder, port=0)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    yield folder, f"http://127.0.0.1:{server.server_address[1]}/index.html"
+    server, url = serve(folder)
+    yield folder, url
     server.shutdown()
+
+
+def sh3_asset(seed=0):
+    """The sample avatar with SH degree 3: its colours plus random small higher-order coefficients."""
+    from dwg.usd import read_avatar
+    asset = read_avatar(sample_paths()[0])
+    rng = np.random.default_rng(seed)
+    for g in (asset.free, asset.bound):
+        g.sh = np.concatenate([g.sh[:, :1], rng.normal(0, 0.5, (len(g), 15, 3))], 1).astype(np.float32)
+    asset.sh_degree = 3
+    return asset
 
 
 def open_page(driver, url):
@@ -117,6 +132,34 @@ def test_page_matches_runtime_render(browser, served):
     assert psnr(other, avatar.render(posed, 0, cameras[0])) < 30.0
     severe = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
     assert not severe, severe
+    assert browser.execute_script("return dwg.errors") == []
+
+
+def test_view_dependent_colour_matches_runtime(browser, tmp_path):
+    """An SH degree 3 avatar, in the worker and on the page's thread, from two sides."""
+    from dwg.runtime.avatar import Avatar
+    from dwg.usd import write_avatar
+    path = tmp_path / "sh3.usdz"
+    write_avatar(sh3_asset(), path)
+    folder = export_web(tmp_path / "site", path, [sample_paths()[1]])
+    avatar, flat = Avatar.load(path), Avatar.load(sample_paths()[0])
+    motion = resample(load_motion(sample_paths()[1]), 30.0)
+    posed = avatar.pose(motion.params(FRAME, FRAME + 1, avatar.num_expression))
+    lo, hi = avatar.bounds
+    cameras = [avatar.front_camera(SIZE), spherical_camera(2.2, 120.0, 70.0, 35.0, 0.5 * (lo + hi), SIZE, SIZE)]
+    refs = [avatar.render(posed, 0, cam) for cam in cameras]
+    for cam, ref in zip(cameras, refs):  # the higher-order terms show: degree 0 alone is far off
+        assert psnr(flat.render(flat.pose(motion.params(FRAME, FRAME + 1, flat.num_expression)), 0, cam), ref) < 25.0
+    server, url = serve(folder)
+    try:
+        for query, in_worker in (("", True), ("?worker=0", False)):
+            open_page(browser, url + query)
+            assert browser.execute_script("return [dwg.stats.worker, dwg.meta.sh_degree]") == [in_worker, 3]
+            for cam, ref in zip(cameras, refs):
+                got = capture(browser, FRAME, cam)
+                assert psnr(got, ref) >= 30.0, f"page{query} vs dwg.runtime, SH 3: {psnr(got, ref):.1f} dB"
+    finally:
+        server.shutdown()
     assert browser.execute_script("return dwg.errors") == []
 
 
