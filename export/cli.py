@@ -2,7 +2,8 @@
 
     dwg-export -o avatar.usdz [--smplx PATH] [--gaussians 20000] [--seed 0] [--prompt TEXT] [--ply out.ply]
     dwg-export --sample          rebuild the player's built-in sample avatar and motion (package data)
-    dwg-export --web DIR --avatar A.usdz [--motion M.npz ...] [--fps 30] [--serve [--port 8000]]
+    dwg-export --web DIR (--avatar A.usdz | --run RUN) [--motion M.npz ...] [--fps 30] [--nrdeform]
+               [--serve [--port 8000]]
                                  a static folder that plays the avatar in a WebGL2 page (dwg.export.web)
 
 Until Stage II writes trained avatars, this writes the template avatar of the body model (the
@@ -32,6 +33,9 @@ def build_parser():
     web = p.add_argument_group("web player (dwg.export.web)")
     web.add_argument("--web", metavar="DIR", help="write a static web page playing --avatar into this new folder")
     web.add_argument("--avatar", help="with --web: the avatar .usdz to play")
+    web.add_argument("--run", help="with --web: a Stage II run folder whose trained avatar to play (instead of --avatar)")
+    web.add_argument("--nrdeform", action="store_true",
+                     help="with --web: add the NRDeform graph + onnxruntime-web (npm, ~11 MB) for the page's toggle")
     web.add_argument("--motion", action="append", default=[], help="with --web: a motion file (repeat; default the sample)")
     web.add_argument("--fps", type=float, default=30.0, help="with --web: the page's frame rate (motions are resampled)")
     web.add_argument("--motion-fps", type=float, default=None, help="with --web: frame rate of motions that have none")
@@ -44,9 +48,16 @@ def run_web(args) -> None:
     """``--web DIR``: write the folder (and serve it with --serve)."""
     from dwg.export.web import export_web, make_server
     from dwg.usd import AssetError
+    if args.run:
+        if args.avatar:
+            raise AssetError("--run: give --avatar or --run, not both")
+        # Exporting a run's trained avatar is Stage II's exporter (dwg-export --run RUN -o A.usdz).
+        raise AssetError(f"{args.run}: --run needs a Stage II run exporter, which this dwg does not have yet; "
+                         f"export the run's avatar to a .usdz and pass --avatar")
     if not args.avatar:
-        raise AssetError("--avatar: --web needs the avatar .usdz to play")
-    folder = export_web(args.web, args.avatar, args.motion, fps=args.fps, motion_fps=args.motion_fps)
+        raise AssetError("--avatar: --web needs the avatar .usdz to play (or --run RUN)")
+    folder = export_web(args.web, args.avatar, args.motion, fps=args.fps, motion_fps=args.motion_fps,
+                        nrdeform=args.nrdeform)
     print(folder)
     if args.serve:
         server = make_server(folder, args.port)

@@ -163,6 +163,80 @@ def test_view_dependent_colour_matches_runtime(browser, tmp_path):
     assert browser.execute_script("return dwg.errors") == []
 
 
+def mlp_deform_graph(num_layers=4, width=64, seed=0, position_scale=0.02) -> bytes:
+    """An NRDeform graph with the trained one's per-frame shape: a leaky-ReLU MLP of ``num_layers``
+    layers of ``width`` on [canonical position, body pose] (the first layer split into a per-Gaussian
+    and a per-frame part, as dwg.train.avatar.nrdeform's static/pose split) and three linear heads;
+    random weights. Positions (N, 3), body_pose (F, 63) -> offsets (F, N, 3/3/4)."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from dwg.runtime.graphs import NRDEFORM_INPUTS, NRDEFORM_OUTPUTS
+    rng = np.random.default_rng(seed)
+    inits, nodes = [], []
+
+    def const(name, a):
+        inits.append(numpy_helper.from_array(np.asarray(a, np.float32) if a.dtype != np.int64 else a, name))
+        return name
+
+    def dense(x, n_in, n_out, name, gain=1.0):
+        w = const(name + "_w", gain * rng.normal(0, 1 / np.sqrt(n_in), (n_in, n_out)))
+        b = const(name + "_b", 0.1 * rng.normal(0, 1, n_out))
+        nodes.extend([helper.make_node("MatMul", [x, w], [name + "_mm"]), helper.make_node("Add", [name + "_mm", b], [name])])
+        return name
+
+    positions, pose = NRDEFORM_INPUTS
+    a = dense(positions, 3, width, "static")
+    b = dense(pose, 63, width, "pose")
+    nodes += [helper.make_node("Unsqueeze", [b, const("axis1", np.array([1], np.int64))], ["pose_f1"]),
+              helper.make_node("Add", [a, "pose_f1"], ["pre0"]), helper.make_node("LeakyRelu", ["pre0"], ["h0"], alpha=0.01)]
+    h = "h0"
+    for i in range(1, num_layers):
+        nodes.append(helper.make_node("LeakyRelu", [dense(h, width, width, f"l{i}")], [f"h{i}"], alpha=0.01))
+        h = f"h{i}"
+    for out, n, scale in zip(NRDEFORM_OUTPUTS, (3, 3, 4), (position_scale, 0.001, 0.05)):
+        nodes.append(helper.make_node("Identity", [dense(h, width, n, out + "_lin", scale)], [out]))
+    g = helper.make_graph(nodes, "mlp_deform", [helper.make_tensor_value_info(positions, TensorProto.FLOAT, ["N", 3]),
+                                                 helper.make_tensor_value_info(pose, TensorProto.FLOAT, ["F", 63])],
+                          [helper.make_tensor_value_info(o, TensorProto.FLOAT, ["F", "N", n])
+                           for o, n in zip(NRDEFORM_OUTPUTS, (3, 3, 4))], inits)
+    return onnx.helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)], ir_version=8).SerializeToString()
+
+
+NPM = shutil.which("npm")
+
+
+def test_nrdeform_toggle_matches_runtime(browser, tmp_path):
+    """A pose-dependent NRDeform graph run by onnxruntime-web in the page vs dwg.runtime's onnxruntime."""
+    if not NPM:
+        pytest.skip("npm is not installed (Debian: apt-get install npm): the page's onnxruntime-web comes from it")
+    from dwg.runtime.avatar import Avatar
+    from dwg.usd import read_avatar, write_avatar
+    asset = read_avatar(sample_paths()[0])
+    asset.graphs = dict(asset.graphs, nrdeform=mlp_deform_graph())
+    path = tmp_path / "deformed.usdz"
+    write_avatar(asset, path)
+    folder = export_web(tmp_path / "site", path, [sample_paths()[1]], nrdeform=True)
+    assert sorted(os.listdir(os.path.join(folder, "vendor"))) == ["ort-wasm-simd-threaded.mjs",
+                                                                    "ort-wasm-simd-threaded.wasm", "ort.wasm.min.js"]
+    avatar, plain = Avatar.load(path), Avatar.load(sample_paths()[0])
+    motion = resample(load_motion(sample_paths()[1]), 30.0)
+    params = motion.params(FRAME, FRAME + 1, avatar.num_expression)
+    cam = avatar.front_camera(SIZE)
+    ref, undeformed = avatar.render(avatar.pose(params), 0, cam), plain.render(plain.pose(params), 0, cam)
+    assert psnr(undeformed, ref) < 28.0  # the offsets show
+    server, url = serve(folder)
+    try:
+        open_page(browser, url)
+        assert psnr(capture(browser, FRAME, cam), undeformed) >= 30.0  # off at start
+        browser.execute_script("return dwg.setNRDeform(true)")
+        got = capture_current(browser)
+        assert psnr(got, ref) >= 30.0, f"page with NRDeform vs dwg.runtime: {psnr(got, ref):.1f} dB"
+    finally:
+        server.shutdown()
+    assert browser.execute_script("return dwg.errors") == []
+
+
 def run_cli(argv, capsys):
     from dwg.export.cli import main
     rc = main(argv)

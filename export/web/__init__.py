@@ -1,7 +1,10 @@
 """``dwg-export --web DIR``: a self-contained static folder that plays an avatar in a WebGL2 page.
 
     DIR/index.html      the page (controls, canvas)
-    DIR/player.js       skinning + depth sort + WebGL2 splatting, no third-party code
+    DIR/player.js       the page: WebGL2 splatting, controls, the window.dwg hook
+    DIR/skin.js         skinning, SH colour, depth sort, NRDeform calls (Engine); no third-party code
+    DIR/worker.js       the Web Worker that runs skin.js's Engine off the page's thread
+    DIR/nrdeform.onnx   with --nrdeform: the avatar's NRDeform graph; DIR/vendor/ onnxruntime-web
     DIR/avatar.json     manifest: counts, skeleton parents, canonical bounds, page fps, the arrays
                         of avatar.bin (name -> dtype, shape, byte offset) and the motions
     DIR/avatar.bin      the avatar's arrays, little-endian, each 4-byte aligned
@@ -13,8 +16,10 @@ The page skins every frame the way the ``skinning`` graph does (``dwg.export.ski
 kinematics in double, free Gaussians by their top-K joint influences with Shepperd's quaternion of
 the blended linear part, mesh-bound Gaussians at their barycentrics on the skinned, expression-
 blended part triangles, turning with the triangle frame times their local rotation) and splats
-with ``dwg.runtime.splat``'s conventions. NRDeform is not run in the page: the template
-avatar's is the identity (see the README for the plan).
+with ``dwg.runtime.splat``'s conventions, colour from SH of degree 0-3 towards the camera centre.
+With ``--nrdeform`` the folder also holds the avatar's NRDeform graph and onnxruntime-web's WASM
+build (``dwg.export.web.vendor``) and the page offers a toggle that runs it every frame. The
+per-frame work runs in a Web Worker (``skin.js``'s Engine in ``worker.js``).
 
 Arrays are float16 where the render parity with ``dwg.runtime`` holds (tests/test_web.py: 64-76 dB
 on the sample); positions, skin weights, part vertices and the skeleton stay float32: in float16
@@ -51,10 +56,12 @@ def _top_k(dense: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return idx.astype(np.uint8), np.take_along_axis(dense, idx, 1).astype(np.float32)
 
 
-def web_arrays(asset: AvatarAsset) -> tuple[dict, dict]:
-    """The page's arrays and metadata from an avatar (the one place that reads the asset's fields).
+def web_arrays(asset: AvatarAsset) -> tuple[dict, dict, dict]:
+    """The page's arrays, metadata and graphs from an avatar (the one place that reads the asset).
 
-    Returns (arrays, meta): arrays name -> numpy array in its stored dtype; meta small JSON values.
+    Returns (arrays, meta, graphs): arrays name -> numpy array in its stored dtype; meta small JSON
+    values; graphs name -> ONNX bytes the page may run (``nrdeform``: canonical free positions
+    (N, 3) + body_pose (1, 63) -> offsets, ``dwg.runtime.graphs.NRDEFORM_INPUTS``).
     Colours are stored as the SH coefficients (N, (degree + 1)^2, 3), DC first; the page evaluates
     them every frame towards the camera centre with dwg.runtime's max(0, 0.5 + SH).
     """
@@ -95,7 +102,8 @@ def web_arrays(asset: AvatarAsset) -> tuple[dict, dict]:
     meta = {"joints": J, "parents": [int(p) for p in parents], "num_free": int(free[0].shape[0]),
             "num_bound": int(bound[0].shape[0]), "num_expression": int(feeds["part_exprdirs"].shape[0]),
             "bounds": [lo.tolist(), hi.tolist()], "prompt": prompt, "sh_degree": sh_degree}
-    return arrays, meta
+    graphs = {"nrdeform": bytes(asset.graphs["nrdeform"])}
+    return arrays, meta, graphs
 
 
 def motion_rows(motion, asset: AvatarAsset, num_expression: int) -> np.ndarray:
@@ -142,8 +150,12 @@ def _check_target(out_dir: str, inputs: list) -> str:
     return target
 
 
-def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, motion_fps=None) -> str:
+def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, motion_fps=None,
+               nrdeform: bool = False) -> str:
     """Write the web folder for ``avatar_path`` and ``motion_paths`` (the sample motion when empty).
+
+    ``nrdeform``: also write the avatar's NRDeform graph (``nrdeform.onnx``) and onnxruntime-web
+    (``vendor/``, ``dwg.export.web.vendor``), so the page offers an NRDeform toggle (off at start).
 
     The folder is built under a temporary name beside ``out_dir`` and renamed into place; an earlier
     folder written by this function is replaced, anything else is refused. Returns the folder.
@@ -154,7 +166,7 @@ def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, mot
         raise AssetError(f"--fps: {fps} must be a positive number of frames per second")
     target = _check_target(out_dir, [avatar_path, *motion_paths])
     asset = read_avatar(avatar_path)
-    arrays, meta = web_arrays(asset)
+    arrays, meta, graphs = web_arrays(asset)
     motions, rows, taken = [], [], set()
     for p in motion_paths:
         m = resample(load_motion(p, fps=motion_fps), fps)
@@ -163,7 +175,7 @@ def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, mot
         motions.append({"name": name, "file": f"motions/{name}.bin", "frames": int(r.shape[0]), "columns": int(r.shape[1])})
         rows.append(r)
     blob, table = _pack(arrays)
-    manifest = dict(meta, format=WEB_FORMAT, fps=float(fps), arrays=table, motions=motions)
+    manifest = dict(meta, format=WEB_FORMAT, fps=float(fps), arrays=table, motions=motions, nrdeform=None)
     tmp = tempfile.mkdtemp(prefix=".tmp-web-", dir=os.path.dirname(target))
     try:
         static = resources.files("dwg.export.web") / "static"
@@ -176,6 +188,11 @@ def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, mot
         for m, r in zip(motions, rows):
             with open(os.path.join(tmp, m["file"]), "wb") as out:
                 out.write(r.astype("<f4").tobytes())
+        if nrdeform:
+            from dwg.export.web.vendor import vendor_onnxruntime
+            with open(os.path.join(tmp, "nrdeform.onnx"), "wb") as out:
+                out.write(graphs["nrdeform"])
+            manifest["nrdeform"] = {"graph": "nrdeform.onnx", "runtime": vendor_onnxruntime(tmp)}
         with open(os.path.join(tmp, MANIFEST), "w") as out:
             json.dump(manifest, out, indent=1)
         umask = os.umask(0)

@@ -56,17 +56,19 @@ async function startEngine(meta, buf, motions) {
       } };
   }
   const worker = new Worker("worker.js");
-  let pending = null, id = 0;
-  const ask = (msg, transfer) => new Promise((ok, fail) => { pending = { ok, fail }; worker.postMessage(msg, transfer || []); });
+  const pending = new Map();  // request id -> {ok, fail}; the worker answers each with its id
+  let id = 0;
+  const ask = (msg) => new Promise((ok, fail) => { msg.id = ++id; pending.set(msg.id, { ok, fail }); worker.postMessage(msg); });
   worker.onmessage = (e) => {
-    const p = pending; pending = null;
+    const p = pending.get(e.data.id);
+    pending.delete(e.data.id);
     if (e.data.type === "error") { p ? p.fail(new Error(e.data.message)) : errors.push(e.data.message); }
     else if (p) p.ok(e.data);
   };
-  worker.onerror = (e) => { const m = `worker.js: ${e.message}`; errors.push(m); if (pending) { pending.fail(new Error(m)); pending = null; } };
+  worker.onerror = (e) => { const m = `worker.js: ${e.message}`; errors.push(m); for (const p of pending.values()) p.fail(new Error(m)); pending.clear(); };
   const ready = await ask({ type: "init", meta, buf, motions: motions.map((m) => ({ frames: m.frames, columns: m.columns, rows: m.rows })) });
   return { inWorker: true, shape: ready.shape, color: ready.color,
-    frame: (motion, frame, view, fresh) => ask({ type: "frame", id: ++id, motion, frame, view: Array.from(view), fresh }),
+    frame: (motion, frame, view, fresh) => ask({ type: "frame", motion, frame, view: Array.from(view), fresh }),
     setDeform: (on) => ask({ type: "deform", on }) };
 }
 
@@ -337,7 +339,9 @@ async function main() {
   $("background").oninput = (e) => { const v = e.target.value; state.bg = [1, 3, 5].map((i) => parseInt(v.slice(i, i + 2), 16) / 255); };
   async function setDeform(on) {
     if (on && !meta.nrdeform) throw new Error("avatar.json: this folder has no NRDeform graph; re-export with dwg-export --web ... --nrdeform");
-    await chain; await engine.setDeform(on); stats.nrdeform = on; deformBox.checked = on;
+    const p = chain.then(() => engine.setDeform(on));  // between two frames, never during one
+    chain = p.catch(() => {});
+    await p; stats.nrdeform = on; deformBox.checked = on;
   }
   deformBox.parentElement.hidden = !meta.nrdeform;
   deformBox.onchange = () => setDeform(deformBox.checked).catch((e) => { errors.push(String(e.message)); fpsLabel.textContent = e.message; });

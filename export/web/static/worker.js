@@ -8,11 +8,11 @@ self.onmessage = async (e) => {
   try {
     if (msg.type === "init") {
       engine = new Engine(msg.meta, msg.buf, msg.motions, null);
-      postMessage({ type: "ready", shape: engine.shape, color: engine.color });
+      postMessage({ type: "ready", id: msg.id, shape: engine.shape, color: engine.color });
     } else if (msg.type === "deform") {
       if (msg.on && !engine.deform) engine.deform = await makeDeform(engine.meta);
       engine.useDeform = msg.on;
-      postMessage({ type: "deform", on: msg.on });
+      postMessage({ type: "deform", id: msg.id, on: msg.on });
     } else if (msg.type === "frame") {
       const r = await engine.frame(msg.motion, msg.frame, msg.view, msg.fresh);
       r.type = "frame"; r.id = msg.id;
@@ -20,6 +20,6 @@ self.onmessage = async (e) => {
       postMessage(r);
     }
   } catch (err) {
-    postMessage({ type: "error", message: String(err && err.message || err) });
+    postMessage({ type: "error", id: msg.id, message: String(err && err.message || err) });
   }
 };
