@@ -135,34 +135,6 @@ def test_page_matches_runtime_render(browser, served):
     assert browser.execute_script("return dwg.errors") == []
 
 
-def test_view_dependent_colour_matches_runtime(browser, tmp_path):
-    """An SH degree 3 avatar, in the worker and on the page's thread, from two sides."""
-    from dwg.runtime.avatar import Avatar
-    from dwg.usd import write_avatar
-    path = tmp_path / "sh3.usdz"
-    write_avatar(sh3_asset(), path)
-    folder = export_web(tmp_path / "site", path, [sample_paths()[1]])
-    avatar, flat = Avatar.load(path), Avatar.load(sample_paths()[0])
-    motion = resample(load_motion(sample_paths()[1]), 30.0)
-    posed = avatar.pose(motion.params(FRAME, FRAME + 1, avatar.num_expression))
-    lo, hi = avatar.bounds
-    cameras = [avatar.front_camera(SIZE), spherical_camera(2.2, 120.0, 70.0, 35.0, 0.5 * (lo + hi), SIZE, SIZE)]
-    refs = [avatar.render(posed, 0, cam) for cam in cameras]
-    for cam, ref in zip(cameras, refs):  # the higher-order terms show: degree 0 alone is far off
-        assert psnr(flat.render(flat.pose(motion.params(FRAME, FRAME + 1, flat.num_expression)), 0, cam), ref) < 25.0
-    server, url = serve(folder)
-    try:
-        for query, in_worker in (("", True), ("?worker=0", False)):
-            open_page(browser, url + query)
-            assert browser.execute_script("return [dwg.stats.worker, dwg.meta.sh_degree]") == [in_worker, 3]
-            for cam, ref in zip(cameras, refs):
-                got = capture(browser, FRAME, cam)
-                assert psnr(got, ref) >= 30.0, f"page{query} vs dwg.runtime, SH 3: {psnr(got, ref):.1f} dB"
-    finally:
-        server.shutdown()
-    assert browser.execute_script("return dwg.errors") == []
-
-
 def mlp_deform_graph(num_layers=4, width=64, seed=0, position_scale=0.02) -> bytes:
     """An NRDeform graph with the trained one's per-frame shape: a leaky-ReLU MLP of ``num_layers``
     layers of ``width`` on [canonical position, body pose] (the first layer split into a per-Gaussian
@@ -206,32 +178,46 @@ def mlp_deform_graph(num_layers=4, width=64, seed=0, position_scale=0.02) -> byt
 NPM = shutil.which("npm")
 
 
-def test_nrdeform_toggle_matches_runtime(browser, tmp_path):
-    """A pose-dependent NRDeform graph run by onnxruntime-web in the page vs dwg.runtime's onnxruntime."""
+def test_view_dependent_colour_and_nrdeform_match_runtime(browser, tmp_path):
+    """An SH degree 3 avatar from two sides, in the worker and on the page's thread; then with a
+    pose-dependent NRDeform graph run by onnxruntime-web in the page vs dwg.runtime's onnxruntime."""
     if not NPM:
         pytest.skip("npm is not installed (Debian: apt-get install npm): the page's onnxruntime-web comes from it")
     from dwg.runtime.avatar import Avatar
-    from dwg.usd import read_avatar, write_avatar
-    asset = read_avatar(sample_paths()[0])
+    from dwg.usd import write_avatar
+    asset = sh3_asset()
+    write_avatar(asset, tmp_path / "sh3.usdz")
     asset.graphs = dict(asset.graphs, nrdeform=mlp_deform_graph())
-    path = tmp_path / "deformed.usdz"
-    write_avatar(asset, path)
-    folder = export_web(tmp_path / "site", path, [sample_paths()[1]], nrdeform=True)
+    write_avatar(asset, tmp_path / "sh3_deformed.usdz")
+    folder = export_web(tmp_path / "site", tmp_path / "sh3_deformed.usdz", [sample_paths()[1]], nrdeform=True)
     assert sorted(os.listdir(os.path.join(folder, "vendor"))) == ["ort-wasm-simd-threaded.mjs",
                                                                     "ort-wasm-simd-threaded.wasm", "ort.wasm.min.js"]
-    avatar, plain = Avatar.load(path), Avatar.load(sample_paths()[0])
+    sh3, deformed, flat = (Avatar.load(p) for p in (tmp_path / "sh3.usdz", tmp_path / "sh3_deformed.usdz",
+                                                      sample_paths()[0]))
     motion = resample(load_motion(sample_paths()[1]), 30.0)
-    params = motion.params(FRAME, FRAME + 1, avatar.num_expression)
-    cam = avatar.front_camera(SIZE)
-    ref, undeformed = avatar.render(avatar.pose(params), 0, cam), plain.render(plain.pose(params), 0, cam)
-    assert psnr(undeformed, ref) < 28.0  # the offsets show
+    params = motion.params(FRAME, FRAME + 1, sh3.num_expression)
+    lo, hi = sh3.bounds
+    cameras = [sh3.front_camera(SIZE), spherical_camera(2.2, 120.0, 70.0, 35.0, 0.5 * (lo + hi), SIZE, SIZE)]
+    posed = sh3.pose(params)
+    refs = [sh3.render(posed, 0, cam) for cam in cameras]
+    ref_deformed = deformed.render(deformed.pose(params), 0, cameras[0])
+    # Both show: degree 0 alone and the undeformed avatar are far from their references.
+    assert psnr(flat.render(flat.pose(params), 0, cameras[0]), refs[0]) < 25.0
+    assert psnr(refs[0], ref_deformed) < 28.0
     server, url = serve(folder)
     try:
         open_page(browser, url)
-        assert psnr(capture(browser, FRAME, cam), undeformed) >= 30.0  # off at start
+        assert browser.execute_script("return [dwg.stats.worker, dwg.meta.sh_degree, dwg.stats.nrdeform]") == [True, 3, False]
+        for cam, ref in zip(cameras, refs):
+            got = capture(browser, FRAME, cam)
+            assert psnr(got, ref) >= 30.0, f"page vs dwg.runtime, SH 3: {psnr(got, ref):.1f} dB"
         browser.execute_script("return dwg.setNRDeform(true)")
-        got = capture_current(browser)
-        assert psnr(got, ref) >= 30.0, f"page with NRDeform vs dwg.runtime: {psnr(got, ref):.1f} dB"
+        got = capture(browser, FRAME, cameras[0])
+        assert psnr(got, ref_deformed) >= 30.0, f"page with NRDeform vs dwg.runtime: {psnr(got, ref_deformed):.1f} dB"
+        open_page(browser, url + "?worker=0")
+        assert browser.execute_script("return dwg.stats.worker") is False
+        got = capture(browser, FRAME, cameras[1])
+        assert psnr(got, refs[1]) >= 30.0, f"page thread vs dwg.runtime, SH 3: {psnr(got, refs[1]):.1f} dB"
     finally:
         server.shutdown()
     assert browser.execute_script("return dwg.errors") == []
@@ -273,7 +259,8 @@ def test_cli_bad_input_is_one_line_and_touches_nothing(tmp_path, capsys):
              (["--web", str(tmp_path / "x"), "--avatar", str(tmp_path / "none.usdz")], "none.usdz"),
              (["--web", str(tmp_path / "x"), "--avatar", avatar, "--motion", str(tmp_path / "none.npz")], "none.npz"),
              (["--web", str(inside), "--avatar", str(inside / "a.usdz")], "inside the output folder"),
-             (["--web", str(tmp_path / "x")], "--avatar")]
+             (["--web", str(tmp_path / "x")], "--avatar"),
+             (["--web", str(tmp_path / "x"), "--run", str(tmp_path / "run")], "--run needs a Stage II run")]
     for argv, names in cases:
         rc, err = run_cli(argv, capsys)
         assert rc == 2 and len(err) == 1 and names in err[0], (argv, err)

@@ -305,26 +305,30 @@ async function main() {
   }
 
   // One frame: the engine poses, colours and sorts it (off this thread in a worker), then this
-  // thread uploads and draws. Calls are chained so one request is in flight at a time.
-  let chain = Promise.resolve();
+  // thread uploads and draws. Calls are chained so one request is in flight at a time; calls
+  // made before a queued frame starts share it (it reads the state when it starts).
+  let chain = Promise.resolve(), queued = null;
   function render(sync, fresh) {
+    if (queued) { queued.sync ||= !!sync; queued.fresh ||= !!fresh; return queued.promise; }
+    const q = queued = { sync: !!sync, fresh: !!fresh };
     const run = async () => {
+      queued = null;
       const m = motions[state.motion], cam = camera(), k = Math.min(state.frame, m.frames - 1);
-      const r = await engine.frame(state.motion, k, cam.view, !!fresh);
+      const r = await engine.frame(state.motion, k, cam.view, q.fresh);
       const t0 = performance.now();
       if (r.pos) { gl.upload("uPos", r.pos); gl.upload("uRot", r.rot); }
       if (r.shape) gl.upload("uShape", r.shape);
       if (r.color) gl.upload("uColor", r.color);
       gl.draw(r.order, r.count, cam.view, cam.K, cam.width, cam.height, state.bg);
-      if (sync) gl.gl.readPixels(0, 0, 1, 1, gl.gl.RGBA, gl.gl.UNSIGNED_BYTE, new Uint8Array(4));  // wait for the GPU
+      if (q.sync) gl.gl.readPixels(0, 0, 1, 1, gl.gl.RGBA, gl.gl.UNSIGNED_BYTE, new Uint8Array(4));  // wait for the GPU
       const t = { skin_ms: r.skin_ms, deform_ms: r.deform_ms, sh_ms: r.sh_ms, sort_ms: r.sort_ms, draw_ms: performance.now() - t0 };
       const e = 0.1;
       for (const n of Object.keys(t)) stats[n] += e * (t[n] - stats[n]);
       return t;
     };
-    const p = chain.then(run);
-    chain = p.catch(() => {});
-    return p;
+    q.promise = chain.then(run);
+    chain = q.promise.catch(() => {});
+    return q.promise;
   }
 
   // Controls
@@ -358,15 +362,18 @@ async function main() {
 
   // The animation loop asks for the next frame only when the last one is drawn (a slow engine
   // drops frames instead of queueing them).
-  let frames = 0, tFps = performance.now(), inFlight = false;
+  let frames = 0, tFps = performance.now(), inFlight = false, drawnKey = null, drawnFixed = null;
   function tick(now) {
     const m = motions[state.motion];
     if (state.playing) {
       state.frame = (state.f0 + Math.floor((now - state.t0) * meta.fps / 1000)) % m.frames;
       timeline.value = state.frame;
     }
-    if (!inFlight) {
-      inFlight = true;
+    // Nothing changed since the last drawn frame (paused, camera still): draw nothing.
+    const key = [state.motion, state.frame, state.bg, stats.nrdeform, state.fixed ? "fixed" : Object.values(orbit),
+      canvas.clientWidth, canvas.clientHeight].join();
+    if (!inFlight && (key !== drawnKey || state.fixed !== drawnFixed)) {
+      inFlight = true; drawnKey = key; drawnFixed = state.fixed;
       render(false).then(() => { frames++; }, (e) => errors.push(String(e.message))).finally(() => { inFlight = false; });
     }
     if (now - tFps > 1000) {
