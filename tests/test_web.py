@@ -58,10 +58,10 @@ def served(tmp_path_factory):
     server.shutdown()
 
 
-def sh3_asset(seed=0):
-    """The sample avatar with SH degree 3: its colours plus random small higher-order coefficients."""
+def sh3_asset(seed=0, asset=None):
+    """An avatar (the sample's by default) with SH degree 3: its colours plus random higher-order coefficients."""
     from dwg.usd import read_avatar
-    asset = read_avatar(sample_paths()[0])
+    asset = asset or read_avatar(sample_paths()[0])
     rng = np.random.default_rng(seed)
     for g in (asset.free, asset.bound):
         g.sh = np.concatenate([g.sh[:, :1], rng.normal(0, 0.5, (len(g), 15, 3))], 1).astype(np.float32)
@@ -135,7 +135,7 @@ def test_page_matches_runtime_render(browser, served):
     assert browser.execute_script("return dwg.errors") == []
 
 
-def mlp_deform_graph(num_layers=4, width=64, seed=0, position_scale=0.02) -> bytes:
+def mlp_deform_graph(num_layers=4, width=64, seed=0, position_scale=0.02, scale_scale=0.001) -> bytes:
     """An NRDeform graph with the trained one's per-frame shape: a leaky-ReLU MLP of ``num_layers``
     layers of ``width`` on [canonical position, body pose] (the first layer split into a per-Gaussian
     and a per-frame part, as dwg.train.avatar.nrdeform's static/pose split) and three linear heads;
@@ -153,7 +153,7 @@ def mlp_deform_graph(num_layers=4, width=64, seed=0, position_scale=0.02) -> byt
 
     def dense(x, n_in, n_out, name, gain=1.0):
         w = const(name + "_w", gain * rng.normal(0, 1 / np.sqrt(n_in), (n_in, n_out)))
-        b = const(name + "_b", 0.1 * rng.normal(0, 1, n_out))
+        b = const(name + "_b", 0.1 * gain * rng.normal(0, 1, n_out))
         nodes.extend([helper.make_node("MatMul", [x, w], [name + "_mm"]), helper.make_node("Add", [name + "_mm", b], [name])])
         return name
 
@@ -166,7 +166,7 @@ def mlp_deform_graph(num_layers=4, width=64, seed=0, position_scale=0.02) -> byt
     for i in range(1, num_layers):
         nodes.append(helper.make_node("LeakyRelu", [dense(h, width, width, f"l{i}")], [f"h{i}"], alpha=0.01))
         h = f"h{i}"
-    for out, n, scale in zip(NRDEFORM_OUTPUTS, (3, 3, 4), (position_scale, 0.001, 0.05)):
+    for out, n, scale in zip(NRDEFORM_OUTPUTS, (3, 3, 4), (position_scale, scale_scale, 0.05)):
         nodes.append(helper.make_node("Identity", [dense(h, width, n, out + "_lin", scale)], [out]))
     g = helper.make_graph(nodes, "mlp_deform", [helper.make_tensor_value_info(positions, TensorProto.FLOAT, ["N", 3]),
                                                  helper.make_tensor_value_info(pose, TensorProto.FLOAT, ["F", 63])],
