@@ -150,6 +150,17 @@ def _check_target(out_dir: str, inputs: list) -> str:
     return target
 
 
+def _check_page_graph(path, graph: bytes) -> None:
+    """The page feeds the NRDeform graph NRDEFORM_INPUTS only; refuse a graph that takes others."""
+    import onnxruntime as ort
+
+    from dwg.runtime.graphs import NRDEFORM_INPUTS
+    names = tuple(i.name for i in ort.InferenceSession(graph, providers=["CPUExecutionProvider"]).get_inputs())
+    if names != NRDEFORM_INPUTS:
+        raise AssetError(f"{path}: dwg:graphs:nrdeform takes {', '.join(names)}; the web page feeds "
+                         f"{', '.join(NRDEFORM_INPUTS)} only; export without --nrdeform")
+
+
 def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, motion_fps=None,
                nrdeform: bool = False) -> str:
     """Write the web folder for ``avatar_path`` and ``motion_paths`` (the sample motion when empty).
@@ -167,6 +178,8 @@ def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, mot
     target = _check_target(out_dir, [avatar_path, *motion_paths])
     asset = read_avatar(avatar_path)
     arrays, meta, graphs = web_arrays(asset)
+    if nrdeform:
+        _check_page_graph(avatar_path, graphs["nrdeform"])
     motions, rows, taken = [], [], set()
     for p in motion_paths:
         m = resample(load_motion(p, fps=motion_fps), fps)
