@@ -380,7 +380,7 @@ async function main() {
       stats.fps = 1000 * frames / (now - tFps); frames = 0; tFps = now;
       fpsLabel.textContent = `${stats.fps.toFixed(1)} fps · skin ${stats.skin_ms.toFixed(1)}` +
         (meta.sh_degree ? ` · SH ${stats.sh_ms.toFixed(1)}` : "") + (stats.nrdeform ? ` · NRDeform ${stats.deform_ms.toFixed(1)}` : "") +
-        ` · sort ${stats.sort_ms.toFixed(1)} · draw ${stats.draw_ms.toFixed(1)} ms${engine.inWorker ? " (worker)" : ""} · ${G} splats`;
+        ` · sort ${stats.sort_ms.toFixed(1)} · upload+submit ${stats.draw_ms.toFixed(1)} ms${engine.inWorker ? " (worker)" : ""} · ${G} splats`;
     }
     requestAnimationFrame(tick);
   }
