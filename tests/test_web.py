@@ -43,15 +43,30 @@ def browser():
     driver.quit()
 
 
+def serve(folder):
+    server = make_server(folder, port=0)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server, f"http://127.0.0.1:{server.server_address[1]}/index.html"
+
+
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
     avatar, motion = sample_paths()
     folder = export_web(tmp_path_factory.mktemp("web") / "site", avatar, [motion])
-    server = make_server(folder, port=0)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    yield folder, f"http://127.0.0.1:{server.server_address[1]}/index.html"
+    server, url = serve(folder)
+    yield folder, url
     server.shutdown()
+
+
+def sh3_asset(seed=0, asset=None):
+    """An avatar (the sample's by default) with SH degree 3: its colours plus random higher-order coefficients."""
+    from dwg.usd import read_avatar
+    asset = asset or read_avatar(sample_paths()[0])
+    rng = np.random.default_rng(seed)
+    for g in (asset.free, asset.bound):
+        g.sh = np.concatenate([g.sh[:, :1], rng.normal(0, 0.5, (len(g), 15, 3))], 1).astype(np.float32)
+    asset.sh_degree = 3
+    return asset
 
 
 def open_page(driver, url):
@@ -64,7 +79,7 @@ def open_page(driver, url):
 
 def capture(driver, frame, camera, background=(1.0, 1.0, 1.0)) -> np.ndarray:
     driver.execute_script("const [k, v, K, w, h, bg] = arguments; dwg.setBackground(bg); dwg.setFrame(k);"
-                          " dwg.setCamera(v, K, w, h);", frame, camera.viewmat.ravel().tolist(),
+                          " return dwg.setCamera(v, K, w, h);", frame, camera.viewmat.ravel().tolist(),
                           camera.K.ravel().tolist(), camera.width, camera.height, list(background))
     return capture_current(driver)
 
@@ -84,8 +99,9 @@ def psnr(a, b) -> float:
 def test_folder_is_self_contained(served):
     folder, _ = served
     manifest = json.load(open(os.path.join(folder, "avatar.json")))
-    assert sorted(os.listdir(folder)) == ["avatar.bin", "avatar.json", "index.html", "motions", "player.js"]
-    html = open(os.path.join(folder, "index.html")).read() + open(os.path.join(folder, "player.js")).read()
+    assert sorted(os.listdir(folder)) == ["avatar.bin", "avatar.json", "index.html", "motions", "player.js", "skin.js",
+                                          "worker.js"]
+    html = "".join(open(os.path.join(folder, f)).read() for f in ("index.html", "player.js", "skin.js", "worker.js"))
     assert "http://" not in html and "https://" not in html  # nothing fetched from elsewhere
     motion = resample(load_motion(sample_paths()[1]), manifest["fps"])
     assert manifest["motions"][0]["frames"] == motion.num_frames
@@ -116,6 +132,94 @@ def test_page_matches_runtime_render(browser, served):
     assert psnr(other, avatar.render(posed, 0, cameras[0])) < 30.0
     severe = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
     assert not severe, severe
+    assert browser.execute_script("return dwg.errors") == []
+
+
+def mlp_deform_graph(num_layers=4, width=64, seed=0, position_scale=0.02, scale_scale=0.001) -> bytes:
+    """An NRDeform graph with the trained one's per-frame shape: a leaky-ReLU MLP of ``num_layers``
+    layers of ``width`` on [canonical position, body pose] (the first layer split into a per-Gaussian
+    and a per-frame part, as dwg.train.avatar.nrdeform's static/pose split) and three linear heads;
+    random weights. Positions (N, 3), body_pose (F, 63) -> offsets (F, N, 3/3/4)."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from dwg.runtime.graphs import NRDEFORM_INPUTS, NRDEFORM_OUTPUTS
+    rng = np.random.default_rng(seed)
+    inits, nodes = [], []
+
+    def const(name, a):
+        inits.append(numpy_helper.from_array(np.asarray(a, np.float32) if a.dtype != np.int64 else a, name))
+        return name
+
+    def dense(x, n_in, n_out, name, gain=1.0):
+        w = const(name + "_w", gain * rng.normal(0, 1 / np.sqrt(n_in), (n_in, n_out)))
+        b = const(name + "_b", 0.1 * gain * rng.normal(0, 1, n_out))
+        nodes.extend([helper.make_node("MatMul", [x, w], [name + "_mm"]), helper.make_node("Add", [name + "_mm", b], [name])])
+        return name
+
+    positions, pose = NRDEFORM_INPUTS
+    a = dense(positions, 3, width, "static")
+    b = dense(pose, 63, width, "pose")
+    nodes += [helper.make_node("Unsqueeze", [b, const("axis1", np.array([1], np.int64))], ["pose_f1"]),
+              helper.make_node("Add", [a, "pose_f1"], ["pre0"]), helper.make_node("LeakyRelu", ["pre0"], ["h0"], alpha=0.01)]
+    h = "h0"
+    for i in range(1, num_layers):
+        nodes.append(helper.make_node("LeakyRelu", [dense(h, width, width, f"l{i}")], [f"h{i}"], alpha=0.01))
+        h = f"h{i}"
+    for out, n, scale in zip(NRDEFORM_OUTPUTS, (3, 3, 4), (position_scale, scale_scale, 0.05)):
+        nodes.append(helper.make_node("Identity", [dense(h, width, n, out + "_lin", scale)], [out]))
+    g = helper.make_graph(nodes, "mlp_deform", [helper.make_tensor_value_info(positions, TensorProto.FLOAT, ["N", 3]),
+                                                 helper.make_tensor_value_info(pose, TensorProto.FLOAT, ["F", 63])],
+                          [helper.make_tensor_value_info(o, TensorProto.FLOAT, ["F", "N", n])
+                           for o, n in zip(NRDEFORM_OUTPUTS, (3, 3, 4))], inits)
+    return onnx.helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)], ir_version=8).SerializeToString()
+
+
+NPM = shutil.which("npm")
+
+
+def test_view_dependent_colour_and_nrdeform_match_runtime(browser, tmp_path):
+    """An SH degree 3 avatar from two sides, in the worker and on the page's thread; then with a
+    pose-dependent NRDeform graph run by onnxruntime-web in the page vs dwg.runtime's onnxruntime."""
+    if not NPM:
+        pytest.skip("npm is not installed (Debian: apt-get install npm): the page's onnxruntime-web comes from it")
+    from dwg.runtime.avatar import Avatar
+    from dwg.usd import write_avatar
+    asset = sh3_asset()
+    write_avatar(asset, tmp_path / "sh3.usdz")
+    asset.graphs = dict(asset.graphs, nrdeform=mlp_deform_graph())
+    write_avatar(asset, tmp_path / "sh3_deformed.usdz")
+    folder = export_web(tmp_path / "site", tmp_path / "sh3_deformed.usdz", [sample_paths()[1]], nrdeform=True)
+    assert sorted(os.listdir(os.path.join(folder, "vendor"))) == ["ort-wasm-simd-threaded.mjs",
+                                                                    "ort-wasm-simd-threaded.wasm", "ort.wasm.min.js"]
+    sh3, deformed, flat = (Avatar.load(p) for p in (tmp_path / "sh3.usdz", tmp_path / "sh3_deformed.usdz",
+                                                      sample_paths()[0]))
+    motion = resample(load_motion(sample_paths()[1]), 30.0)
+    params = motion.params(FRAME, FRAME + 1, sh3.num_expression)
+    lo, hi = sh3.bounds
+    cameras = [sh3.front_camera(SIZE), spherical_camera(2.2, 120.0, 70.0, 35.0, 0.5 * (lo + hi), SIZE, SIZE)]
+    posed = sh3.pose(params)
+    refs = [sh3.render(posed, 0, cam) for cam in cameras]
+    ref_deformed = deformed.render(deformed.pose(params), 0, cameras[0])
+    # Both show: degree 0 alone and the undeformed avatar are far from their references.
+    assert psnr(flat.render(flat.pose(params), 0, cameras[0]), refs[0]) < 25.0
+    assert psnr(refs[0], ref_deformed) < 28.0
+    server, url = serve(folder)
+    try:
+        open_page(browser, url)
+        assert browser.execute_script("return [dwg.stats.worker, dwg.meta.sh_degree, dwg.stats.nrdeform]") == [True, 3, False]
+        for cam, ref in zip(cameras, refs):
+            got = capture(browser, FRAME, cam)
+            assert psnr(got, ref) >= 30.0, f"page vs dwg.runtime, SH 3: {psnr(got, ref):.1f} dB"
+        browser.execute_script("return dwg.setNRDeform(true)")
+        got = capture(browser, FRAME, cameras[0])
+        assert psnr(got, ref_deformed) >= 30.0, f"page with NRDeform vs dwg.runtime: {psnr(got, ref_deformed):.1f} dB"
+        open_page(browser, url + "?worker=0")
+        assert browser.execute_script("return dwg.stats.worker") is False
+        got = capture(browser, FRAME, cameras[1])
+        assert psnr(got, refs[1]) >= 30.0, f"page thread vs dwg.runtime, SH 3: {psnr(got, refs[1]):.1f} dB"
+    finally:
+        server.shutdown()
     assert browser.execute_script("return dwg.errors") == []
 
 
@@ -155,7 +259,8 @@ def test_cli_bad_input_is_one_line_and_touches_nothing(tmp_path, capsys):
              (["--web", str(tmp_path / "x"), "--avatar", str(tmp_path / "none.usdz")], "none.usdz"),
              (["--web", str(tmp_path / "x"), "--avatar", avatar, "--motion", str(tmp_path / "none.npz")], "none.npz"),
              (["--web", str(inside), "--avatar", str(inside / "a.usdz")], "inside the output folder"),
-             (["--web", str(tmp_path / "x")], "--avatar")]
+             (["--web", str(tmp_path / "x")], "--avatar"),
+             (["--web", str(tmp_path / "x"), "--run", str(tmp_path / "run")], "--run needs a Stage II run")]
     for argv, names in cases:
         rc, err = run_cli(argv, capsys)
         assert rc == 2 and len(err) == 1 and names in err[0], (argv, err)
@@ -172,7 +277,7 @@ def test_mouse_orbit_zoom_play_and_background(browser, served):
     from dwg.runtime.avatar import Avatar
     _, url = served
     open_page(browser, url)
-    browser.execute_script("dwg.setFrame(arguments[0])", FRAME)
+    browser.execute_script("return dwg.setFrame(arguments[0])", FRAME)
     start = browser.execute_script("return Object.assign({}, dwg.orbit)")
     canvas = browser.find_element(By.ID, "view")
     ActionChains(browser).move_to_element(canvas).click_and_hold().move_by_offset(-100, 30).release().perform()

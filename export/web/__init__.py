@@ -1,7 +1,10 @@
 """``dwg-export --web DIR``: a self-contained static folder that plays an avatar in a WebGL2 page.
 
     DIR/index.html      the page (controls, canvas)
-    DIR/player.js       skinning + depth sort + WebGL2 splatting, no third-party code
+    DIR/player.js       the page: WebGL2 splatting, controls, the window.dwg hook
+    DIR/skin.js         skinning, SH colour, depth sort, NRDeform calls (Engine); no third-party code
+    DIR/worker.js       the Web Worker that runs skin.js's Engine off the page's thread
+    DIR/nrdeform.onnx   with --nrdeform: the avatar's NRDeform graph; DIR/vendor/ onnxruntime-web
     DIR/avatar.json     manifest: counts, skeleton parents, canonical bounds, page fps, the arrays
                         of avatar.bin (name -> dtype, shape, byte offset) and the motions
     DIR/avatar.bin      the avatar's arrays, little-endian, each 4-byte aligned
@@ -13,8 +16,10 @@ The page skins every frame the way the ``skinning`` graph does (``dwg.export.ski
 kinematics in double, free Gaussians by their top-K joint influences with Shepperd's quaternion of
 the blended linear part, mesh-bound Gaussians at their barycentrics on the skinned, expression-
 blended part triangles, turning with the triangle frame times their local rotation) and splats
-with ``dwg.runtime.splat``'s conventions. NRDeform is not run in the page: the template
-avatar's is the identity (see the README for the plan).
+with ``dwg.runtime.splat``'s conventions, colour from SH of degree 0-3 towards the camera centre.
+With ``--nrdeform`` the folder also holds the avatar's NRDeform graph and onnxruntime-web's WASM
+build (``dwg.export.web.vendor``) and the page offers a toggle that runs it every frame. The
+per-frame work runs in a Web Worker (``skin.js``'s Engine in ``worker.js``).
 
 Arrays are float16 where the render parity with ``dwg.runtime`` holds (tests/test_web.py: 64-76 dB
 on the sample); positions, skin weights, part vertices and the skeleton stay float32: in float16
@@ -40,8 +45,8 @@ from dwg.usd import AssetError, AvatarAsset, read_avatar
 
 PAGE_FPS = 30.0
 MANIFEST = "avatar.json"
-STATIC_FILES = ("index.html", "player.js")
-WEB_FORMAT = 1  # bumped with every change of the folder layout that player.js reads
+STATIC_FILES = ("index.html", "player.js", "skin.js", "worker.js")
+WEB_FORMAT = 2  # bumped with every change of the folder layout that player.js reads
 
 
 def _top_k(dense: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -51,20 +56,19 @@ def _top_k(dense: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return idx.astype(np.uint8), np.take_along_axis(dense, idx, 1).astype(np.float32)
 
 
-def web_arrays(asset: AvatarAsset) -> tuple[dict, dict]:
-    """The page's arrays and metadata from an avatar (the one place that reads the asset's fields).
+def web_arrays(asset: AvatarAsset) -> tuple[dict, dict, dict]:
+    """The page's arrays, metadata and graphs from an avatar (the one place that reads the asset).
 
-    Returns (arrays, meta): arrays name -> numpy array in its stored dtype; meta small JSON values.
-    Colours are stored as the degree-0 SH coefficient (N, 3); the page turns it into RGB with
-    dwg.runtime's max(0, 0.5 + SH_C0 dc).
+    Returns (arrays, meta, graphs): arrays name -> numpy array in its stored dtype; meta small JSON
+    values; graphs name -> ONNX bytes the page may run (``nrdeform``: canonical free positions
+    (N, 3) + body_pose (1, 63) -> offsets, ``dwg.runtime.graphs.NRDEFORM_INPUTS``).
+    Colours are stored as the SH coefficients (N, (degree + 1)^2, 3), DC first; the page evaluates
+    them every frame towards the camera centre with dwg.runtime's max(0, 0.5 + SH).
     """
     free = (asset.free.positions, asset.free.orientations, asset.free.scales, asset.free.opacities, asset.free.sh)
     bound = (asset.bound.positions, asset.bound.orientations, asset.bound.scales, asset.bound.opacities,
              asset.bound.sh)
     parents, sh_degree, prompt = asset.skeleton.parents, int(asset.sh_degree), asset.prompt
-    if sh_degree != 0:
-        raise AssetError(f"dwg:sh_degree: the web player draws degree-0 colour only, the avatar has "
-                         f"degree {sh_degree}; export a degree-0 avatar (view-dependent SH in the page is to come)")
     J = len(parents)
     if J > 255:
         raise AssetError(f"Skeleton.joints: {J} joints do not fit the page's uint8 joint indices; use <= 255")
@@ -79,7 +83,7 @@ def web_arrays(asset: AvatarAsset) -> tuple[dict, dict]:
         "free_rotations": free[1].astype(f16),
         "free_scales": free[2].astype(f16),
         "free_opacities": free[3].astype(f16),
-        "free_sh_dc": free[4][:, 0].astype(f16),
+        "free_sh": free[4].astype(f16),
         "free_joint_indices": free_idx,
         "free_joint_weights": free_w,
         "part_points": feeds["part_points"],
@@ -92,13 +96,14 @@ def web_arrays(asset: AvatarAsset) -> tuple[dict, dict]:
         "bound_local_rotations": feeds["bound_local_rotations"].astype(f16),
         "bound_scales": bound[2].astype(f16),
         "bound_opacities": bound[3].astype(f16),
-        "bound_sh_dc": bound[4][:, 0].astype(f16),
+        "bound_sh": bound[4].astype(f16),
     }
     lo, hi = free[0].min(0), free[0].max(0)
     meta = {"joints": J, "parents": [int(p) for p in parents], "num_free": int(free[0].shape[0]),
             "num_bound": int(bound[0].shape[0]), "num_expression": int(feeds["part_exprdirs"].shape[0]),
-            "bounds": [lo.tolist(), hi.tolist()], "prompt": prompt}
-    return arrays, meta
+            "bounds": [lo.tolist(), hi.tolist()], "prompt": prompt, "sh_degree": sh_degree}
+    graphs = {"nrdeform": bytes(asset.graphs["nrdeform"])}
+    return arrays, meta, graphs
 
 
 def motion_rows(motion, asset: AvatarAsset, num_expression: int) -> np.ndarray:
@@ -145,8 +150,23 @@ def _check_target(out_dir: str, inputs: list) -> str:
     return target
 
 
-def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, motion_fps=None) -> str:
+def _check_page_graph(path, graph: bytes) -> None:
+    """The page feeds the NRDeform graph NRDEFORM_INPUTS only; refuse a graph that takes others."""
+    import onnxruntime as ort
+
+    from dwg.runtime.graphs import NRDEFORM_INPUTS
+    names = tuple(i.name for i in ort.InferenceSession(graph, providers=["CPUExecutionProvider"]).get_inputs())
+    if names != NRDEFORM_INPUTS:
+        raise AssetError(f"{path}: dwg:graphs:nrdeform takes {', '.join(names)}; the web page feeds "
+                         f"{', '.join(NRDEFORM_INPUTS)} only; export without --nrdeform")
+
+
+def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, motion_fps=None,
+               nrdeform: bool = False) -> str:
     """Write the web folder for ``avatar_path`` and ``motion_paths`` (the sample motion when empty).
+
+    ``nrdeform``: also write the avatar's NRDeform graph (``nrdeform.onnx``) and onnxruntime-web
+    (``vendor/``, ``dwg.export.web.vendor``), so the page offers an NRDeform toggle (off at start).
 
     The folder is built under a temporary name beside ``out_dir`` and renamed into place; an earlier
     folder written by this function is replaced, anything else is refused. Returns the folder.
@@ -157,7 +177,9 @@ def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, mot
         raise AssetError(f"--fps: {fps} must be a positive number of frames per second")
     target = _check_target(out_dir, [avatar_path, *motion_paths])
     asset = read_avatar(avatar_path)
-    arrays, meta = web_arrays(asset)
+    arrays, meta, graphs = web_arrays(asset)
+    if nrdeform:
+        _check_page_graph(avatar_path, graphs["nrdeform"])
     motions, rows, taken = [], [], set()
     for p in motion_paths:
         m = resample(load_motion(p, fps=motion_fps), fps)
@@ -166,7 +188,7 @@ def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, mot
         motions.append({"name": name, "file": f"motions/{name}.bin", "frames": int(r.shape[0]), "columns": int(r.shape[1])})
         rows.append(r)
     blob, table = _pack(arrays)
-    manifest = dict(meta, format=WEB_FORMAT, fps=float(fps), arrays=table, motions=motions)
+    manifest = dict(meta, format=WEB_FORMAT, fps=float(fps), arrays=table, motions=motions, nrdeform=None)
     tmp = tempfile.mkdtemp(prefix=".tmp-web-", dir=os.path.dirname(target))
     try:
         static = resources.files("dwg.export.web") / "static"
@@ -179,6 +201,11 @@ def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, mot
         for m, r in zip(motions, rows):
             with open(os.path.join(tmp, m["file"]), "wb") as out:
                 out.write(r.astype("<f4").tobytes())
+        if nrdeform:
+            from dwg.export.web.vendor import vendor_onnxruntime
+            with open(os.path.join(tmp, "nrdeform.onnx"), "wb") as out:
+                out.write(graphs["nrdeform"])
+            manifest["nrdeform"] = {"graph": "nrdeform.onnx", "runtime": vendor_onnxruntime(tmp)}
         with open(os.path.join(tmp, MANIFEST), "w") as out:
             json.dump(manifest, out, indent=1)
         umask = os.umask(0)
