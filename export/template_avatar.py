@@ -10,7 +10,13 @@
   hand and face parts, 6 per triangle at barycentrics (2/3, 1/6, 1/6) x 3 and (1/6, 5/12, 5/12) x 3,
   opacity 1, oriented with the triangle's frame, flat (scale 0 along the normal), in-plane scale =
   triangle extent / 6 (extent = longest edge).
-- The part meshes keep their exact LBS weights and the model's expression blend shapes.
+- The part meshes keep their exact LBS weights, the model's expression and shape blend shapes
+  (shapedirs: all the model's shape coefficients) and its pose correctives (posedirs, only on
+  vertices that have any: the free body has none).
+- The whole template body rides along as one more part (``Body``, for silhouettes and shape
+  editing); each free Gaussian records its sample triangle and barycentrics on it, and the
+  skeleton the joint regressor's shape part (J_regressor @ shapedirs), so new betas move the
+  joints, the parts, and the free Gaussians with the surface they were sampled on.
 - Colour by body part (from each point's strongest joint), baked as degree-0 SH.
 - The 89 non-kinematic outputs of the 144 SMPL-X joints ride along as keypoints, each skinned
   with the weights of its nearest template vertex (their expression motion is not followed).
@@ -24,7 +30,7 @@ from dwg.runtime.rotations import quat_from_rotmat, triangle_frames
 from dwg.runtime.smplx_tables import SMPLX_JOINT_NAMES, SMPLX_PARENTS
 from dwg.runtime.splat import SH_C0
 from dwg.train.avatar.bound import BOUND_BARYCENTRICS
-from dwg.usd import FREE_INFLUENCES, AvatarAsset, BoundGaussians, FreeGaussians, PartMesh, Skeleton
+from dwg.usd import BODY_PART, FREE_INFLUENCES, AvatarAsset, BoundGaussians, FreeGaussians, PartMesh, Skeleton
 
 PART_PRIMS = {"left_hand": "LeftHand", "right_hand": "RightHand", "face": "Face"}
 
@@ -80,6 +86,24 @@ def sample_surface(verts: np.ndarray, faces: np.ndarray, n: int, rng) -> tuple[n
     return ids, bary
 
 
+def correctives(posedirs: np.ndarray, vertex_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Posedirs (V, 3, C) restricted to ``vertex_ids`` -> the part's sparse pose correctives: local
+    indices (n,) int32 of the vertices that have any, and their (n, 3, C) float32 blend shapes."""
+    pd = posedirs[vertex_ids]
+    keep = np.flatnonzero(np.abs(pd).reshape(len(vertex_ids), -1).max(1) > 0).astype(np.int32)
+    return keep, np.ascontiguousarray(pd[keep], np.float32)
+
+
+def part_mesh(name, verts, faces, W, exprdirs, shapedirs, posedirs, vertex_ids, face_ids) -> PartMesh:
+    """The PartMesh of the body model's vertices ``vertex_ids`` and triangles ``face_ids``."""
+    remap = -np.ones(len(verts), np.int64)
+    remap[vertex_ids] = np.arange(len(vertex_ids))
+    pidx, pw = exact_weights(W[vertex_ids])
+    per_unit = lambda dirs: np.ascontiguousarray(dirs[vertex_ids].transpose(2, 0, 1), np.float32)  # noqa: E731
+    return PartMesh(name, verts[vertex_ids].astype(np.float32), remap[faces[face_ids]].astype(np.int32), pidx, pw,
+                    per_unit(exprdirs), per_unit(shapedirs), *correctives(posedirs, vertex_ids))
+
+
 def template_avatar(model, num_free: int = 20000, seed: int = 0, prompt: str = "", betas=None,
                     graphs: dict | None = None) -> AvatarAsset:
     """Build the template AvatarAsset from a loaded ``BodyModel`` (graphs exported unless given)."""
@@ -93,7 +117,9 @@ def template_avatar(model, num_free: int = 20000, seed: int = 0, prompt: str = "
     faces = model.faces.numpy().astype(np.int64)
     W = model.lbs_weights.double().numpy()
     exprdirs = model.exprdirs.double().numpy()  # (V, 3, E)
-    E = exprdirs.shape[2]
+    shapedirs = model.shapedirs.double().numpy()  # (V, 3, S)
+    posedirs = model.posedirs.double().numpy()  # (V, 3, 9 (J - 1))
+    E, S = exprdirs.shape[2], shapedirs.shape[2]
     parts = model.parts
     colours = joint_colours()
 
@@ -119,13 +145,8 @@ def template_avatar(model, num_free: int = 20000, seed: int = 0, prompt: str = "
     tri_offset = 0
     for name, prim in PART_PRIMS.items():
         vid = parts.vertex_ids[name]
-        remap = -np.ones(len(verts), np.int64)
-        remap[vid] = np.arange(len(vid))
-        pf = remap[faces[parts.face_ids[name]]]
-        pidx, pw = exact_weights(W[vid])
-        offs = np.ascontiguousarray(exprdirs[vid].transpose(2, 0, 1))  # (E, Vp, 3)
-        part_meshes.append(PartMesh(prim, verts[vid].astype(np.float32), pf.astype(np.int32), pidx, pw,
-                                    offs.astype(np.float32)))
+        part_meshes.append(part_mesh(prim, verts, faces, W, exprdirs, shapedirs, posedirs, vid, parts.face_ids[name]))
+        pf = part_meshes[-1].faces
         T = len(pf)
         c = verts[vid][pf]  # (T, 3, 3)
         extent = np.linalg.norm(c - np.roll(c, 1, axis=1), axis=2).max(1)
@@ -141,6 +162,8 @@ def template_avatar(model, num_free: int = 20000, seed: int = 0, prompt: str = "
         ))
         tri_offset += T
     cat = {k: np.concatenate([b_[k] for b_ in bound]) for k in bound[0]}
+    part_meshes.append(part_mesh(BODY_PART, verts, faces, W, exprdirs, shapedirs, posedirs, np.arange(len(verts)),
+                                 np.arange(len(faces))))
 
     # The 89 vertex/landmark joints, skinned like their nearest vertex.
     kp = joints144[len(SMPLX_JOINT_NAMES):]
@@ -154,11 +177,13 @@ def template_avatar(model, num_free: int = 20000, seed: int = 0, prompt: str = "
         skeleton=Skeleton(
             joint_names=SMPLX_JOINT_NAMES, parents=SMPLX_PARENTS.astype(np.int32), rest_joints=rest.astype(np.float32),
             bind_transforms=bind, keypoints=kp.astype(np.float32), keypoint_joint_indices=kidx,
-            keypoint_joint_weights=kw),
+            keypoint_joint_weights=kw,
+            joint_shapedirs=np.einsum("jv,vcs->jcs", model.J_regressor.double().numpy(), shapedirs).astype(np.float32)),
         free=FreeGaussians(
             positions=pos.astype(np.float32), orientations=free_q.astype(np.float32),
             scales=free_scales.astype(np.float32), opacities=np.full(num_free, 0.9, np.float32),
-            sh=rgb_to_sh0(free_rgb), joint_indices=fidx, joint_weights=fw),
+            sh=rgb_to_sh0(free_rgb), joint_indices=fidx, joint_weights=fw,
+            body_triangles=np.flatnonzero(~part_faces)[tid].astype(np.int32), body_barycentrics=bary.astype(np.float32)),
         bound=BoundGaussians(
             positions=cat["pos"].astype(np.float32), orientations=cat["q"].astype(np.float32),
             scales=cat["scale"].astype(np.float32), opacities=np.ones(len(cat["pos"]), np.float32),
@@ -169,8 +194,9 @@ def template_avatar(model, num_free: int = 20000, seed: int = 0, prompt: str = "
         sh_degree=0, prompt=prompt, body_model=str(meta.get("name", "")),
         body_model_is_free=not bool(meta.get("is_smplx", False)), body_source=str(meta.get("source", "")),
         betas=np.zeros(0, np.float32) if betas is None else np.asarray(betas, np.float32).reshape(-1),
+        shape_names=tuple(f"shape{s:03d}" for s in range(S)),
     )
     if not graphs:
-        from dwg.export.skinning import export_identity_deform, export_skinning
-        asset.graphs = {"skinning": export_skinning(), "nrdeform": export_identity_deform()}
+        from dwg.export.skinning import default_graphs
+        asset.graphs = default_graphs()
     return asset

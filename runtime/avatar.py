@@ -17,10 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from dwg.runtime.cameras import Camera, intrinsics, look_at
-from dwg.runtime.graphs import GRAPH_INPUTS, PARAM_SIZES
+from dwg.runtime.graphs import GRAPH_INPUTS, PARAM_SIZES, check_graphs
 from dwg.runtime.rotations import quat_from_rotmat, quat_to_rotmat, triangle_frames
 from dwg.runtime.splat import splat
-from dwg.usd import AssetError, AvatarAsset, read_avatar
+from dwg.usd import AssetError, AvatarAsset, PartMesh, read_avatar
 
 
 def _dense(idx: np.ndarray, w: np.ndarray, J: int) -> np.ndarray:
@@ -29,30 +29,73 @@ def _dense(idx: np.ndarray, w: np.ndarray, J: int) -> np.ndarray:
     return out
 
 
+def _posedirs(parts, C: int) -> tuple[np.ndarray, np.ndarray]:
+    """The parts' sparse pose correctives, concatenated, as the graph takes them: posedirs (C, 3 (n + 1))
+    with block 0 zero, and per vertex (V,) int64 the block that holds its correctives (0: none)."""
+    blocks, index, off = [np.zeros((C, 1, 3), np.float32)], [], 0
+    for p in parts:
+        idx = np.zeros(p.points.shape[0], np.int64)
+        n = p.corrective_vertices.shape[0]
+        if n:
+            idx[p.corrective_vertices] = off + 1 + np.arange(n)
+            blocks.append(np.ascontiguousarray(p.correctives.transpose(2, 0, 1), np.float32))  # (C, n, 3)
+            off += n
+        index.append(idx)
+    return np.concatenate(blocks, 1).reshape(C, -1), np.concatenate(index)
+
+
+def _mesh_feeds(parts, S: int, E: int, J: int) -> dict:
+    """points, dense weights, expression / shape offsets and pose correctives of ``parts`` concatenated."""
+    width = lambda a, k: a if a.shape[0] == k else np.concatenate(  # noqa: E731  (pad to the graph's width)
+        [a, np.zeros((k - a.shape[0],) + a.shape[1:], np.float32)])
+    posedirs, index = _posedirs(parts, 9 * (J - 1))
+    return {
+        "points": np.concatenate([p.points for p in parts]).astype(np.float32),
+        "weights": np.concatenate([_dense(p.joint_indices, p.joint_weights, J) for p in parts]),
+        "exprdirs": np.ascontiguousarray(width(np.concatenate([p.expression_offsets for p in parts], 1), E), np.float32),
+        "shapedirs": np.ascontiguousarray(width(np.concatenate([p.shape_offsets for p in parts], 1), S), np.float32),
+        "posedirs": posedirs, "posedir_index": index,
+    }
+
+
 def static_feeds(asset: AvatarAsset) -> dict:
-    """The skinning graph's per-avatar inputs, derived from the asset's arrays (float32 / int64)."""
+    """The skinning graph's per-avatar inputs, derived from the asset's arrays (float32 / int64).
+
+    Expression and shape widths are at least one (a zero blend shape changes nothing). An asset
+    without a Body part gets a stand-in triangle at the origin that nothing is bound to."""
     J = len(asset.skeleton.joint_names)
+    E, S = max(1, len(asset.expression_names)), max(1, len(asset.shape_names))
     pts, tris = asset.part_triangles()
-    weights = np.concatenate([_dense(p.joint_indices, p.joint_weights, J) for p in asset.parts])
-    exprdirs = np.concatenate([p.expression_offsets for p in asset.parts], axis=1)
-    if exprdirs.shape[0] == 0:  # the graph takes at least one expression; a zero one changes nothing
-        exprdirs = np.zeros((1, pts.shape[0], 3), np.float32)
+    body = asset.body
+    parts = _mesh_feeds([p for p in asset.parts if p is not body], S, E, J)
+    N = asset.num_free
+    if body is None:
+        body = PartMesh("Body", np.zeros((3, 3), np.float32), np.array([[0, 1, 2]], np.int32),
+                        np.zeros((3, 1), np.int32), np.ones((3, 1), np.float32), np.zeros((0, 3, 3), np.float32))
+        binding, bary = np.zeros((N, 3), np.int64), np.zeros((N, 3), np.float32)
+    else:
+        binding, bary = body.faces[asset.free.body_triangles].astype(np.int64), asset.free.body_barycentrics
+    bodyf = _mesh_feeds([body], S, E, J)
     used, tri_index = np.unique(asset.bound.triangles, return_inverse=True)
     canon = triangle_frames(pts[tris[asset.bound.triangles]].astype(np.float64))
     local = np.swapaxes(canon, -1, -2) @ quat_to_rotmat(asset.bound.orientations.astype(np.float64))
+    jsd = asset.skeleton.joint_shapedirs
     return {
         "free_weights": _dense(asset.free.joint_indices, asset.free.joint_weights, J),
+        "free_binding_vertices": binding,
+        "free_binding_barycentrics": np.ascontiguousarray(bary, np.float32),
         "rest_joints": asset.skeleton.rest_joints.astype(np.float32),
+        "joint_shapedirs": np.ascontiguousarray(np.concatenate(
+            [jsd, np.zeros((J, 3, S - jsd.shape[2]), np.float32)], 2), np.float32),
         "bind_inverse": np.linalg.inv(asset.skeleton.bind_transforms).astype(np.float32),
         "keypoints": asset.skeleton.keypoints.astype(np.float32),
         "keypoint_weights": _dense(asset.skeleton.keypoint_joint_indices, asset.skeleton.keypoint_joint_weights, J),
-        "part_points": pts.astype(np.float32),
-        "part_weights": weights,
-        "part_exprdirs": np.ascontiguousarray(exprdirs, np.float32),
+        **{f"part_{k}": v for k, v in parts.items()},
         "bound_triangles": tris[used].astype(np.int64),
         "bound_triangle_index": tri_index.reshape(-1).astype(np.int64),
         "bound_barycentrics": asset.bound.barycentrics.astype(np.float32),
         "bound_local_rotations": quat_from_rotmat(local).astype(np.float32),
+        **{f"body_{k}": v for k, v in bodyf.items()},
     }
 
 
@@ -75,7 +118,9 @@ class PosedGaussians:
     """F posed frames of one avatar, free Gaussians first, then mesh-bound ones (G = N + M).
 
     means (F, G, 3), quats (F, G, 4) wxyz, scales (F, G, 3) linear, opacities (G,), colors (G, C, 3)
-    SH (DC first), sh_degree, joints (F, 144, 3) in SMPL-X output order.
+    SH (DC first), sh_degree, joints (F, 144, 3) in SMPL-X output order, body_vertices (F, Vb, 3)
+    float32 the posed template body mesh (triangles: ``Avatar.body_faces``), None when the asset
+    carries no body mesh.
     """
 
     means: np.ndarray
@@ -85,6 +130,7 @@ class PosedGaussians:
     colors: np.ndarray
     sh_degree: int
     joints: np.ndarray
+    body_vertices: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:
@@ -104,9 +150,10 @@ class Avatar:
             opts.intra_op_num_threads = int(threads)
         opts.log_severity_level = 3
         self.sessions = {}
+        check_graphs(asset.graphs, path)
         for name in GRAPH_INPUTS:
             try:
-                self.sessions[name] = ort.InferenceSession(bytes(asset.graphs[name]), opts,
+                self.sessions[name] = ort.InferenceSession(bytes(asset.graphs[name].onnx), opts,
                                                            providers=["CPUExecutionProvider"])
             except Exception as e:  # onnxruntime raises its own exception types
                 raise AssetError(f"{path}: dwg:graphs:{name}: onnxruntime cannot load the graph "
@@ -118,6 +165,9 @@ class Avatar:
                                  f"{GRAPH_INPUTS[name]}; re-export the avatar with this dwg")
         self.feeds = static_feeds(asset)
         self.num_expression = int(self.feeds["part_exprdirs"].shape[0])
+        self.num_shapes = len(asset.shape_names)
+        # (Fb, 3) int32 triangles of the posed body mesh (PosedGaussians.body_vertices), None without one.
+        self.body_faces = None if asset.body is None else asset.body.faces.astype(np.int32)
         self.opacities = np.concatenate([asset.free.opacities, asset.bound.opacities]).astype(np.float32)
         self.colors = np.concatenate([asset.free.sh, asset.bound.sh]).astype(np.float32)
         self._canon_free = (asset.free.positions.astype(np.float32), asset.free.orientations.astype(np.float32),
@@ -145,9 +195,12 @@ class Avatar:
     def num_gaussians(self) -> int:
         return self.asset.num_free + self.asset.num_bound
 
-    def pose(self, params: dict) -> PosedGaussians:
+    def pose(self, params: dict, betas=None) -> PosedGaussians:
         """Pose F frames. ``params``: the SMPL-X arrays of :meth:`Motion.params` ((F, n) float32 each;
-        missing ones are zeros, expression is padded or cut to ``num_expression``)."""
+        missing ones are zeros, expression is padded or cut to ``num_expression``). ``betas``: shape
+        coefficients (B,) for every frame or (F, B) per frame, B <= ``num_shapes``, added to the
+        avatar's own shape (zeros, the default, change nothing): the body mesh, the mesh-bound and
+        the free Gaussians (through their binding points on the body) and the joints follow it."""
         F = None
         for n, w in PARAM_SIZES + (("transl", 3),):
             if n in params:
@@ -163,6 +216,7 @@ class Avatar:
             if a.shape != (F, w) or not np.isfinite(a).all():
                 raise ValueError(f"Avatar.pose: params[{n!r}] must be finite with shape ({F}, {w}), got {a.shape}")
             x[n] = np.ascontiguousarray(a)
+        x["betas"] = self._betas(betas, F)
 
         t0 = time.perf_counter()
         pos, quat, scale = self._canon_free
@@ -174,14 +228,31 @@ class Avatar:
         t1 = time.perf_counter()
         feeds = dict(self.feeds, **x, free_positions=np.ascontiguousarray(free_pos, np.float32),
                      free_rotations=np.ascontiguousarray(free_quat, np.float32))
-        fp, fq, bp, bq, joints = self.sessions["skinning"].run(None, feeds)
+        fp, fq, bp, bq, joints, body = self.sessions["skinning"].run(None, feeds)
         t2 = time.perf_counter()
         self.timings["deformation"] += t1 - t0
         self.timings["skinning"] += t2 - t1
         bscale = np.broadcast_to(self._bound_scales, (F,) + self._bound_scales.shape)
         return PosedGaussians(means=np.concatenate([fp, bp], 1), quats=np.concatenate([fq, bq], 1),
                               scales=np.concatenate([free_scale, bscale], 1), opacities=self.opacities,
-                              colors=self.colors, sh_degree=self.asset.sh_degree, joints=joints)
+                              colors=self.colors, sh_degree=self.asset.sh_degree, joints=joints,
+                              body_vertices=None if self.body_faces is None else body)
+
+    def _betas(self, betas, F: int) -> np.ndarray:
+        """``betas`` as the graph's (F, width) input, zero-padded; ValueError naming the problem."""
+        width = self.feeds["part_shapedirs"].shape[0]
+        out = np.zeros((F, width), np.float32)
+        if betas is None:
+            return out
+        b = np.asarray(betas, np.float32)
+        b = np.broadcast_to(b, (F,) + b.shape) if b.ndim == 1 else b
+        if b.ndim != 2 or b.shape[0] != F or not np.isfinite(b).all():
+            raise ValueError(f"Avatar.pose: betas must be finite, (B,) or ({F}, B), got shape {np.shape(betas)}")
+        if b.shape[1] > self.num_shapes:
+            raise ValueError(f"Avatar.pose: {b.shape[1]} betas given, the avatar carries {self.num_shapes} "
+                             "shape blend shapes; pass at most that many")
+        out[:, :b.shape[1]] = b
+        return out
 
     def render(self, posed: PosedGaussians, frame: int, camera: Camera, background=(1.0, 1.0, 1.0),
                image: np.ndarray | None = None) -> np.ndarray:

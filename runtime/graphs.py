@@ -1,13 +1,19 @@
-"""The interface of an avatar's two ONNX graphs: their input and output names, in order.
+"""The interface of an avatar's ONNX graphs: the registry of graph names and interface versions,
+and each graph's input and output names, in order.
 
-``dwg.export.skinning`` exports graphs with exactly these names and ``dwg.runtime.avatar.Avatar``
-refuses a package whose graphs take others, so a player and an exporter of the same dwg agree.
+The asset lists its graphs with the interface version each implements (``dwg.usd.GraphRecord``);
+``GRAPH_INTERFACES`` says which versions this dwg reads and ``check_graphs`` refuses any other
+(older, newer, unknown or missing) with one line. ``dwg.export.skinning`` exports graphs with exactly
+these names and ``dwg.runtime.avatar.Avatar`` also refuses a graph whose inputs differ, so a player
+and an exporter of the same dwg agree. Bump a graph's version with every change of its inputs,
+outputs or their meaning.
 The graphs hold no per-avatar array: the static inputs are derived from the asset's arrays at
 load time (``dwg.runtime.avatar.static_feeds``) and fed on every call.
 
 - ``skinning`` (``SKINNING_INPUTS`` -> ``SKINNING_OUTPUTS``): per-frame SMPL-X parameters (F, n),
-  the deformed free Gaussians (F, N, 3) / (F, N, 4), then ``STATIC_INPUTS``; it returns the posed
-  free and mesh-bound Gaussians and the 144 SMPL-X output joints (F, 144, 3).
+  shape coefficients ``betas`` (F, S) added to the avatar's own shape, the deformed free Gaussians
+  (F, N, 3) / (F, N, 4), then ``STATIC_INPUTS``; it returns the posed free and mesh-bound
+  Gaussians, the 144 SMPL-X output joints (F, 144, 3) and the posed template body vertices (F, Vb, 3).
 - ``nrdeform`` (``NRDEFORM_INPUTS`` -> ``NRDEFORM_OUTPUTS``): canonical free positions (N, 3) and
   ``body_pose`` (F, 63) -> per-frame position, scale and rotation offsets of the free Gaussians.
 """
@@ -21,13 +27,39 @@ PARAM_SIZES = (
     ("left_hand_pose", 45), ("right_hand_pose", 45),
 )
 PARAM_INPUTS = tuple(n for n, _ in PARAM_SIZES) + ("expression", "transl")
-STATIC_INPUTS = ("free_weights", "rest_joints", "bind_inverse", "keypoints", "keypoint_weights", "part_points",
-                 "part_weights", "part_exprdirs", "bound_triangles", "bound_triangle_index", "bound_barycentrics",
-                 "bound_local_rotations")
-SKINNING_INPUTS = PARAM_INPUTS + ("free_positions", "free_rotations") + STATIC_INPUTS
+STATIC_INPUTS = ("free_weights", "free_binding_vertices", "free_binding_barycentrics", "rest_joints",
+                 "joint_shapedirs", "bind_inverse", "keypoints", "keypoint_weights", "part_points", "part_weights",
+                 "part_exprdirs", "part_shapedirs", "part_posedirs", "part_posedir_index", "bound_triangles",
+                 "bound_triangle_index", "bound_barycentrics", "bound_local_rotations", "body_points", "body_weights",
+                 "body_exprdirs", "body_shapedirs", "body_posedirs", "body_posedir_index")
+SKINNING_INPUTS = PARAM_INPUTS + ("betas", "free_positions", "free_rotations") + STATIC_INPUTS
 SKINNING_OUTPUTS = ("posed_free_positions", "posed_free_rotations", "posed_bound_positions",
-                    "posed_bound_rotations", "joints")
+                    "posed_bound_rotations", "joints", "posed_body_vertices")
 NRDEFORM_INPUTS = ("positions", "body_pose")
 NRDEFORM_OUTPUTS = ("position_offsets", "scale_offsets", "rotation_offsets")
-# Inputs each graph must take, by the name the package stores it under (dwg.usd.GRAPH_NAMES).
+# Inputs each graph must take, by the name the package stores it under (/Avatar/Graphs/<name>).
 GRAPH_INPUTS = {"skinning": SKINNING_INPUTS, "nrdeform": NRDEFORM_INPUTS}
+# The registry: graph name -> the interface version this dwg reads (and its exporter writes).
+GRAPH_INTERFACES = {"skinning": 2, "nrdeform": 1}
+# Graphs every avatar carries; the others in GRAPH_INTERFACES are optional.
+REQUIRED_GRAPHS = ("skinning", "nrdeform")
+
+
+def check_graphs(graphs: dict, path: str = "<avatar>") -> None:
+    """Refuse, with one AssetError line, an asset whose graphs (name -> dwg.usd.GraphRecord) miss a
+    required name, carry a name this dwg does not know, or implement another interface version."""
+    from dwg.usd import AssetError
+
+    fix = "re-export the avatar with this dwg (or play it with the dwg that wrote it)"
+    for name in REQUIRED_GRAPHS:
+        if name not in graphs:
+            raise AssetError.at(path, f"Graphs/{name}", "the asset carries no such graph", fix)
+    for name, g in graphs.items():
+        if name not in GRAPH_INTERFACES:
+            raise AssetError.at(path, f"Graphs/{name}", f"graph {name!r} is unknown to this dwg "
+                                f"(it reads {', '.join(sorted(GRAPH_INTERFACES))})", fix)
+        want = GRAPH_INTERFACES[name]
+        if g.interface_version != want:
+            age = "older" if g.interface_version < want else "newer"
+            raise AssetError.at(path, f"Graphs/{name}.dwg:interfaceVersion", f"interface version "
+                                f"{g.interface_version} is {age} than the version {want} this dwg reads", fix)

@@ -61,10 +61,12 @@ def test_onnx_matches_torch(exported):
     asset, path = exported
     avatar = Avatar.load(path)
     params = random_params()
-    posed = avatar.pose(params)
+    betas = np.random.default_rng(5).normal(size=(4, 10)).astype(np.float32)
+    posed = avatar.pose(params, betas=betas)
     with torch.no_grad():
-        fp, fq, bp, bq, joints = (t.numpy() for t in Skinning()(*skinning_inputs(asset, params).values()))
+        fp, fq, bp, bq, joints, body = (t.numpy() for t in Skinning()(*skinning_inputs(asset, params, betas=betas).values()))
     N = asset.num_free
+    assert np.abs(posed.body_vertices - body).max() < 1e-5
     assert np.abs(posed.means[:, :N] - fp).max() < 1e-5
     assert np.abs(posed.means[:, N:] - bp).max() < 1e-5
     assert np.abs(posed.joints - joints).max() < 1e-5
@@ -121,8 +123,7 @@ def test_cli_writes_clean_usdz_and_ply(tmp_path):
     assert export_main(["-o", str(out), "--gaussians", "300", "--ply", str(ply), "--prompt", "a test"]) == 0
     asset = read_avatar(out)
     assert asset.prompt == "a test" and asset.num_free == 300
-    errors = validate_package(out)
-    assert errors and all(n == "UnsupportedFileExtensionInPackage" and ".onnx" in m for n, m in errors)
+    assert validate_package(out) == []
     blob = ply.read_bytes()
     head, body = blob.split(b"end_header\n", 1)
     props = [l.split()[-1].decode() for l in head.splitlines() if l.startswith(b"property")]

@@ -6,28 +6,15 @@ naming the file, the prim or attribute, and the fix. Imports numpy and pxr only.
 from __future__ import annotations
 
 import os
-import posixpath
 import zipfile
 
 import numpy as np
 
 from dwg.usd.errors import AssetError
 from dwg.usd.schema import (
-    FIX, FORMAT_VERSION, GRAPH_NAMES, ROOT_PATH, STAGE_NAME, AvatarAsset, BoundGaussians, FreeGaussians, PartMesh,
-    Skeleton, validate,
+    BODY_PART, FIX, FORMAT_VERSION, ROOT_PATH, STAGE_NAME, AvatarAsset, BoundGaussians, FreeGaussians, GraphRecord,
+    PartMesh, Skeleton, validate,
 )
-
-
-def _package_entry(path, fld, asset_path, names):
-    """Resolve an asset path inside the package; refuse anything that points outside it."""
-    p = asset_path.replace("\\", "/")
-    if (not p or p.startswith("/") or ":" in p or ".." in p.split("/")
-            or posixpath.normpath(p) != p):
-        raise AssetError.at(path, fld, f"asset path {asset_path!r} points outside the package",
-                            "only package-relative paths are allowed")
-    if p not in names:
-        raise AssetError.at(path, fld, f"asset path {asset_path!r} is not in the package", "re-export the avatar")
-    return p
 
 
 def _open_package(path) -> dict:
@@ -118,8 +105,8 @@ class _StageReader:
                 self.rows(jw.Get(), np.float32, k, f"{label}.primvars:skel:jointWeights"))
 
 
-def _read_header(r: _StageReader, rp, entries):
-    """The format version (checked), the stage metadata (checked) and the packed graphs."""
+def _read_header(r: _StageReader, rp):
+    """The format version (checked) and the stage metadata (checked)."""
     from pxr import UsdGeom
 
     version = r.get(rp, "dwg:formatVersion")
@@ -128,11 +115,20 @@ def _read_header(r: _StageReader, rp, entries):
                             f"(this dwg reads version {FORMAT_VERSION})", "re-export the avatar with this dwg")
     if UsdGeom.GetStageUpAxis(r.stage) != UsdGeom.Tokens.y or UsdGeom.GetStageMetersPerUnit(r.stage) != 1.0:
         raise AssetError.at(r.path, "stage metadata", "expected upAxis Y and metersPerUnit 1", FIX)
+    return version
+
+
+def _read_graphs(r: _StageReader) -> dict:
+    """/Avatar/Graphs/<name> -> {name: GraphRecord}: the uchar[] bytes and the interface version."""
     graphs = {}
-    for name in GRAPH_NAMES:
-        ap = r.get(rp, f"dwg:graphs:{name}")
-        graphs[name] = entries[_package_entry(r.path, f"dwg:graphs:{name}", ap.path, entries)]
-    return version, graphs
+    for gp in r.prim(f"{ROOT_PATH}/Graphs", "Graphs").GetChildren():
+        label = f"Graphs/{gp.GetName()}"
+        blob = r.get(gp, "dwg:onnx", f"{label}.dwg:onnx")
+        version = r.get(gp, "dwg:interfaceVersion", f"{label}.dwg:interfaceVersion")
+        if not isinstance(version, int):
+            raise AssetError.at(r.path, f"{label}.dwg:interfaceVersion", f"expected an int, got {version!r}", FIX)
+        graphs[gp.GetName()] = GraphRecord(r.array(blob, np.uint8, f"{label}.dwg:onnx").tobytes(), version)
+    return graphs
 
 
 def _read_joints(r: _StageReader):
@@ -174,8 +170,9 @@ def _read_gaussians(r: _StageReader, pr, label):
     return pos, q, sc, op, sh.reshape(pos.shape[0], C, 3), deg
 
 
-def _read_part(r: _StageReader, child, expr_names) -> PartMesh:
-    """One Parts/<name> mesh with its skin weights and its (sparse) expression blend shapes, densified."""
+def _read_part(r: _StageReader, child, expr_names, shape_names, J) -> PartMesh:
+    """One Parts/<name> mesh with its skin weights, its (sparse) expression and shape blend shapes
+    densified, and its pose correctives."""
     from pxr import UsdGeom, UsdSkel
 
     label = f"Parts/{child.GetName()}"
@@ -192,13 +189,15 @@ def _read_part(r: _StageReader, child, expr_names) -> PartMesh:
     mb = UsdSkel.BindingAPI(child)
     pidx, pw = r.skin(mb, label)
     offsets = np.zeros((len(expr_names), pts.shape[0], 3), np.float32)
+    shape_offsets = np.zeros((len(shape_names), pts.shape[0], 3), np.float32)
     shapes = list(mb.GetBlendShapesAttr().Get() or [])
     targets = mb.GetBlendShapeTargetsRel().GetTargets() if shapes else []
     if len(shapes) != len(targets):
         raise AssetError.at(r.path, f"{label}.skel:blendShapes", "names and targets differ in count", FIX)
     for nm, tp in zip(shapes, targets):
-        if nm not in expr_names:
-            raise AssetError.at(r.path, f"{label}.skel:blendShapes", f"{nm!r} is not in dwg:expressionNames", FIX)
+        if nm not in expr_names and nm not in shape_names:
+            raise AssetError.at(r.path, f"{label}.skel:blendShapes",
+                                f"{nm!r} is in neither dwg:expressionNames nor dwg:shapeNames", FIX)
         bs = UsdSkel.BlendShape(r.stage.GetPrimAtPath(tp))
         if not bs:
             raise AssetError.at(r.path, f"{label}.skel:blendShapeTargets", f"{tp} is not a BlendShape", FIX)
@@ -206,8 +205,38 @@ def _read_part(r: _StageReader, child, expr_names) -> PartMesh:
         ids = r.array(bs.GetPointIndicesAttr().Get(), np.int64, f"{tp}.pointIndices").ravel()
         if ids.shape[0] != off.shape[0] or (ids.size and (ids.min() < 0 or ids.max() >= pts.shape[0])):
             raise AssetError.at(r.path, f"{tp}.pointIndices", "indices do not match the offsets or the mesh", FIX)
-        offsets[expr_names.index(nm), ids] = off
-    return PartMesh(child.GetName(), pts, faces, pidx, pw, offsets)
+        if nm in expr_names:
+            offsets[expr_names.index(nm), ids] = off
+        else:
+            shape_offsets[shape_names.index(nm), ids] = off
+    cidx, corr = _read_correctives(r, child, label, J)
+    return PartMesh(child.GetName(), pts, faces, pidx, pw, offsets, shape_offsets, cidx, corr)
+
+
+def _read_correctives(r: _StageReader, prim, label, J):
+    """A part's sparse pose correctives: vertex ids (n,) and their blend shapes (n, 3, 9 (J - 1))."""
+    ids = r.get(prim, "dwg:poseCorrectiveIndices", required=False)
+    if ids is None:
+        return np.zeros(0, np.int32), np.zeros((0, 3, 0), np.float32)
+    ids = r.array(ids, np.int32, f"{label}.dwg:poseCorrectiveIndices").ravel()
+    fld = f"{label}.dwg:poseCorrectives"
+    corr = r.array(r.get(prim, "dwg:poseCorrectives", fld), np.float32, fld).ravel()
+    width = 3 * 9 * (J - 1)
+    if J < 2 or corr.size != ids.size * width:
+        raise AssetError.at(r.path, fld, f"expected {ids.size} x 3 x {9 * (J - 1)} values, got {corr.size}", FIX)
+    return ids, corr.reshape(ids.size, 3, 9 * (J - 1))
+
+
+def _read_body_binding(r: _StageReader, fp, parts):
+    """The free Gaussians' binding points on the Body part (empty arrays when there is no Body)."""
+    if not any(p.name == BODY_PART for p in parts):
+        return np.zeros(0, np.int32), np.zeros((0, 3), np.float32)
+    tri = r.array(r.get(fp, "dwg:bodyTriangles", "FreeGaussians.dwg:bodyTriangles"), np.int32,
+                  "FreeGaussians.dwg:bodyTriangles").ravel()
+    return tri, r.attr_rows(fp, "dwg:bodyBarycentrics", "FreeGaussians", np.float32, 3)
+
+
+
 
 
 def read_avatar(path) -> AvatarAsset:
@@ -215,10 +244,11 @@ def read_avatar(path) -> AvatarAsset:
     from pxr import UsdSkel
 
     path = os.fspath(path)
-    entries = _open_package(path)
+    _open_package(path)
     r = _StageReader(path, _open_stage(path))
     rp = r.prim(ROOT_PATH, "/Avatar")
-    version, graphs = _read_header(r, rp, entries)
+    version = _read_header(r, rp)
+    graphs = _read_graphs(r)
 
     joint_names, parents, bind_t, sp = _read_joints(r)
     rest_joints = r.attr_rows(sp, "dwg:restJoints", "Skeleton", np.float32, 3)
@@ -229,10 +259,16 @@ def read_avatar(path) -> AvatarAsset:
     K = fidx.shape[1]  # the keypoints share the free Gaussians' influence count
     kp_idx = r.attr_rows(sp, "dwg:keypointJointIndices", "Skeleton", np.int32, K)
     kp_w = r.attr_rows(sp, "dwg:keypointJointWeights", "Skeleton", np.float32, K)
-    skeleton = Skeleton(joint_names, parents, rest_joints, bind_t, keypoints, kp_idx, kp_w)
+    shape_names = tuple(r.get(rp, "dwg:shapeNames", required=False) or ())
+    jsd = r.array(r.get(sp, "dwg:jointShapeDirs", "Skeleton.dwg:jointShapeDirs"), np.float32,
+                  "Skeleton.dwg:jointShapeDirs").ravel()
+    if jsd.size != len(joint_names) * 3 * len(shape_names):
+        raise AssetError.at(path, "Skeleton.dwg:jointShapeDirs",
+                            f"expected {len(joint_names)} x 3 x {len(shape_names)} values, got {jsd.size}", FIX)
+    skeleton = Skeleton(joint_names, parents, rest_joints, bind_t, keypoints, kp_idx, kp_w,
+                        jsd.reshape(len(joint_names), 3, len(shape_names)))
 
-    *gaussians, deg = _read_gaussians(r, fp, "FreeGaussians")
-    free = FreeGaussians(*gaussians, fidx, fw)
+    *free_gaussians, deg = _read_gaussians(r, fp, "FreeGaussians")
     bpr = r.prim(f"{ROOT_PATH}/BoundGaussians", "BoundGaussians")
     *gaussians, bdeg = _read_gaussians(r, bpr, "BoundGaussians")
     if bdeg != deg:
@@ -242,8 +278,9 @@ def read_avatar(path) -> AvatarAsset:
     bound = BoundGaussians(*gaussians, btri, bbar)
 
     expr_names = tuple(r.get(rp, "dwg:expressionNames") or ())
-    parts = tuple(_read_part(r, child, expr_names)
+    parts = tuple(_read_part(r, child, expr_names, shape_names, len(joint_names))
                   for child in r.prim(f"{ROOT_PATH}/Parts", "Parts").GetChildren())
+    free = FreeGaussians(*free_gaussians, fidx, fw, *_read_body_binding(r, fp, parts))
 
     def optional(name):
         return r.get(rp, name, required=False)
@@ -253,6 +290,7 @@ def read_avatar(path) -> AvatarAsset:
         sh_degree=deg, prompt=str(optional("dwg:prompt") or ""), body_model=str(optional("dwg:bodyModel") or ""),
         body_model_is_free=bool(optional("dwg:bodyModelIsFree")), body_source=str(optional("dwg:bodySource") or ""),
         betas=r.array(optional("dwg:betas") or [], np.float32, "dwg:betas").ravel(), format_version=version,
+        shape_names=shape_names,
     )
     validate(asset, path)
     return asset

@@ -1,25 +1,35 @@
 """The avatar asset schema: one ``.usdz`` package holding a whole animatable Gaussian avatar.
 
-Layout of the package (format version 1)::
+Layout of the package (format version 2): one entry, the stage; the graphs live inside it, so
+usd-core's validators find nothing to report (a usdz may hold only USD and media files)::
 
     avatar.usdc                      the stage (metersPerUnit 1, upAxis Y, defaultPrim /Avatar)
-    graphs/skinning.onnx             LBS + mesh-bound posing, a pure function of its inputs
-    graphs/nrdeform.onnx             non-rigid deformation (identity until Stage II)
 
     /Avatar                          SkelRoot; dwg:formatVersion, dwg:prompt, dwg:bodyModel,
                                      dwg:bodyModelIsFree, dwg:bodySource, dwg:betas,
-                                     dwg:graphs:skinning / dwg:graphs:nrdeform (asset paths)
+                                     dwg:expressionNames, dwg:shapeNames
+      Graphs/<name>                  Scope per ONNX graph: dwg:onnx (uchar[], the graph's bytes) and
+                                     dwg:interfaceVersion (int); which names and versions a player
+                                     reads is the runtime's business (dwg.runtime.graphs)
       Skeleton                       UsdSkel.Skeleton, 55 SMPL-X joints (joint paths follow the
                                      parents), restTransforms (local, zero pose), bindTransforms
                                      (world, canonical pose), dwg:keypoints* (the 89 non-kinematic
-                                     outputs of the 144 SMPL-X joints, with their skin weights)
+                                     outputs of the 144 SMPL-X joints, with their skin weights),
+                                     dwg:jointShapeDirs (J x 3 x S: how the rest joints move per
+                                     unit shape coefficient, the joint regressor times shapedirs)
       FreeGaussians                  UsdVol.ParticleField3DGaussianSplat + UsdSkel.BindingAPI:
-                                     primvars:skel:jointIndices / jointWeights, elementSize K
+                                     primvars:skel:jointIndices / jointWeights, elementSize K;
+                                     dwg:bodyTriangles / dwg:bodyBarycentrics: each Gaussian's
+                                     binding point on the Body mesh (shape editing moves it with it)
       BoundGaussians                 ParticleField3DGaussianSplat riding on the part meshes:
                                      dwg:triangles (index into the parts' triangles, concatenated
                                      in prim order) and dwg:barycentrics
       Parts/<name>                   UsdGeom.Mesh + UsdSkel.BindingAPI (exact per-vertex joint
-                                     weights) with expression BlendShape children
+                                     weights) with expression and shape BlendShape children (named
+                                     by dwg:expressionNames / dwg:shapeNames) and sparse pose
+                                     correctives (dwg:poseCorrectiveIndices, dwg:poseCorrectives)
+      Parts/Body                     the whole template body mesh (optional, last): posed by the
+                                     skinning graph like any part, for silhouettes and shape editing
 
 Conventions: all geometry is in the avatar's canonical (bind) space, metres, y up, facing +Z.
 Quaternions are wxyz in these dataclasses (USD's numpy view of quatf is xyzw; we swap on the way).
@@ -34,28 +44,47 @@ This module imports numpy only; dwg.usd.read and dwg.usd.write turn it into USD 
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from dwg.usd.errors import AssetError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 # Free Gaussians keep their K strongest joint influences, renormalised to sum to one.
 FREE_INFLUENCES = 8
 ROOT_PATH = "/Avatar"
 STAGE_NAME = "avatar.usdc"
-GRAPH_NAMES = ("skinning", "nrdeform")
+# The part holding the whole template body mesh (written last, so the other parts' triangle
+# indices do not depend on it).
+BODY_PART = "Body"
+# Graph names are prim names under /Avatar/Graphs.
+GRAPH_NAME_PATTERN = r"[A-Za-z_][A-Za-z0-9_]*\Z"
+
+
+@dataclass(frozen=True)
+class GraphRecord:
+    """One ONNX graph of the asset: its bytes and the version of the interface it implements
+    (input and output names and their meaning, declared per name by ``dwg.runtime.graphs``)."""
+
+    onnx: bytes
+    interface_version: int
 
 
 @dataclass
 class PartMesh:
-    """A template part (hand or face) that mesh-bound Gaussians ride on.
+    """A template part (hand, face, or the whole ``BODY_PART``) posed by the skinning graph.
 
     points: (V, 3) float32 canonical vertices (avatar's own shape applied).
     faces: (F, 3) int32 triangles.
     joint_indices, joint_weights: (V, Kp) int32 / float32, exact LBS weights (rows sum to 1).
     expression_offsets: (E, V, 3) float32 expression blend shapes (vertex offsets per unit).
+    shape_offsets: (S, V, 3) float32 shape blend shapes (the body model's shapedirs on these
+        vertices, per unit of the coefficients added to the avatar's own betas); None: S = 0.
+    corrective_vertices: (n,) int32 vertices that have pose correctives; None: none.
+    correctives: (n, 3, 9 (J - 1)) float32 their pose blend shapes (SMPL-X posedirs): offset =
+        correctives @ (R_j - I) of joints 1.., flattened row-major, added before skinning.
     """
 
     name: str
@@ -64,6 +93,18 @@ class PartMesh:
     joint_indices: np.ndarray
     joint_weights: np.ndarray
     expression_offsets: np.ndarray
+    shape_offsets: np.ndarray = None
+    corrective_vertices: np.ndarray = None
+    correctives: np.ndarray = None
+
+    def __post_init__(self):
+        V = self.points.shape[0] if isinstance(self.points, np.ndarray) and self.points.ndim == 2 else 0
+        if self.shape_offsets is None:
+            self.shape_offsets = np.zeros((0, V, 3), np.float32)
+        if self.corrective_vertices is None:
+            self.corrective_vertices = np.zeros(0, np.int32)
+        if self.correctives is None:
+            self.correctives = np.zeros((0, 3, 0), np.float32)
 
 
 @dataclass
@@ -86,6 +127,10 @@ class FreeGaussians(Gaussians):
 
     joint_indices: np.ndarray  # (N, K) int32
     joint_weights: np.ndarray  # (N, K) float32, rows sum to one
+    # Binding point on the Body part (shape editing gives each Gaussian its displacement):
+    # (N,) int32 triangle of the Body mesh and (N, 3) float32 barycentrics; empty without a Body.
+    body_triangles: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    body_barycentrics: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
 
 
 @dataclass
@@ -107,6 +152,12 @@ class Skeleton:
     keypoints: np.ndarray         # (P, 3) float32 canonical positions of the non-kinematic joints
     keypoint_joint_indices: np.ndarray  # (P, K) int32
     keypoint_joint_weights: np.ndarray  # (P, K) float32
+    # (J, 3, S) float32: rest joints move by joint_shapedirs @ shape coefficients (J_regressor @ shapedirs)
+    joint_shapedirs: np.ndarray = None
+
+    def __post_init__(self):
+        if self.joint_shapedirs is None:
+            self.joint_shapedirs = np.zeros((len(self.joint_names), 3, 0), np.float32)
 
 
 @dataclass
@@ -121,7 +172,7 @@ class AvatarAsset:
     bound: BoundGaussians
     parts: tuple                  # PartMesh, ...
     expression_names: tuple       # (E,) str
-    graphs: dict                  # name -> ONNX bytes, names GRAPH_NAMES
+    graphs: dict                  # name -> GraphRecord (names and versions: dwg.runtime.graphs)
     sh_degree: int = 0
     prompt: str = ""
     body_model: str = ""
@@ -129,6 +180,12 @@ class AvatarAsset:
     body_source: str = ""
     betas: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     format_version: int = FORMAT_VERSION
+    shape_names: tuple = ()       # (S,) str, the shape coefficients the parts' shape_offsets take
+
+    @property
+    def body(self):
+        """The ``BODY_PART`` mesh (the whole template body), or None when the asset has none."""
+        return next((p for p in self.parts if p.name == BODY_PART), None)
 
     @property
     def num_free(self) -> int:
@@ -139,9 +196,12 @@ class AvatarAsset:
         return len(self.bound)
 
     def part_triangles(self) -> tuple[np.ndarray, np.ndarray]:
-        """The parts concatenated: points (Vp, 3) and faces (Fp, 3) indexing them."""
+        """The parts that mesh-bound Gaussians ride on (all but the Body), concatenated: points (Vp, 3)
+        and faces (Fp, 3) indexing them."""
         pts, tris, off = [], [], 0
         for p in self.parts:
+            if p.name == BODY_PART:
+                continue
             pts.append(p.points)
             tris.append(p.faces + off)
             off += p.points.shape[0]
@@ -259,9 +319,54 @@ def validate(asset: AvatarAsset, path="<avatar>") -> None:
         canon = np.einsum("mk,mkc->mc", bound.barycentrics, pts[tris[bound.triangles]])
         if np.abs(canon - bound.positions).max() > 1e-4:
             raise AssetError.at(path, "BoundGaussians.positions", "do not lie at their barycentrics on the part meshes", FIX)
-    for name in GRAPH_NAMES:
-        g = asset.graphs.get(name) if isinstance(asset.graphs, dict) else None
-        if not isinstance(g, (bytes, bytearray)) or not g:
-            raise AssetError.at(path, f"dwg:graphs:{name}", "missing ONNX graph", FIX)
     if not isinstance(asset.betas, np.ndarray) or asset.betas.ndim != 1 or not np.isfinite(asset.betas).all():
         raise AssetError.at(path, "dwg:betas", "expected a finite 1-d array", FIX)
+    _validate_graphs(path, asset.graphs)
+    _validate_shape_and_body(path, asset)
+
+
+def _validate_graphs(path, graphs):
+    """Graph records: names usable as prim names, non-empty bytes, a positive interface version.
+    Which names a player needs, and in which versions, is checked by the runtime."""
+    if not isinstance(graphs, dict) or not graphs:
+        raise AssetError.at(path, "Graphs", "the asset carries no graphs", FIX)
+    for name, g in graphs.items():
+        if not isinstance(name, str) or not re.match(GRAPH_NAME_PATTERN, name):
+            raise AssetError.at(path, f"Graphs/{name}", "a graph name must be a prim name (letters, digits, _)", FIX)
+        if not isinstance(g, GraphRecord) or not isinstance(g.onnx, (bytes, bytearray)) or not g.onnx:
+            raise AssetError.at(path, f"Graphs/{name}.dwg:onnx", "missing ONNX graph bytes", FIX)
+        v = g.interface_version
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise AssetError.at(path, f"Graphs/{name}.dwg:interfaceVersion", f"must be a positive int, got {v!r}", FIX)
+
+
+def _validate_shape_and_body(path, asset: AvatarAsset):
+    """Shape blend shapes (S of them), pose correctives, the Body part and the free Gaussians' binding."""
+    names = asset.shape_names
+    if not isinstance(names, tuple) or not all(isinstance(n, str) and n for n in names) or len(set(names)) < len(names):
+        raise AssetError.at(path, "dwg:shapeNames", "expected distinct non-empty names", FIX)
+    if set(names) & set(asset.expression_names):
+        raise AssetError.at(path, "dwg:shapeNames", "shape and expression names must differ", FIX)
+    S, J = len(names), len(asset.skeleton.joint_names)
+    _array(path, "Skeleton.dwg:jointShapeDirs", asset.skeleton.joint_shapedirs, (J, 3, S), "f")
+    for p in asset.parts:
+        f = f"Parts/{p.name}"
+        V = p.points.shape[0]
+        _array(path, f"{f}.shape blend shapes", p.shape_offsets, (S, V, 3), "f")
+        idx = _array(path, f"{f}.dwg:poseCorrectiveIndices", p.corrective_vertices, (None,), "iu")
+        n = idx.shape[0]
+        _array(path, f"{f}.dwg:poseCorrectives", p.correctives, (n, 3, 9 * (J - 1) if n else None), "f")
+        if n and (idx.min() < 0 or idx.max() >= V or np.unique(idx).size != n):
+            raise AssetError.at(path, f"{f}.dwg:poseCorrectiveIndices", f"must be distinct vertices in 0..{V - 1}", FIX)
+    body, free = asset.body, asset.free
+    N = asset.num_free
+    if body is not None and asset.parts[-1] is not body:
+        raise AssetError.at(path, f"Parts/{BODY_PART}", "the body mesh must be the last part", FIX)
+    M = N if body is not None else 0
+    tri = _array(path, "FreeGaussians.dwg:bodyTriangles", free.body_triangles, (M,), "iu")
+    bary = _array(path, "FreeGaussians.dwg:bodyBarycentrics", free.body_barycentrics, (M, 3), "f")
+    if M and (tri.min() < 0 or tri.max() >= body.faces.shape[0]):
+        raise AssetError.at(path, "FreeGaussians.dwg:bodyTriangles",
+                            f"triangle index outside 0..{body.faces.shape[0] - 1} of Parts/{BODY_PART}", FIX)
+    if M and np.abs(bary.sum(1) - 1).max() > 1e-3:
+        raise AssetError.at(path, "FreeGaussians.dwg:bodyBarycentrics", "rows must sum to 1", FIX)

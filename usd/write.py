@@ -11,7 +11,7 @@ import numpy as np
 
 from dwg.usd.errors import AssetError
 from dwg.usd.files import atomic_output, check_output
-from dwg.usd.schema import GRAPH_NAMES, ROOT_PATH, STAGE_NAME, AvatarAsset, Gaussians, PartMesh, Skeleton, validate
+from dwg.usd.schema import ROOT_PATH, STAGE_NAME, AvatarAsset, Gaussians, PartMesh, Skeleton, validate
 
 
 def _joint_paths(names, parents):
@@ -46,7 +46,7 @@ def _bind_skin(prim, skel_path, joint_indices, joint_weights):
     return binding
 
 
-def _write_root(stage, asset: AvatarAsset, graph_paths: dict):
+def _write_root(stage, asset: AvatarAsset):
     from pxr import Sdf, UsdGeom, UsdSkel, Vt
 
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
@@ -62,9 +62,19 @@ def _write_root(stage, asset: AvatarAsset, graph_paths: dict):
     _attr(rp, "dwg:bodySource", T.String, str(asset.body_source))
     _attr(rp, "dwg:betas", T.FloatArray, Vt.FloatArray.FromNumpy(np.asarray(asset.betas, np.float32)))
     _attr(rp, "dwg:freeInfluences", T.Int, int(asset.free.joint_indices.shape[1]))
-    for name, p in graph_paths.items():
-        _attr(rp, f"dwg:graphs:{name}", T.Asset, Sdf.AssetPath(p))
     return rp
+
+
+def _write_graphs(stage, graphs: dict):
+    """/Avatar/Graphs/<name>: each graph's bytes as a uchar[] attribute and its interface version."""
+    from pxr import Sdf, UsdGeom, Vt
+
+    T = Sdf.ValueTypeNames
+    UsdGeom.Scope.Define(stage, f"{ROOT_PATH}/Graphs")
+    for name, g in graphs.items():
+        gp = UsdGeom.Scope.Define(stage, f"{ROOT_PATH}/Graphs/{name}").GetPrim()
+        _attr(gp, "dwg:onnx", T.UCharArray, Vt.UCharArray.FromNumpy(np.frombuffer(bytes(g.onnx), np.uint8)))
+        _attr(gp, "dwg:interfaceVersion", T.Int, int(g.interface_version))
 
 
 def _write_skeleton(stage, sk: Skeleton):
@@ -87,6 +97,8 @@ def _write_skeleton(stage, sk: Skeleton):
           Vt.IntArray.FromNumpy(sk.keypoint_joint_indices.astype(np.int32).ravel()))
     _attr(sp, "dwg:keypointJointWeights", T.FloatArray,
           Vt.FloatArray.FromNumpy(sk.keypoint_joint_weights.astype(np.float32).ravel()))
+    _attr(sp, "dwg:jointShapeDirs", T.FloatArray,
+          Vt.FloatArray.FromNumpy(np.ascontiguousarray(sk.joint_shapedirs, np.float32).ravel()))
     return skel.GetPath()
 
 
@@ -110,9 +122,9 @@ def _write_gaussians(stage, path, g: Gaussians, sh_degree: int):
     return pf.GetPrim()
 
 
-def _write_part(stage, part: PartMesh, expression_names, skel_path):
-    """One Parts/<name> mesh with its skin and the blend shapes that move it."""
-    from pxr import UsdGeom, UsdSkel, Vt
+def _write_part(stage, part: PartMesh, expression_names, shape_names, skel_path):
+    """One Parts/<name> mesh with its skin, the blend shapes that move it and its pose correctives."""
+    from pxr import Sdf, UsdGeom, UsdSkel, Vt
 
     mesh = UsdGeom.Mesh.Define(stage, f"{ROOT_PATH}/Parts/{part.name}")
     mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(part.points.astype(np.float32)))
@@ -122,8 +134,9 @@ def _write_part(stage, part: PartMesh, expression_names, skel_path):
     mb = _bind_skin(mesh.GetPrim(), skel_path, part.joint_indices, part.joint_weights)
     # Only shapes that move this part are authored; the rest are zero by construction.
     used, targets = [], []
-    for e, nm in enumerate(expression_names):
-        off = part.expression_offsets[e]
+    shapes = [(nm, part.expression_offsets[e]) for e, nm in enumerate(expression_names)]
+    shapes += [(nm, part.shape_offsets[s]) for s, nm in enumerate(shape_names)]
+    for nm, off in shapes:
         nz = np.flatnonzero(np.any(off != 0, axis=1)).astype(np.int32)
         if nz.size == 0:
             continue
@@ -135,14 +148,22 @@ def _write_part(stage, part: PartMesh, expression_names, skel_path):
     if used:
         mb.CreateBlendShapesAttr(used)
         mb.CreateBlendShapeTargetsRel().SetTargets(targets)
+    if part.corrective_vertices.size:
+        T = Sdf.ValueTypeNames
+        mp = mesh.GetPrim()
+        _attr(mp, "dwg:poseCorrectiveIndices", T.IntArray,
+              Vt.IntArray.FromNumpy(part.corrective_vertices.astype(np.int32)))
+        _attr(mp, "dwg:poseCorrectives", T.FloatArray,
+              Vt.FloatArray.FromNumpy(np.ascontiguousarray(part.correctives, np.float32).ravel()))
 
 
-def _build_stage(asset: AvatarAsset, layer_path: str, graph_paths: dict):
+def _build_stage(asset: AvatarAsset, layer_path: str):
     from pxr import Sdf, Usd, UsdGeom, Vt
 
     T = Sdf.ValueTypeNames
     stage = Usd.Stage.CreateNew(layer_path)
-    rp = _write_root(stage, asset, graph_paths)
+    rp = _write_root(stage, asset)
+    _write_graphs(stage, asset.graphs)
     skel_path = _write_skeleton(stage, asset.skeleton)
     free = _write_gaussians(stage, f"{ROOT_PATH}/FreeGaussians", asset.free, asset.sh_degree)
     _bind_skin(free, skel_path, asset.free.joint_indices, asset.free.joint_weights)
@@ -150,12 +171,17 @@ def _build_stage(asset: AvatarAsset, layer_path: str, graph_paths: dict):
     _attr(bound, "dwg:triangles", T.IntArray, Vt.IntArray.FromNumpy(asset.bound.triangles.astype(np.int32)))
     _attr(bound, "dwg:barycentrics", T.Float3Array,
           Vt.Vec3fArray.FromNumpy(asset.bound.barycentrics.astype(np.float32)))
+    if asset.body is not None:
+        _attr(free, "dwg:bodyTriangles", T.IntArray, Vt.IntArray.FromNumpy(asset.free.body_triangles.astype(np.int32)))
+        _attr(free, "dwg:bodyBarycentrics", T.Float3Array,
+              Vt.Vec3fArray.FromNumpy(asset.free.body_barycentrics.astype(np.float32)))
     UsdGeom.Scope.Define(stage, f"{ROOT_PATH}/Parts")
-    names = list(asset.expression_names)
+    names, shape_names = list(asset.expression_names), list(asset.shape_names)
     for part in asset.parts:
-        _write_part(stage, part, names, skel_path)
-    # The full expression list, in the order the skinning graph takes coefficients.
+        _write_part(stage, part, names, shape_names, skel_path)
+    # The full expression and shape lists, in the order the skinning graph takes coefficients.
     _attr(rp, "dwg:expressionNames", T.TokenArray, names)
+    _attr(rp, "dwg:shapeNames", T.TokenArray, shape_names)
     stage.GetRootLayer().Save()
 
 
@@ -169,17 +195,8 @@ def write_avatar(asset: AvatarAsset, path, *, inputs=()) -> None:
     validate(asset, path)
     check_output(path, inputs=inputs, error=AssetError)
     with tempfile.TemporaryDirectory(prefix="dwg-usd-") as tmp:
-        graph_paths = {}
-        for name in GRAPH_NAMES:
-            rel = f"graphs/{name}.onnx"
-            os.makedirs(os.path.join(tmp, "graphs"), exist_ok=True)
-            with open(os.path.join(tmp, rel), "wb") as f:
-                f.write(bytes(asset.graphs[name]))
-            graph_paths[name] = rel
-        _build_stage(asset, os.path.join(tmp, STAGE_NAME), graph_paths)
+        _build_stage(asset, os.path.join(tmp, STAGE_NAME))
         with atomic_output(path, inputs=inputs, suffix=".usdz", error=AssetError) as tmp_out:
             w = Sdf.ZipFileWriter.CreateNew(tmp_out)
-            w.AddFile(os.path.join(tmp, STAGE_NAME), STAGE_NAME)  # the first entry is the root layer
-            for rel in graph_paths.values():
-                w.AddFile(os.path.join(tmp, rel), rel)
+            w.AddFile(os.path.join(tmp, STAGE_NAME), STAGE_NAME)  # the only entry: graphs live in the stage
             w.Save()

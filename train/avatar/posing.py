@@ -3,14 +3,26 @@ Gaussians bound to triangles, and the two graph modules the exporter freezes (``
 ``IdentityDeform``). Stage II trains through the very same functions, so what is exported is what was
 trained.
 
-``Skinning`` (inputs ``dwg.runtime.avatar.SKINNING_INPUTS``, outputs ``SKINNING_OUTPUTS``):
-F frames of SMPL-X parameters -> posed free Gaussians, posed mesh-bound Gaussians, 144 joints.
+``Skinning`` (inputs ``dwg.runtime.graphs.SKINNING_INPUTS``, outputs ``SKINNING_OUTPUTS``, interface
+version ``GRAPH_INTERFACES["skinning"]``): F frames of SMPL-X parameters and shape coefficients -> posed free
+Gaussians, posed mesh-bound Gaussians, 144 joints, posed template body vertices.
+
+- Shape (``betas``, S coefficients added to the avatar's own shape): the rest joints move by
+  J_regressor @ shapedirs (``joint_shapedirs`` (J, 3, S)), the bind transforms with them; part and
+  body vertices get their shape blend shapes; a free Gaussian gets the shape displacement of its
+  binding point on the body mesh (barycentric blend of the body's displaced vertices), so clothing
+  follows a wider or taller body.
+- Pose correctives (SMPL-X posedirs) on the part and body vertices: offset = posedirs @ (R_j - I)
+  of joints 1.., before skinning; stored sparsely (only vertices that have any, gathered).
 
 - Forward kinematics from the zero-pose joints (SMPL-X axis-angle, parents baked in the graph);
   the skinning transform of joint j is S_j = G_j B_j^-1 with G_j the posed joint-to-world
   transform and B_j the bind (canonical) one, so canonical points map straight to posed space.
   ``transl`` is added last.
-- Free Gaussians: linear blend skinning with dense weights W (N, 55). The orientation is rotated by
+- Free Gaussians: linear blend skinning with weights W (N, 55), one matrix product with the
+  flattened skinning transforms (measured faster in onnxruntime than gathering the top-K: see
+  benchmarks/skinning.py), positions and quaternions from elementwise products (onnxruntime runs
+  (N, 3, 3) batched products one tiny matrix at a time). The orientation is rotated by
   the blended linear part L, turned into the nearest-rotation quaternion by Shepperd's construction
   on L (the branch with the largest diagonal term) and normalised; exact when L is a rotation, a
   close and continuous stand-in for the polar factor where weights mix joints.
@@ -24,9 +36,11 @@ NRDeform of an avatar that Stage II has not trained.
 Precision: the frames of millimetre triangles (fingers, lips) are computed from differences of
 vertices a metre from the origin, which float32 resolves to ~1e-4 in rotation. Forward
 kinematics, the part meshes and the triangle frames therefore run in float64
-(cheap: 55 joints, a few thousand vertices); the free Gaussians, the bulk of the work, in float32.
+(cheap: 55 joints, a few thousand vertices); the free Gaussians and the body mesh (no frames are
+taken from it), the bulk of the work, in float32.
 
-Shapes: F frames, N free Gaussians, M bound Gaussians, Vp part vertices, E expressions, P keypoints.
+Shapes: F frames, N free Gaussians, M bound Gaussians, Vp part vertices, Vb body vertices,
+E expressions, S shape coefficients, P keypoints, C = 9 (J - 1) pose-corrective features.
 """
 from __future__ import annotations
 
@@ -58,8 +72,13 @@ def quat_from_matrix(m: torch.Tensor) -> torch.Tensor:
         torch.stack([m02 - m20, m10 + m01, t[..., 2], m21 + m12], -1),
         torch.stack([m10 - m01, m02 + m20, m21 + m12, t[..., 3]], -1),
     ], -2)  # (..., 4 candidates, 4)
-    pick = (torch.argmax(t, dim=-1, keepdim=True) == torch.arange(4, device=m.device)).to(m.dtype)
-    q = (cands * pick[..., None]).sum(-2)
+    # The first largest t, as argmax picks it, chosen by comparisons (exact, fewer graph ops).
+    t0, t1, t2, t3 = t.unbind(-1)
+    use0 = ((t0 >= t1) & (t0 >= t2) & (t0 >= t3))[..., None]
+    use1 = ((t1 >= t2) & (t1 >= t3))[..., None]
+    use2 = (t2 >= t3)[..., None]
+    c0, c1, c2, c3 = cands.unbind(-2)
+    q = torch.where(use0, c0, torch.where(use1, c1, torch.where(use2, c2, c3)))
     return q / torch.sqrt((q * q).sum(-1, keepdim=True)).clamp(min=1e-20)
 
 
@@ -99,14 +118,16 @@ def kinematic_levels(parents) -> list:
 
 def forward_kinematics(rot: torch.Tensor, rest_joints: torch.Tensor, parents) -> torch.Tensor:
     """Posed joint-to-world transforms G (F, J, 4, 4) from local rotations (F, J, 3, 3) and zero-pose
-    joints (J, 3): G_j = G_parent [R_j | J_j - J_parent]. One batched product per tree depth (about
-    a dozen for SMPL-X) instead of one per joint, which keeps the ONNX graph small."""
+    joints (J, 3) or per frame (F, J, 3): G_j = G_parent [R_j | J_j - J_parent]. One batched product
+    per tree depth (about a dozen for SMPL-X) instead of one per joint, which keeps the ONNX graph small."""
     F, J = rot.shape[:2]
     dev = rot.device
     par = torch.as_tensor([max(int(p), 0) for p in parents], device=dev)
-    offset = rest_joints - rest_joints[par] * (torch.arange(J, device=dev) > 0).to(rest_joints.dtype)[:, None]
+    offset = rest_joints - rest_joints[..., par, :] * (torch.arange(J, device=dev) > 0).to(rest_joints.dtype)[:, None]
+    if offset.dim() == 2:
+        offset = offset[None]
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=rot.dtype, device=dev).expand(F, J, 1, 4)
-    local = torch.cat([torch.cat([rot, offset[None, :, :, None].expand(F, J, 3, 1)], 3), bottom], 2)
+    local = torch.cat([torch.cat([rot, offset[..., None].expand(F, J, 3, 1)], 3), bottom], 2)
     done, order = local[:, :1], [0]  # world transforms so far, in the order of `order`
     for ids, pids in kinematic_levels(parents):
         where = torch.as_tensor([order.index(p) for p in pids], device=dev)
@@ -132,6 +153,58 @@ def skin_gaussians(weights: torch.Tensor, S: torch.Tensor, positions: torch.Tens
     L = torch.einsum("nj,fjrc->fnrc", weights, S)  # (F, N, 3, 4)
     pos = (L[..., :3] @ positions[..., None])[..., 0] + L[..., 3] + transl
     return pos, quat_mul(quat_from_matrix(L[..., :3]), rotations)
+
+
+def pose_feature(rot: torch.Tensor) -> torch.Tensor:
+    """Local rotations (F, J, 3, 3) -> the pose-corrective feature (F, 9 (J - 1)): (R_j - I) of
+    joints 1.., flattened row-major, as SMPL-X's posedirs take it."""
+    eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
+    return (rot[:, 1:] - eye).reshape(rot.shape[0], -1)
+
+
+def shaped_skeleton(rest_joints: torch.Tensor, joint_shapedirs: torch.Tensor, bind_inverse: torch.Tensor,
+                    betas: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rest joints (J, 3), joint shape directions (J, 3, S), bind inverses (J, 4, 4), shape coefficients
+    (F, S) -> per-frame rest joints (F, J, 3) and bind inverses (F, J, 4, 4) of the reshaped body (the
+    bind transforms move with their joints: B' = [R | t + dJ], so B'^-1 = [R^T | -R^T t - R^T dJ])."""
+    dJ = torch.einsum("jcs,fs->fjc", joint_shapedirs, betas)
+    rest = rest_joints[None] + dJ
+    Rt = bind_inverse[None, :, :3, :3]
+    t = bind_inverse[None, :, :3, 3:] - Rt @ dJ[..., None]  # (F, J, 3, 1)
+    F = betas.shape[0]
+    top = torch.cat([Rt.expand(F, -1, -1, -1), t], 3)
+    return rest, torch.cat([top, bind_inverse[None, :, 3:].expand(F, -1, -1, -1)], 2)
+
+
+def blend_offsets(coeffs: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+    """Blend-shape coefficients (F, E) and offsets per unit (E, V, 3) -> vertex offsets (F, V, 3)."""
+    return torch.einsum("fe,evc->fvc", coeffs, dirs)
+
+
+def pose_correctives(feature: torch.Tensor, posedirs: torch.Tensor, posedir_index: torch.Tensor) -> torch.Tensor:
+    """Pose-corrective offsets (F, V, 3): feature (F, C) x posedirs (C, 3 (n + 1)) for the n vertices that
+    have any (block 0 is zero), gathered per vertex by posedir_index (V,) into 0..n."""
+    corr = (feature @ posedirs).reshape(feature.shape[0], -1, 3)
+    return torch.index_select(corr, 1, posedir_index)
+
+
+def blended_transforms(weights: torch.Tensor, S: torch.Tensor) -> torch.Tensor:
+    """Skin weights (N, J) and transforms S (F, J, 3, 4) -> blended transforms (F, N, 3, 4): one matrix
+    product of (N, J) with (F, J, 12)."""
+    F, J = S.shape[:2]
+    return torch.matmul(weights, S.reshape(F, J, 12)).reshape(F, -1, 3, 4)
+
+
+def transform_points(L: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Transforms (F, N, 3, 4) applied to points (F, N, 3) or (N, 3), elementwise (no tiny matrix products)."""
+    return (L[..., 0] * points[..., 0:1] + L[..., 1] * points[..., 1:2] + L[..., 2] * points[..., 2:3]
+            + L[..., 3])
+
+
+def barycentric_points(verts: torch.Tensor, corners: torch.Tensor, barycentrics: torch.Tensor) -> torch.Tensor:
+    """Points (F, M, 3) at barycentrics (M, 3) of corner vertex ids (M, 3) into verts (F, V, 3)."""
+    # Three gathers and multiply-adds: onnxruntime's ReduceSum over a middle axis is slow.
+    return sum(barycentrics[:, k:k + 1] * torch.index_select(verts, 1, corners[:, k]) for k in range(3))
 
 
 def triangle_gaussians(verts: torch.Tensor, triangles: torch.Tensor, triangle_index: torch.Tensor,
@@ -160,28 +233,44 @@ class Skinning(nn.Module):
         self.parents = [int(p) for p in parents]
 
     def forward(self, global_orient, body_pose, jaw_pose, leye_pose, reye_pose, left_hand_pose, right_hand_pose,
-                expression, transl, free_positions, free_rotations, free_weights, rest_joints, bind_inverse,
-                keypoints, keypoint_weights, part_points, part_weights, part_exprdirs, bound_triangles,
-                bound_triangle_index, bound_barycentrics, bound_local_rotations):
+                expression, transl, betas, free_positions, free_rotations, free_weights, free_binding_vertices,
+                free_binding_barycentrics, rest_joints, joint_shapedirs, bind_inverse, keypoints, keypoint_weights,
+                part_points, part_weights, part_exprdirs, part_shapedirs, part_posedirs, part_posedir_index,
+                bound_triangles, bound_triangle_index, bound_barycentrics, bound_local_rotations, body_points,
+                body_weights, body_exprdirs, body_shapedirs, body_posedirs, body_posedir_index):
         F = global_orient.shape[0]
         d = torch.float64  # kinematics and the part meshes in double: see the module docstring
         pose = torch.cat([global_orient, body_pose, jaw_pose, leye_pose, reye_pose, left_hand_pose,
                           right_hand_pose], 1).reshape(F, -1, 3)
-        G, S64 = skinning_transforms(pose, rest_joints, bind_inverse, self.parents)
+        rot = rodrigues(pose.to(d))
+        rest, bind_inv = shaped_skeleton(rest_joints.to(d), joint_shapedirs.to(d), bind_inverse.to(d), betas.to(d))
+        G = forward_kinematics(rot, rest, self.parents)
+        S64 = (G @ bind_inv)[:, :, :3, :]
         S = S64.to(torch.float32)
         t = transl[:, None, :]
-        free_pos, free_rot = skin_gaussians(free_weights, S, free_positions, free_rotations, t)
+        feature = pose_feature(rot).to(torch.float32)
 
-        Lk = torch.einsum("pj,fjrc->fprc", keypoint_weights, S)
-        kp = (Lk[..., :3] @ keypoints[:, :, None])[..., 0] + Lk[..., 3] + t
-        joints = torch.cat([G[:, :, :3, 3].to(torch.float32) + t, kp], 1)
+        # The body mesh (float32): its shape displacement also moves the free Gaussians bound to it.
+        shape_shift = blend_offsets(betas, body_shapedirs)
+        body = (body_points + shape_shift + blend_offsets(expression, body_exprdirs)
+                + pose_correctives(feature, body_posedirs, body_posedir_index))
+        body = transform_points(blended_transforms(body_weights, S), body) + t
 
-        verts = part_points.to(d) + torch.einsum("fe,evc->fvc", expression.to(d), part_exprdirs.to(d))
-        Lp = torch.einsum("vj,fjrc->fvrc", part_weights.to(d), S64)
-        verts = (Lp[..., :3] @ verts[..., None])[..., 0] + Lp[..., 3]  # (F, Vp, 3), transl added last
+        free = free_positions + barycentric_points(shape_shift, free_binding_vertices, free_binding_barycentrics)
+        L = blended_transforms(free_weights, S)
+        free_pos = transform_points(L, free) + t
+        free_rot = quat_mul(quat_from_matrix(L[..., :3]), free_rotations)
+
+        Lk = blended_transforms(keypoint_weights, S)
+        joints = torch.cat([G[:, :, :3, 3].to(torch.float32) + t, transform_points(Lk, keypoints) + t], 1)
+
+        offsets = (blend_offsets(expression, part_exprdirs) + blend_offsets(betas, part_shapedirs)
+                   + pose_correctives(feature, part_posedirs, part_posedir_index))
+        verts = part_points.to(d) + offsets.to(d)
+        verts = transform_points(blended_transforms(part_weights.to(d), S64), verts)  # (F, Vp, 3), transl last
         bound_pos, bound_rot = triangle_gaussians(verts, bound_triangles, bound_triangle_index, bound_barycentrics,
                                                   bound_local_rotations, t)
-        return free_pos, free_rot, bound_pos, bound_rot, joints
+        return free_pos, free_rot, bound_pos, bound_rot, joints, body
 
 
 class IdentityDeform(nn.Module):
