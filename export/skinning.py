@@ -92,8 +92,7 @@ def _example_inputs(frames=2, n=7, m=5, v=11, e=6, sh=4, p=13, vb=9, J=55):
     q = torch.randn(frames, n, 4, generator=g)
     w = torch.rand(n, J, generator=g)
     x.update(free_positions=torch.randn(frames, n, 3, generator=g), free_rotations=q / q.norm(dim=-1, keepdim=True),
-             free_weights=w / w.sum(1, keepdim=True), free_binding_vertices=torch.randint(0, vb, (n, 3), generator=g),
-             free_binding_barycentrics=torch.full((n, 3), 1 / 3), rest_joints=torch.randn(J, 3, generator=g),
+             free_weights=w / w.sum(1, keepdim=True), free_shapedirs=torch.randn(sh, n, 3, generator=g), rest_joints=torch.randn(J, 3, generator=g),
              joint_shapedirs=torch.randn(J, 3, sh, generator=g), bind_inverse=torch.eye(4).repeat(J, 1, 1),
              keypoints=torch.randn(p, 3, generator=g), keypoint_weights=torch.full((p, J), 1.0 / J),
              bound_triangles=torch.randint(0, v, (8, 3), generator=g),
@@ -120,8 +119,7 @@ def export_skinning(parents: tuple = tuple(int(p) for p in SMPLX_PARENTS)) -> by
     frame_only = {0: f}
     dyn = {name: frame_only for name in SKINNING_INPUTS[:8]}
     dyn.update(expression={0: f, 1: e}, transl=frame_only, betas={0: f, 1: sh}, free_positions={0: f, 1: n},
-               free_rotations={0: f, 1: n}, free_weights={0: n}, free_binding_vertices={0: n},
-               free_binding_barycentrics={0: n}, rest_joints=None, joint_shapedirs={2: sh}, bind_inverse=None,
+               free_rotations={0: f, 1: n}, free_weights={0: n}, free_shapedirs={0: sh, 1: n}, rest_joints=None, joint_shapedirs={2: sh}, bind_inverse=None,
                keypoints={0: p}, keypoint_weights={0: p}, bound_triangles={0: Dim("triangles", min=2)},
                bound_triangle_index={0: m}, bound_barycentrics={0: m}, bound_local_rotations={0: m})
     for prefix in ("part", "body"):

@@ -72,18 +72,19 @@ def static_feeds(asset: AvatarAsset) -> dict:
     if body is None:
         body = PartMesh("Body", np.zeros((3, 3), np.float32), np.array([[0, 1, 2]], np.int32),
                         np.zeros((3, 1), np.int32), np.ones((3, 1), np.float32), np.zeros((0, 3, 3), np.float32))
-        binding, bary = np.zeros((N, 3), np.int64), np.zeros((N, 3), np.float32)
-    else:
-        binding, bary = body.faces[asset.free.body_triangles].astype(np.int64), asset.free.body_barycentrics
     bodyf = _mesh_feeds([body], S, E, J)
+    if asset.body is None:
+        free_shapedirs = np.zeros((S, N, 3), np.float32)
+    else:  # the body's shapedirs at each free Gaussian's binding point
+        corners = bodyf["shapedirs"][:, body.faces[asset.free.body_triangles]]  # (S, N, 3 corners, 3)
+        free_shapedirs = np.einsum("nk,snkc->snc", asset.free.body_barycentrics, corners)
     used, tri_index = np.unique(asset.bound.triangles, return_inverse=True)
     canon = triangle_frames(pts[tris[asset.bound.triangles]].astype(np.float64))
     local = np.swapaxes(canon, -1, -2) @ quat_to_rotmat(asset.bound.orientations.astype(np.float64))
     jsd = asset.skeleton.joint_shapedirs
     return {
         "free_weights": _dense(asset.free.joint_indices, asset.free.joint_weights, J),
-        "free_binding_vertices": binding,
-        "free_binding_barycentrics": np.ascontiguousarray(bary, np.float32),
+        "free_shapedirs": np.ascontiguousarray(free_shapedirs, np.float32),
         "rest_joints": asset.skeleton.rest_joints.astype(np.float32),
         "joint_shapedirs": np.ascontiguousarray(np.concatenate(
             [jsd, np.zeros((J, 3, S - jsd.shape[2]), np.float32)], 2), np.float32),

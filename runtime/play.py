@@ -2,7 +2,7 @@
 
     dwg-play AVATAR.usdz MOTION -o out.mp4 [--size 512] [--fps 30] [--camera front|orbit|follow]
              [--background white|#rrggbb|r,g,b|IMAGE] [--png-dir DIR] [--motion-fps F] [--sample]
-             [--person N] [--motion-frame world|camera]
+             [--person N] [--motion-frame world|camera] [--betas B0,B1,... [--betas-to C0,C1,...]]
 
 This module parses and checks the options; ``dwg.runtime.player.play`` runs the loop (it streams:
 the motion is posed ``--chunk`` frames at a time and each frame goes straight to the encoder, so
@@ -96,11 +96,43 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--background", default="white", help="colour (white, #rrggbb, r,g,b) or an image file")
     p.add_argument("--png-dir", default=None, help="also/instead write frame_NNNNNN.png into this new folder")
     p.add_argument("--sample", action="store_true", help="play the built-in sample avatar and motion")
+    p.add_argument("--betas", default=None, metavar="B0,B1,...",
+                   help="shape coefficients added to the avatar's own shape (shape editing)")
+    p.add_argument("--betas-to", default=None, metavar="C0,C1,...",
+                   help="with --betas: the shape at the last frame, interpolated linearly over the clip")
     p.add_argument("--chunk", type=int, default=8, help="frames posed per graph call")
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
+
+
+def parse_betas(value: str, flag: str, limit: int) -> np.ndarray:
+    """``b0,b1,...`` -> (B,) float32; PlayError naming ``flag`` unless 1 <= B <= ``limit``, all finite."""
+    try:
+        b = np.array([float(v) for v in value.split(",")], np.float32)
+    except ValueError:
+        raise PlayError(f"{flag}: {value!r} is not a comma-separated list of numbers") from None
+    if not np.isfinite(b).all():
+        raise PlayError(f"{flag}: {value!r} holds a non-finite number")
+    if b.size > limit:
+        raise PlayError(f"{flag}: {b.size} coefficients given, the avatar carries {limit} shape blend shapes")
+    return b
+
+
+def betas_path(start: str | None, end: str | None, num_frames: int, limit: int):
+    """--betas / --betas-to as the player's ``betas``: None, (B,), or frame -> (B,) interpolated linearly."""
+    if start is None:
+        if end is not None:
+            raise PlayError("--betas-to: give --betas too (the shape at the first frame)")
+        return None
+    b0 = parse_betas(start, "--betas", limit)
+    if end is None:
+        return b0
+    b1 = parse_betas(end, "--betas-to", limit)
+    width = max(b0.size, b1.size)
+    b0, b1 = (np.pad(b, (0, width - b.size)) for b in (b0, b1))
+    return lambda i: b0 + (b1 - b0) * (i / max(1, num_frames - 1))
 
 
 def play(args, out=sys.stderr) -> dict:
@@ -141,6 +173,7 @@ def play(args, out=sys.stderr) -> dict:
         print(f"dwg-play: note: {note}", file=out)
 
     cameras = camera_path(args.camera, avatar, n, args.size, anchor=player.motion_anchor(avatar, motion))
+    betas = betas_path(args.betas, args.betas_to, n, avatar.num_shapes)
 
     sinks = []
     try:  # player.play aborts the sinks on any error; until it has them, this does
@@ -155,7 +188,7 @@ def play(args, out=sys.stderr) -> dict:
             s.abort()
         raise
     stats = player.play(avatar, motion, cameras, backgrounds, sinks, chunk=args.chunk, max_frames=n,
-                        on_frame=lambda i: bar.update(1))
+                        on_frame=lambda i: bar.update(1), betas=betas)
     bar.close()
     return {"motion parse": parse, **stats}
 

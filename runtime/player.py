@@ -45,11 +45,13 @@ Cameras = Union[Iterable[Camera], Callable[[int, np.ndarray], Camera]]
 
 
 def render_frames(avatar, motion, cameras: Cameras, backgrounds=WHITE, *, chunk: int = 8,
-                  max_frames: int | None = None) -> Iterator[np.ndarray]:
+                  max_frames: int | None = None, betas=None) -> Iterator[np.ndarray]:
     """Yield the composited frames of ``motion`` played by ``avatar`` (see the module docstring).
 
     avatar: a :class:`~dwg.runtime.avatar.Avatar`; motion: a :class:`~dwg.runtime.motion.Motion`
-    already at the output frame rate; max_frames: stop after this many (default: all).
+    already at the output frame rate; max_frames: stop after this many (default: all);
+    betas: shape coefficients for :meth:`Avatar.pose`, (B,) for every frame or a callable
+    frame index -> (B,) (None: the avatar's own shape).
     The arguments are checked here, before the first frame; the frames come lazily.
     """
     n = _frame_count(motion, max_frames)
@@ -57,17 +59,19 @@ def render_frames(avatar, motion, cameras: Cameras, backgrounds=WHITE, *, chunk:
         raise ValueError(f"chunk: {chunk!r} must be a positive whole number of frames")
     camera_at = _camera_source(cameras, n)
     colour, images = _background_source(backgrounds, n)
-    return _frames(avatar, motion, n, int(chunk), camera_at, colour, images)
+    betas_at = _betas_source(avatar, betas)
+    return _frames(avatar, motion, n, int(chunk), camera_at, colour, images, betas_at)
 
 
 def play(avatar, motion, cameras: Cameras, backgrounds=WHITE, sinks: Iterable = (), *, chunk: int = 8,
-         max_frames: int | None = None, on_frame: Callable[[int], None] | None = None) -> dict:
+         max_frames: int | None = None, on_frame: Callable[[int], None] | None = None, betas=None) -> dict:
     """Play ``motion`` into every sink; return seconds per stage and the frame count.
 
     sinks: objects with ``write(rgb)`` ((H, W, 3) uint8), ``close()`` and ``abort()``, such as
     ``dwg.runtime.video.Mp4Writer`` / ``PngWriter``: each gets every frame, then ``close()``; on any
     error (or KeyboardInterrupt) every sink gets ``abort()`` instead and the error propagates.
     on_frame: called with the frame index once that frame has reached the sinks (progress bars).
+    betas: as for :func:`render_frames`.
     Returns {"deformation", "skinning", "splat", "encode": seconds this run spent in each,
     "frames": frames written}; "encode" is the time inside the sinks' write and close.
     """
@@ -75,7 +79,8 @@ def play(avatar, motion, cameras: Cameras, backgrounds=WHITE, sinks: Iterable = 
     before = {k: avatar.timings[k] for k in STAGES}
     encode, frames = 0.0, 0
     try:
-        for rgb in render_frames(avatar, motion, cameras, backgrounds, chunk=chunk, max_frames=max_frames):
+        for rgb in render_frames(avatar, motion, cameras, backgrounds, chunk=chunk, max_frames=max_frames,
+                                 betas=betas):
             t = time.perf_counter()
             for s in sinks:
                 s.write(rgb)
@@ -154,10 +159,28 @@ def _framing(avatar, size, fovy_deg, anchor=None):
 # --------------------------------------------------------------------------- the loop and its checks
 
 
-def _frames(avatar, motion, n, chunk, camera_at, colour, images):
+def _betas_source(avatar, betas):
+    """(start, stop) -> (F, B) shape coefficients for those frames, or None; checked on frame 0."""
+    if betas is None:
+        return lambda start, stop: None
+    if callable(betas):
+        def at(start, stop):
+            return np.stack([np.asarray(betas(i), np.float32) for i in range(start, stop)])
+    else:
+        fixed = np.asarray(betas, np.float32)
+        if fixed.ndim != 1:
+            raise ValueError(f"betas: expected (B,) or a callable frame -> (B,), got shape {fixed.shape}")
+
+        def at(start, stop):
+            return fixed
+    avatar._betas(at(0, 1), 1)  # raises ValueError naming the problem before any frame
+    return at
+
+
+def _frames(avatar, motion, n, chunk, camera_at, colour, images, betas_at):
     for start in range(0, n, chunk):
         stop = min(n, start + chunk)
-        posed = avatar.pose(avatar.motion_params(motion, start, stop))
+        posed = avatar.pose(avatar.motion_params(motion, start, stop), betas=betas_at(start, stop))
         for f in range(stop - start):
             cam = camera_at(start + f, posed.joints[f])
             if images is None:

@@ -10,8 +10,8 @@ Gaussians, posed mesh-bound Gaussians, 144 joints, posed template body vertices.
 - Shape (``betas``, S coefficients added to the avatar's own shape): the rest joints move by
   J_regressor @ shapedirs (``joint_shapedirs`` (J, 3, S)), the bind transforms with them; part and
   body vertices get their shape blend shapes; a free Gaussian gets the shape displacement of its
-  binding point on the body mesh (barycentric blend of the body's displaced vertices), so clothing
-  follows a wider or taller body.
+  binding point on the body mesh (``free_shapedirs`` (S, N, 3): the barycentric blend of the
+  body's shapedirs at that point, made at load time), so clothing follows a wider or taller body.
 - Pose correctives (SMPL-X posedirs) on the part and body vertices: offset = posedirs @ (R_j - I)
   of joints 1.., before skinning; stored sparsely (only vertices that have any, gathered).
 
@@ -64,21 +64,18 @@ def quat_from_matrix(m: torch.Tensor) -> torch.Tensor:
     m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
     m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
     m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    # Each candidate is the quaternion times 4 q_i for its own i: only the scale differs.
-    t = torch.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
-    cands = torch.stack([
-        torch.stack([t[..., 0], m21 - m12, m02 - m20, m10 - m01], -1),
-        torch.stack([m21 - m12, t[..., 1], m10 + m01, m02 + m20], -1),
-        torch.stack([m02 - m20, m10 + m01, t[..., 2], m21 + m12], -1),
-        torch.stack([m10 - m01, m02 + m20, m21 + m12, t[..., 3]], -1),
-    ], -2)  # (..., 4 candidates, 4)
-    # The first largest t, as argmax picks it, chosen by comparisons (exact, fewer graph ops).
-    t0, t1, t2, t3 = t.unbind(-1)
+    # Each candidate is the quaternion times 4 q_i for its own i: only the scale differs. Built one
+    # by one (not stacked, then split) and chosen by comparisons as argmax would (the first
+    # largest t): the same values in fewer graph ops over all Gaussians.
+    t0, t1, t2, t3 = 1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22
+    a, b, c = m21 - m12, m02 - m20, m10 - m01
+    d, e, f = m10 + m01, m02 + m20, m21 + m12
     use0 = ((t0 >= t1) & (t0 >= t2) & (t0 >= t3))[..., None]
     use1 = ((t1 >= t2) & (t1 >= t3))[..., None]
     use2 = (t2 >= t3)[..., None]
-    c0, c1, c2, c3 = cands.unbind(-2)
-    q = torch.where(use0, c0, torch.where(use1, c1, torch.where(use2, c2, c3)))
+    q = torch.where(use0, torch.stack([t0, a, b, c], -1), torch.where(
+        use1, torch.stack([a, t1, d, e], -1), torch.where(
+            use2, torch.stack([b, d, t2, f], -1), torch.stack([c, e, f, t3], -1))))
     return q / torch.sqrt((q * q).sum(-1, keepdim=True)).clamp(min=1e-20)
 
 
@@ -201,12 +198,6 @@ def transform_points(L: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
             + L[..., 3])
 
 
-def barycentric_points(verts: torch.Tensor, corners: torch.Tensor, barycentrics: torch.Tensor) -> torch.Tensor:
-    """Points (F, M, 3) at barycentrics (M, 3) of corner vertex ids (M, 3) into verts (F, V, 3)."""
-    # Three gathers and multiply-adds: onnxruntime's ReduceSum over a middle axis is slow.
-    return sum(barycentrics[:, k:k + 1] * torch.index_select(verts, 1, corners[:, k]) for k in range(3))
-
-
 def triangle_gaussians(verts: torch.Tensor, triangles: torch.Tensor, triangle_index: torch.Tensor,
                        barycentrics: torch.Tensor, local_rotations: torch.Tensor,
                        transl: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -233,8 +224,7 @@ class Skinning(nn.Module):
         self.parents = [int(p) for p in parents]
 
     def forward(self, global_orient, body_pose, jaw_pose, leye_pose, reye_pose, left_hand_pose, right_hand_pose,
-                expression, transl, betas, free_positions, free_rotations, free_weights, free_binding_vertices,
-                free_binding_barycentrics, rest_joints, joint_shapedirs, bind_inverse, keypoints, keypoint_weights,
+                expression, transl, betas, free_positions, free_rotations, free_weights, free_shapedirs, rest_joints, joint_shapedirs, bind_inverse, keypoints, keypoint_weights,
                 part_points, part_weights, part_exprdirs, part_shapedirs, part_posedirs, part_posedir_index,
                 bound_triangles, bound_triangle_index, bound_barycentrics, bound_local_rotations, body_points,
                 body_weights, body_exprdirs, body_shapedirs, body_posedirs, body_posedir_index):
@@ -250,13 +240,14 @@ class Skinning(nn.Module):
         t = transl[:, None, :]
         feature = pose_feature(rot).to(torch.float32)
 
-        # The body mesh (float32): its shape displacement also moves the free Gaussians bound to it.
-        shape_shift = blend_offsets(betas, body_shapedirs)
-        body = (body_points + shape_shift + blend_offsets(expression, body_exprdirs)
+        # The body mesh in float32 (no frames are taken from it).
+        body = (body_points + blend_offsets(betas, body_shapedirs) + blend_offsets(expression, body_exprdirs)
                 + pose_correctives(feature, body_posedirs, body_posedir_index))
         body = transform_points(blended_transforms(body_weights, S), body) + t
 
-        free = free_positions + barycentric_points(shape_shift, free_binding_vertices, free_binding_barycentrics)
+        # free_shapedirs: the body's shapedirs blended at each Gaussian's binding point (one product
+        # here instead of three gathers per Gaussian per frame).
+        free = free_positions + blend_offsets(betas, free_shapedirs)
         L = blended_transforms(free_weights, S)
         free_pos = transform_points(L, free) + t
         free_rot = quat_mul(quat_from_matrix(L[..., :3]), free_rotations)
