@@ -97,7 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--png-dir", default=None, help="also/instead write frame_NNNNNN.png into this new folder")
     p.add_argument("--sample", action="store_true", help="play the built-in sample avatar and motion")
     p.add_argument("--betas", default=None, metavar="B0,B1,...",
-                   help="shape coefficients added to the avatar's own shape (shape editing)")
+                   help="shape coefficients added to the avatar's own shape (shape editing); write "
+                        "--betas=-1,2 when the list starts with a minus sign")
     p.add_argument("--betas-to", default=None, metavar="C0,C1,...",
                    help="with --betas: the shape at the last frame, interpolated linearly over the clip")
     p.add_argument("--chunk", type=int, default=8, help="frames posed per graph call")

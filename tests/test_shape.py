@@ -175,7 +175,7 @@ def test_dwg_play_betas_interpolate_over_the_clip(tmp_path, capsys):
 
     out = tmp_path / "frames"
     assert main(["--sample", "--png-dir", str(out), "--size", "48", "--max-frames", "3", "--quiet",
-                 "--betas", "2,0,-2", "--betas-to", "-2,0,2"]) == 0
+                 "--betas=2,0,-2", "--betas-to=-2,0,2"]) == 0
     import cv2
     got = [cv2.imread(str(out / f"frame_{i:06d}.png"))[..., ::-1] for i in range(3)]
     avatar_path, motion_path = sample_paths()
