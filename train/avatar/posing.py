@@ -28,7 +28,8 @@ Gaussians, posed mesh-bound Gaussians, 144 joints, posed template body vertices.
   close and continuous stand-in for the polar factor where weights mix joints.
 - Mesh-bound Gaussians: a Gaussian sits at its barycentrics on its triangle and turns with the
   triangle's frame (e1 along edge v0->v1, e3 the normal, e2 = e3 x e1) times its local rotation.
-- Joints: the 55 posed joints, then the P extra keypoints skinned like free Gaussians.
+- Joints: the 55 posed joints (on the reshaped skeleton), then the P extra keypoints skinned like
+  free Gaussians from their canonical positions (they do not take the shape displacement).
 
 ``IdentityDeform`` (inputs ``NRDEFORM_INPUTS``, outputs ``NRDEFORM_OUTPUTS``): zero offsets, the
 NRDeform of an avatar that Stage II has not trained.
