@@ -175,8 +175,9 @@ def shaped_skeleton(rest_joints: torch.Tensor, joint_shapedirs: torch.Tensor, bi
 
 
 def blend_offsets(coeffs: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
-    """Blend-shape coefficients (F, E) and offsets per unit (E, V, 3) -> vertex offsets (F, V, 3)."""
-    return torch.einsum("fe,evc->fvc", coeffs, dirs)
+    """Blend-shape coefficients (F, E) and offsets per unit (E, V, 3) -> vertex offsets (F, V, 3).
+    A plain matrix product: onnxruntime's Einsum is several times slower here."""
+    return (coeffs @ dirs.reshape(dirs.shape[0], -1)).reshape(coeffs.shape[0], -1, 3)
 
 
 def pose_correctives(feature: torch.Tensor, posedirs: torch.Tensor, posedir_index: torch.Tensor) -> torch.Tensor:
@@ -194,9 +195,11 @@ def blended_transforms(weights: torch.Tensor, S: torch.Tensor) -> torch.Tensor:
 
 
 def transform_points(L: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """Transforms (F, N, 3, 4) applied to points (F, N, 3) or (N, 3), elementwise (no tiny matrix products)."""
-    return (L[..., 0] * points[..., 0:1] + L[..., 1] * points[..., 1:2] + L[..., 2] * points[..., 2:3]
-            + L[..., 3])
+    """Transforms (F, N, 3, 4) applied to points (F, N, 3) or (N, 3), elementwise (no tiny matrix products;
+    the columns split off in one op, not gathered one by one)."""
+    c0, c1, c2, c3 = L.unbind(-1)
+    x, y, z = points.unbind(-1)
+    return c0 * x[..., None] + c1 * y[..., None] + c2 * z[..., None] + c3
 
 
 def triangle_gaussians(verts: torch.Tensor, triangles: torch.Tensor, triangle_index: torch.Tensor,
