@@ -37,6 +37,11 @@ from dwg.usd.errors import DwgError
 
 ROTATION_PARAMS = tuple(n for n, _ in PARAM_SIZES)
 MOTIONX_COLUMNS = 322
+# Frame rates outside this range are refused (file or option): they only arise from broken files,
+# and resampling to a huge rate would allocate without bound.
+MIN_FPS, MAX_FPS = 1.0, 1000.0
+# Frames a motion may hold, read or after resampling (an hour at 240 fps): checked before allocating.
+MAX_FRAMES = 864_000
 
 
 class MotionError(DwgError):
@@ -137,7 +142,10 @@ def _array(path, data, key, width, F=None):
         raise _fail(path, key, f"expected shape {want}, got {a.shape}", "check the motion's layout")
     if F is not None and a.shape[0] != F:
         raise _fail(path, key, f"has {a.shape[0]} frames but the motion has {F}", "all arrays need the same frame count")
-    a = a.astype(np.float64)
+    if a.shape[0] > MAX_FRAMES:
+        raise _fail(path, key, f"has {a.shape[0]} frames, more than {MAX_FRAMES}", "split the motion")
+    # Finite after the cast the player uses: 1e300 is finite in float64 but infinite in float32.
+    a = a.astype(np.float32).astype(np.float64)
     if not np.isfinite(a).all():
         bad = int(np.argwhere(~np.isfinite(a))[0][0])
         raise _fail(path, key, f"holds NaN or infinite values (first at frame {bad})", "clean the motion")
@@ -151,6 +159,8 @@ def _fps(path, value, key):
         f = float("nan")
     if not np.isfinite(f) or f <= 0:
         raise _fail(path, key, f"frame rate {value!r} is not a positive number", "pass --motion-fps")
+    if not MIN_FPS <= f <= MAX_FPS:
+        raise _fail(path, key, f"frame rate {f:g} is outside {MIN_FPS:g}..{MAX_FPS:g}", "pass --motion-fps")
     return f
 
 
@@ -244,7 +254,10 @@ def _read_motionx(path, a, fps):
     if a.ndim != 2 or a.shape[1] != MOTIONX_COLUMNS:
         raise _fail(path, "array", f"expected shape (frames, {MOTIONX_COLUMNS}) (Motion-X), got {a.shape}",
                     "pass a Motion-X SMPL-X npy")
-    a = a.astype(np.float64)
+    if a.shape[0] > MAX_FRAMES:
+        raise _fail(path, key, f"has {a.shape[0]} frames, more than {MAX_FRAMES}", "split the motion")
+    # Finite after the cast the player uses: 1e300 is finite in float64 but infinite in float32.
+    a = a.astype(np.float32).astype(np.float64)
     if not np.isfinite(a).all():
         bad = int(np.argwhere(~np.isfinite(a))[0][0])
         raise _fail(path, "array", f"holds NaN or infinite values (first at frame {bad})", "clean the motion")
@@ -284,6 +297,7 @@ def load_motion(path, fps: float | None = None, person: int | None = None, frame
         if value is not None:
             raise MotionError(f"{path}: {flag}: only 3DPW sequences (--person) and TRAM tracks (--motion-frame) "
                               "take it; leave it out")
+    check_numpy_sizes(path)
     try:
         data = np.load(path, allow_pickle=False)
     except ValueError as e:
@@ -304,17 +318,75 @@ def load_motion(path, fps: float | None = None, person: int | None = None, frame
                               "re-save the motion") from None
 
 
+def check_numpy_sizes(path) -> None:
+    """Refuse a .npy, or an .npz member, whose header declares more data than the file can hold.
+
+    Read from the headers alone (nothing is decompressed or allocated): a stored member must hold
+    its declared bytes; a deflated one may expand at most :data:`MAX_INFLATE` times (zlib's limit is
+    about 1032), so a small file cannot declare a huge array.
+    """
+    try:
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as zf:
+                infos = zf.infolist()
+                if len(infos) > 4096:
+                    raise _fail(path, "file", f"{len(infos)} archive members", "save only the motion's arrays")
+                for info in infos:
+                    if not info.filename.endswith(".npy"):
+                        continue
+                    try:
+                        with zf.open(info) as f:
+                            need = npy_header_bytes(f)
+                    except _READ_ERRORS as e:
+                        raise _fail(path, info.filename[:-4], f"cannot be read ({type(e).__name__})",
+                                    "re-save the motion with numpy") from None
+                    limit = info.file_size if info.compress_type == zipfile.ZIP_STORED else info.compress_size * MAX_INFLATE
+                    if need is not None and (need > info.file_size or need > limit):
+                        raise _fail(path, info.filename[:-4], f"declares {need} bytes but the file holds fewer",
+                                    "re-save the motion with numpy")
+        else:
+            with open(path, "rb") as f:
+                need = npy_header_bytes(f)
+            if need is not None and need > os.path.getsize(path):
+                raise _fail(path, "file", f"declares {need} bytes but the file holds fewer", "re-save the motion")
+    except (zipfile.BadZipFile, OSError, EOFError, zlib.error, NotImplementedError, RuntimeError) as e:
+        raise _fail(path, "file", f"unreadable ({type(e).__name__})", "re-save the motion with numpy") from None
+
+
+MAX_INFLATE = 1100
+
+
+def npy_header_bytes(f):
+    """Bytes a .npy stream declares (header + data), from its header; None for object arrays."""
+    from numpy.lib import format as npf
+
+    try:
+        version = npf.read_magic(f)
+        shape, _, dtype = (npf.read_array_header_1_0(f) if version == (1, 0) else npf.read_array_header_2_0(f))
+    except (ValueError, SyntaxError, TypeError) as e:
+        raise OSError(str(e)) from None
+    if dtype.hasobject:
+        return None
+    n = 1
+    for d in shape:
+        n *= int(d)
+    return f.tell() + n * dtype.itemsize
+
+
 # --------------------------------------------------------------------------- resampling
 
 
 def resample(motion: Motion, fps: float) -> Motion:
     """Resample to ``fps`` (slerp for rotations, linear for translation and expression)."""
-    if not np.isfinite(fps) or fps <= 0:
-        raise MotionError(f"fps: {fps!r} is not a positive number; pass --fps > 0")
+    if not np.isfinite(fps) or not MIN_FPS <= fps <= MAX_FPS:
+        raise MotionError(f"fps: {fps!r} is not a frame rate in {MIN_FPS:g}..{MAX_FPS:g}; pass e.g. --fps 30")
     F = motion.num_frames
     if abs(fps - motion.fps) < 1e-9 or F == 1:
         return replace(motion, fps=float(fps))
     n_out = int(np.floor(motion.duration * fps + 1e-6)) + 1
+    if n_out > MAX_FRAMES:  # before the (n_out, ...) arrays are allocated
+        raise MotionError(f"fps: resampling {F} frames at {motion.fps:g} fps to {fps:g} fps gives {n_out} frames, "
+                          f"more than {MAX_FRAMES}; pass a lower --fps or a shorter motion")
     t = np.arange(n_out) * (motion.fps / fps)  # in input frames
     i0 = np.clip(np.floor(t).astype(np.int64), 0, F - 1)
     i1 = np.minimum(i0 + 1, F - 1)

@@ -22,10 +22,11 @@ from importlib import resources
 import numpy as np
 
 from dwg.runtime import player
-from dwg.runtime.motion import MotionError, load_motion, resample
-from dwg.runtime.video import Mp4Writer, PngWriter, VideoError
-from dwg.usd import AssetError
+from dwg.runtime.motion import MAX_FPS, MIN_FPS, load_motion, resample
+from dwg.runtime.video import Mp4Writer, PngWriter
+from dwg.usd.cli import ArgumentParser, run_cli
 from dwg.usd.errors import DwgError
+from dwg.usd.files import check_output
 
 SAMPLE_AVATAR = "sample_avatar.usdz"
 SAMPLE_MOTION = "sample_motion.npz"
@@ -35,6 +36,39 @@ NAMED_COLOURS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "grey": (0.
 
 class PlayError(DwgError):
     """A command-line option is unusable (the message names it and the fix)."""
+
+
+# Bounds on the options, checked before anything is allocated: a frame is size^2 pixels of float
+# accumulators; onnxruntime starts one OS thread per --threads; a chunk poses that many frames at once.
+MAX_SIZE = 4096
+MAX_THREADS = 256
+MAX_CHUNK = 256
+
+
+def _bounded(name, value, lo, hi, what):
+    if value is not None and not lo <= value <= hi:
+        raise PlayError(f"{name}: {value} is out of range; {what} ({lo}..{hi})")
+
+
+def check_options(args) -> None:
+    """Refuse options out of range before any file is read or memory is allocated."""
+    if args.size <= 0 or args.size % 2:
+        raise PlayError(f"--size: {args.size} must be a positive even number of pixels")
+    _bounded("--size", args.size, 2, MAX_SIZE, "pass an even frame size in pixels")
+    for name, fps in (("--fps", args.fps), ("--motion-fps", args.motion_fps)):
+        if fps is not None and not (np.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):
+            raise PlayError(f"{name}: {fps} is not a frame rate in {MIN_FPS:g}..{MAX_FPS:g}; pass e.g. 30")
+    _bounded("--chunk", args.chunk, 1, MAX_CHUNK, "pass the frames posed per graph call")
+    if args.max_frames is not None and args.max_frames <= 0:
+        raise PlayError(f"--max-frames: {args.max_frames} must be a positive number of frames")
+    _bounded("--threads", args.threads, 1, MAX_THREADS, "pass a thread count (or leave it out)")
+    if args.person is not None and not 0 <= args.person < 1000:
+        raise PlayError(f"--person: {args.person} is not a person index; pass 0, 1, ...")
+    outputs = [(f, p) for f, p in (("-o/--output", args.output), ("--png-dir", args.png_dir)) if p]
+    for field, p in outputs:
+        check_output(p, field=field, folder=field == "--png-dir",
+                     inputs=[q for q in (args.avatar, args.motion, args.background) if q and os.path.exists(q)]
+                     + [q for f, q in outputs if f != field], error=PlayError)
 
 
 def sample_paths() -> tuple[str, str]:
@@ -81,7 +115,7 @@ def camera_path(kind: str, avatar, num_frames: int, size: int, anchor=None):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="dwg-play", description="Render a dwg avatar driven by an SMPL-X motion to video.")
+    p = ArgumentParser(prog="dwg-play", description="Render a dwg avatar driven by an SMPL-X motion to video.")
     p.add_argument("avatar", nargs="?", help="avatar .usdz (from dwg-export or dwg-train)")
     p.add_argument("motion", nargs="?", help="motion: AMASS or SMPL-X keys .npz, Motion-X or TalkSHOW .npy, "
                    "AIST++/3DPW/TalkSHOW .pkl, TRAM hps_track_<k>.npy")
@@ -115,16 +149,7 @@ def play(args, out=sys.stderr) -> dict:
         raise PlayError("AVATAR and MOTION: both are needed (or pass --sample)")
     if not args.output and not args.png_dir:
         raise PlayError("-o/--output: give an .mp4 path (or --png-dir)")
-    if args.size <= 0 or args.size % 2:
-        raise PlayError(f"--size: {args.size} must be a positive even number of pixels")
-    if not np.isfinite(args.fps) or args.fps <= 0:
-        raise PlayError(f"--fps: {args.fps} must be a positive number")
-    if args.chunk <= 0:
-        raise PlayError(f"--chunk: {args.chunk} must be positive")
-    if args.max_frames is not None and args.max_frames <= 0:
-        raise PlayError(f"--max-frames: {args.max_frames} must be a positive number of frames")
-    if args.threads is not None and args.threads <= 0:
-        raise PlayError(f"--threads: {args.threads} must be a positive number of threads (or leave it out)")
+    check_options(args)
     t = time.perf_counter()
     motion = resample(load_motion(args.motion, fps=args.motion_fps, person=args.person, frame=args.motion_frame),
                       args.fps)
@@ -142,12 +167,13 @@ def play(args, out=sys.stderr) -> dict:
 
     cameras = camera_path(args.camera, avatar, n, args.size, anchor=player.motion_anchor(avatar, motion))
 
+    inputs = [args.avatar, args.motion] + ([args.background] if image is not None else [])
     sinks = []
     try:  # player.play aborts the sinks on any error; until it has them, this does
         if args.output:
-            sinks.append(Mp4Writer(args.output, args.size, args.size, args.fps))
+            sinks.append(Mp4Writer(args.output, args.size, args.size, args.fps, inputs=inputs + [args.png_dir]))
         if args.png_dir:
-            sinks.append(PngWriter(args.png_dir))
+            sinks.append(PngWriter(args.png_dir, inputs=inputs + [args.output]))
         from tqdm import tqdm
         bar = tqdm(total=n, unit="frame", file=out, disable=args.quiet, desc="dwg-play")
     except BaseException:
@@ -161,16 +187,8 @@ def play(args, out=sys.stderr) -> dict:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        play(args)
-    except (PlayError, MotionError, AssetError, VideoError) as e:
-        print(f"dwg-play: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("dwg-play: interrupted; no output written", file=sys.stderr)
-        return 130
-    return 0
+    """``dwg-play``: exit 0, or 2 with one line for bad input (see :func:`dwg.usd.cli.run_cli`)."""
+    return run_cli("dwg-play", lambda a: play(build_parser().parse_args(a)) and 0, argv)
 
 
 if __name__ == "__main__":
