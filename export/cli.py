@@ -10,24 +10,30 @@ built-in free body unless --smplx / $DWG_SMPLX_DIR names SMPL-X). Bad input: one
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
 import numpy as np
 
+from dwg.export.ply import PLY_FRAMES
+
 SAMPLE_GAUSSIANS = 12000
+# Free Gaussians an exported avatar may have (checked before the template is sampled).
+MAX_GAUSSIANS = 2_000_000
 
 
 def build_parser():
     from dwg.train.body import add_body_model_argument
-    p = argparse.ArgumentParser(prog="dwg-export", description="Write a dwg avatar as one .usdz (and a 3DGS PLY).")
+    from dwg.usd.cli import ArgumentParser
+    p = ArgumentParser(prog="dwg-export", description="Write a dwg avatar as one .usdz (and a 3DGS PLY).")
     p.add_argument("-o", "--output", help="output .usdz")
     add_body_model_argument(p)
     p.add_argument("--gaussians", type=int, default=20000, help="free Gaussians on the body surface")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--prompt", default="", help="stored as the avatar's prompt")
     p.add_argument("--ply", default=None, help="also write the canonical Gaussians as a standard 3DGS PLY")
+    p.add_argument("--ply-frame", default="3dgs", choices=PLY_FRAMES,
+                   help="3dgs (default): the COLMAP frame 3DGS viewers expect (-Y up); yup: the avatar's own")
     p.add_argument("--sample", action="store_true", help="rebuild dwg/runtime/data/sample_avatar.usdz + sample_motion.npz")
     web = p.add_argument_group("web player (dwg.export.web)")
     web.add_argument("--web", metavar="DIR", help="write a static web page playing --avatar into this new folder")
@@ -79,43 +85,49 @@ def write_sample(folder=None) -> tuple[str, str]:
     return avatar_path, motion_path
 
 
-def main(argv=None) -> int:
-    from dwg.train.body import BodyModelError, load_body_model
+def export(argv=None) -> None:
+    """Parse ``argv`` and write what it asks for; bad input raises a DwgError."""
+    from dwg.train.body import load_body_model
     from dwg.usd import AssetError, check_output, write_avatar
-    from dwg.runtime.motion import MotionError
     args = build_parser().parse_args(argv)
-    try:
-        if args.web:
-            run_web(args)
-            return 0
-        if args.sample:
-            for p in write_sample():
-                print(p)
-            return 0
-        if not args.output:
-            raise AssetError("-o/--output: give the .usdz path to write")
-        if args.gaussians < 2:
-            raise AssetError(f"--gaussians: {args.gaussians} must be at least 2")
-        # Checked before the template is built (tens of seconds), and --ply so that a bad one
-        # leaves no .usdz behind either.
-        check_output(args.output, field="-o/--output", error=AssetError)
-        if args.ply:
-            check_output(args.ply, field="--ply", inputs=(args.output,), error=AssetError)
-        from dwg.export.ply import write_ply
-        from dwg.export.template_avatar import template_avatar
-        model = load_body_model(getattr(args, "smplx", None), num_expression=10)
-        asset = template_avatar(model, num_free=args.gaussians, seed=args.seed, prompt=args.prompt)
-        write_avatar(asset, args.output)
-        if args.ply:
-            write_ply(args.ply, np.concatenate([asset.free.positions, asset.bound.positions]),
-                      np.concatenate([asset.free.orientations, asset.bound.orientations]),
-                      np.concatenate([asset.free.scales, asset.bound.scales]),
-                      np.concatenate([asset.free.opacities, asset.bound.opacities]),
-                      np.concatenate([asset.free.sh, asset.bound.sh]), field="--ply", inputs=(args.output,))
-    except (AssetError, BodyModelError, MotionError) as e:
-        print(f"dwg-export: error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    if args.web:
+        run_web(args)
+        return
+    if args.sample:
+        for p in write_sample():
+            print(p)
+        return
+    if not args.output:
+        raise AssetError("-o/--output: give the .usdz path to write")
+    if not 2 <= args.gaussians <= MAX_GAUSSIANS:
+        raise AssetError(f"--gaussians: {args.gaussians} must be 2..{MAX_GAUSSIANS}")
+    if args.ply_frame not in PLY_FRAMES:
+        raise AssetError(f"--ply-frame: {args.ply_frame!r} is not one of {', '.join(PLY_FRAMES)}")
+    smplx = getattr(args, "smplx", None)
+    inputs = [smplx] if smplx else []
+    # Checked before the template is built (tens of seconds), and --ply so that a bad one
+    # leaves no .usdz behind either.
+    check_output(args.output, field="-o/--output", inputs=inputs + [args.ply], error=AssetError)
+    if args.ply:
+        check_output(args.ply, field="--ply", inputs=inputs + [args.output], error=AssetError)
+    from dwg.export.ply import write_ply
+    from dwg.export.template_avatar import template_avatar
+    model = load_body_model(smplx, num_expression=10)
+    asset = template_avatar(model, num_free=args.gaussians, seed=args.seed, prompt=args.prompt)
+    write_avatar(asset, args.output, inputs=inputs + [args.ply])
+    if args.ply:
+        write_ply(args.ply, np.concatenate([asset.free.positions, asset.bound.positions]),
+                  np.concatenate([asset.free.orientations, asset.bound.orientations]),
+                  np.concatenate([asset.free.scales, asset.bound.scales]),
+                  np.concatenate([asset.free.opacities, asset.bound.opacities]),
+                  np.concatenate([asset.free.sh, asset.bound.sh]), field="--ply", inputs=inputs + [args.output],
+                  frame=args.ply_frame)
+
+
+def main(argv=None) -> int:
+    """``dwg-export``: exit 0, or 2 with one line for bad input (see :func:`dwg.usd.cli.run_cli`)."""
+    from dwg.usd.cli import run_cli
+    return run_cli("dwg-export", export, argv)
 
 
 if __name__ == "__main__":

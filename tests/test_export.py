@@ -118,7 +118,8 @@ def test_template_layout(exported, body):
 
 def test_cli_writes_clean_usdz_and_ply(tmp_path):
     out, ply = tmp_path / "cli.usdz", tmp_path / "cli.ply"
-    assert export_main(["-o", str(out), "--gaussians", "300", "--ply", str(ply), "--prompt", "a test"]) == 0
+    assert export_main(["-o", str(out), "--gaussians", "300", "--ply", str(ply), "--prompt", "a test",
+                        "--ply-frame", "yup"]) == 0
     asset = read_avatar(out)
     assert asset.prompt == "a test" and asset.num_free == 300
     errors = validate_package(out)
@@ -128,6 +129,7 @@ def test_cli_writes_clean_usdz_and_ply(tmp_path):
     props = [l.split()[-1].decode() for l in head.splitlines() if l.startswith(b"property")]
     assert props[:9] == ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
     assert props[-8:] == ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    assert props[9:-8] == [f"f_rest_{i}" for i in range(45)]  # Inria's load_ply default degree 3
     n = asset.num_free + asset.num_bound
     data = np.frombuffer(body, "<f4").reshape(n, len(props))
     assert np.array_equal(data[:300, :3], asset.free.positions)

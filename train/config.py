@@ -9,6 +9,7 @@ ConfigError naming the key.
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -155,7 +156,33 @@ class Stage1Config:
             raise ConfigError("resolution_schedule: must start with a (0, resolution) pair")
         if self.march.max_steps < 1 or self.march.grid_resolution < 1:
             raise ConfigError("march.max_steps / march.grid_resolution: must be positive")
+        for key, (lo, hi) in RANGES.items():
+            value = self
+            for part in key.split("."):
+                value = getattr(value, part)
+            if not lo <= value <= hi:  # also False for NaN
+                raise ConfigError(f"{key}={value!r}: must be in {lo:g}..{hi:g}; set it with --set {key}=...")
+        for start, res in self.resolution_schedule:
+            if not (0 <= start and 8 <= res <= 4096):
+                raise ConfigError(f"resolution_schedule: ({start}, {res}) needs a step >= 0 and a resolution "
+                                  "in 8..4096")
         return self
+
+
+# Keys whose values are bounded (inclusive): counts that are divided by or looped over must be
+# positive, sizes that are allocated are capped, learning rates are positive.
+RANGES: dict[str, tuple[float, float]] = {
+    "log_every": (1, 10**9), "checkpoint_every": (0, 10**9), "snapshot_every": (0, 10**9),
+    "sds_steps": (0, 10**8), "max_consecutive_bad_steps": (1, 10**9),
+    "nerf.num_levels": (1, 32), "nerf.features_per_level": (1, 8), "nerf.log2_table_size": (8, 24),
+    "nerf.base_resolution": (1, 4096), "nerf.finest_per_bound": (1, 1e6), "nerf.bound": (1e-3, 1e3),
+    "nerf.hidden_dim": (1, 4096), "nerf.num_hidden_layers": (0, 64),
+    "march.grid_resolution": (1, 512), "march.update_every": (1, 10**9), "march.max_steps": (1, 1 << 16),
+    "march.max_samples_per_chunk": (1, 1 << 30),
+    "optim.lr_grid": (1e-12, 10.0), "optim.lr_mlp": (1e-12, 10.0), "optim.eps": (0.0, 1.0),
+    "pretrain.steps": (0, 10**8), "pretrain.resolution": (8, 4096),
+    "guidance.resolution": (8, 4096), "geometry.num_points": (0, 10**7), "geometry.pool_size": (1, 10**8),
+}
 
 
 PRESETS: dict[str, dict] = {
@@ -180,6 +207,8 @@ def _coerce(value, tp, key: str):
         raise ConfigError(f"{key}: expected true/false, got {value!r}")
     if tp in (int, float, str):
         if tp is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                raise ConfigError(f"{key}: {value!r} is not a finite number")
             return float(value)
         if tp is int and isinstance(value, int) and not isinstance(value, bool):
             return value
@@ -244,20 +273,54 @@ def to_dict(cfg) -> dict:
     return conv(cfg)
 
 
-def load_yaml(path) -> dict:
+MAX_YAML_BYTES = 1 << 20
+MAX_YAML_ALIASES = 64
+MAX_YAML_NODES = 100_000
+
+
+def safe_yaml(text: str, source: str):
+    """``yaml.safe_load`` bounded: at most MAX_YAML_ALIASES aliases and MAX_YAML_NODES nodes, so an
+    alias bomb ("billion laughs") is refused before it is expanded; any parse error is a ConfigError."""
     import yaml
 
-    path = Path(path)
+    class BoundedLoader(yaml.SafeLoader):
+        aliases = nodes = 0
+
+        def compose_node(self, parent, index):
+            if self.check_event(yaml.AliasEvent):
+                BoundedLoader.aliases += 1
+                if BoundedLoader.aliases > MAX_YAML_ALIASES:
+                    raise ConfigError(f"{source}: more than {MAX_YAML_ALIASES} YAML aliases; write the values out")
+            BoundedLoader.nodes += 1
+            if BoundedLoader.nodes > MAX_YAML_NODES:
+                raise ConfigError(f"{source}: more than {MAX_YAML_NODES} YAML nodes; a config is a few keys")
+            return super().compose_node(parent, index)
+
+    if len(text) > MAX_YAML_BYTES:
+        raise ConfigError(f"{source}: larger than {MAX_YAML_BYTES} bytes; a config is a few keys")
     try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read the config file ({exc.strerror}); check the --config path") from exc
-    try:
-        data = yaml.safe_load(text) or {}
+        return yaml.load(text, Loader=BoundedLoader)  # a SafeLoader: only plain data types are built
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        raise ConfigError(f"{path}: not valid YAML{where}; fix the file") from exc
+        raise ConfigError(f"{source}: not valid YAML{where}; fix the file") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: YAML nested too deeply; fix the file") from None
+
+
+def load_yaml(path) -> dict:
+    path = Path(path)
+    try:
+        if not path.is_file():
+            raise ConfigError(f"{path}: not a regular file; check the --config path")
+        if path.stat().st_size > MAX_YAML_BYTES:
+            raise ConfigError(f"{path}: larger than {MAX_YAML_BYTES} bytes; a config is a few keys")
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not UTF-8 text; fix the file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the config file ({exc.strerror}); check the --config path") from exc
+    data = safe_yaml(text, str(path)) or {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: the top level must be a mapping of config keys")
     return data
@@ -265,14 +328,12 @@ def load_yaml(path) -> dict:
 
 def parse_set(items) -> dict:
     """['a.b=3', 'c=[1, 2]'] -> {'a.b': 3, 'c': [1, 2]} (values parsed as YAML scalars/lists)."""
-    import yaml
-
     out = {}
     for item in items or ():
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected key=value")
         k, v = item.split("=", 1)
-        out[k.strip()] = yaml.safe_load(v) if v.strip() else ""
+        out[k.strip()] = safe_yaml(v, f"--set {k.strip()}") if v.strip() else ""
     return out
 
 

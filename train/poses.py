@@ -216,11 +216,12 @@ class VPoserSampler:
         if not ckpts:
             raise PoseError(f"{folder}: no VPoser checkpoint (snapshots/*.ckpt); expected {VPOSER_HINT}")
         path = ckpts[-1]
-        try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception:
-            # Lightning pickles its hyper-parameters; this is the user's own download.
-            ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        from dwg.train.checkpoint import safe_torch_load
+
+        # Lightning pickles its hyper-parameters, so a raw VPoser .ckpt may need code to load: it is
+        # refused; keeping its state_dict (torch.save({"state_dict": ckpt["state_dict"]})) fixes that.
+        ckpt = safe_torch_load(path, field="VPoser checkpoint", error=PoseError,
+                               fix="re-save only its state_dict with torch.save")
         state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, dict) else {}
         layers = []
         for i in (0, 3, 5):

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 
 from dwg.runtime.cameras import Camera
 from dwg.train.cameras import landmarks_from_body18, sample_camera, view_prompt
+from dwg.train.checkpoint import CheckpointError, numpy_rng_state, safe_torch_load, set_numpy_rng_state
 from dwg.train.config import Stage1Config, save_yaml, to_dict
 from dwg.train.nerf.field import NGPField
 from dwg.train.nerf.geometry import PartSurfaceSampler, local_geometry_loss
@@ -151,7 +152,7 @@ class Stage1Trainer:
         return {
             "step": self.step, "bad_steps": self.bad_steps, "consecutive_bad": self.consecutive_bad,
             "field": self.field.state_dict(), "grid": self.grid.state_dict(), "optim": self.optim.state_dict(),
-            "gen": self.gen.get_state(), "rng": self.rng.bit_generator.state,
+            "gen": self.gen.get_state(), "rng": numpy_rng_state(self.rng),
             "torch_rng": torch.random.get_rng_state(),
             "config": to_dict(self.cfg),
         }
@@ -162,14 +163,27 @@ class Stage1Trainer:
             torch.save(self.state_dict(), tmp)
 
     def load_checkpoint(self, path=None) -> None:
-        ck = torch.load(path or self.checkpoint_path, map_location=self.device, weights_only=False)
-        self.field.load_state_dict(ck["field"])
-        self.grid.load_state_dict(ck["grid"])
-        self.optim.load_state_dict(ck["optim"])
-        self.gen.set_state(ck["gen"].cpu())
-        self.rng.bit_generator.state = ck["rng"]
-        torch.random.set_rng_state(ck["torch_rng"].cpu())
-        self.step, self.bad_steps, self.consecutive_bad = ck["step"], ck["bad_steps"], ck["consecutive_bad"]
+        """Restore a :meth:`state_dict` saved by :meth:`save_checkpoint` (weights-only load; a damaged,
+        foreign or mismatched checkpoint is one CheckpointError; the trainer is then unusable)."""
+        path = path or self.checkpoint_path
+        fix = "pass the checkpoints/last.pt this dwg-train wrote for the same config, or drop --resume"
+        ck = safe_torch_load(path, map_location=self.device, fix=fix)
+        keys = ("step", "bad_steps", "consecutive_bad", "field", "grid", "optim", "gen", "rng", "torch_rng")
+        missing = [k for k in keys if not isinstance(ck, dict) or k not in ck]
+        if missing:
+            raise CheckpointError.at(path, ", ".join(missing[:3]), "missing from the checkpoint", fix)
+        try:
+            self.field.load_state_dict(ck["field"])
+            self.grid.load_state_dict(ck["grid"])
+            self.optim.load_state_dict(ck["optim"])
+            self.gen.set_state(ck["gen"].cpu())
+            set_numpy_rng_state(self.rng, ck["rng"])
+            torch.random.set_rng_state(ck["torch_rng"].cpu())
+            self.step, self.bad_steps, self.consecutive_bad = (int(ck["step"]), int(ck["bad_steps"]),
+                                                               int(ck["consecutive_bad"]))
+        except (RuntimeError, ValueError, KeyError, TypeError, AttributeError, IndexError) as e:
+            raise CheckpointError.at(path, "state", f"does not fit this run ({type(e).__name__}: "
+                                     f"{str(e).splitlines()[0][:120] if str(e) else ''})", fix) from None
 
     def save_field(self) -> Path:
         from dwg.train.nerf.io import save_field
@@ -295,7 +309,7 @@ class Stage1Trainer:
         cfg = self.cfg
         if resume:
             if not self.checkpoint_path.exists():
-                raise FileNotFoundError(f"{self.checkpoint_path}: no checkpoint to resume; drop --resume")
+                raise CheckpointError.at(self.checkpoint_path, "--resume", "no checkpoint to resume", "drop --resume")
             self.load_checkpoint()
             self._drop_log_after_checkpoint()
         self.out.mkdir(parents=True, exist_ok=True)

@@ -25,6 +25,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dwg.usd.errors import DwgError
+
 HASH_PRIMES = (1, 2654435761, 805459861)
 
 
@@ -192,14 +194,14 @@ def make_hash_grid(backend: str = "torch", **kwargs) -> nn.Module:
     """backend: "torch" (default, everywhere), "tcnn" (tiny-cuda-nn, CUDA) or "auto" (tcnn when importable
     and CUDA is available, else torch)."""
     if backend not in ("torch", "tcnn", "auto"):
-        raise ValueError(f"grid backend {backend!r}: use 'torch', 'tcnn' or 'auto'")
+        raise DwgError(f"grid backend {backend!r}: use 'torch', 'tcnn' or 'auto'")
     if backend in ("tcnn", "auto") and torch.cuda.is_available():
         try:
             return TcnnHashGridEncoding(**kwargs)
         except ImportError as exc:
             if backend == "tcnn":
-                raise ValueError("grid backend 'tcnn': tinycudann is not installed; install tiny-cuda-nn's "
+                raise DwgError("grid backend 'tcnn': tinycudann is not installed; install tiny-cuda-nn's "
                                  "torch bindings or set nerf.grid_backend=torch") from exc
     elif backend == "tcnn":
-        raise ValueError("grid backend 'tcnn' needs CUDA; set nerf.grid_backend=torch")
+        raise DwgError("grid backend 'tcnn' needs CUDA; set nerf.grid_backend=torch")
     return HashGridEncoding(**kwargs)

@@ -16,6 +16,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from dwg.usd.errors import DwgError
+
 
 def _sample_on_triangles(rng, tri: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """tri (T, 3, 3) -> points (n, 3), unit normals (n, 3), triangle index (n,), area-weighted."""
@@ -50,7 +52,7 @@ class PartSurfaceSampler:
         f = np.asarray(faces, np.int64)
         missing = [p for p in parts if p not in part_faces or len(part_faces[p]) == 0]
         if missing:
-            raise ValueError(f"geometry.parts: the body model has no triangles for {missing}; "
+            raise DwgError(f"geometry.parts: the body model has no triangles for {missing}; "
                              f"drop them from geometry.parts or load a model with part files")
         ids = np.concatenate([np.asarray(part_faces[p], np.int64) for p in parts])
         self.triangles = v[f[ids]]  # (T, 3, 3)
@@ -66,7 +68,7 @@ class PartSurfaceSampler:
             keep &= cKDTree(np.concatenate(rims)).query(src)[0] > wrist_radius
         neg = cand[keep]
         if len(neg) == 0:
-            raise ValueError("geometry: no negative points survived; lower geometry.min_distance")
+            raise DwgError("geometry: no negative points survived; lower geometry.min_distance")
         self.negatives = neg[:pool_size]
 
     def sample(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
