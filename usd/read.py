@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import os
 import posixpath
+import stat
+import struct
 import zipfile
 
 import numpy as np
@@ -30,9 +32,149 @@ def _package_entry(path, fld, asset_path, names):
     return p
 
 
+# Bounds on a package, checked before its contents are parsed: a dwg avatar has a handful of
+# entries and a few hundred layer specs; anything far past that is refused, not explored.
+MAX_PACKAGE_BYTES = 4 << 30
+MAX_ENTRIES = 64
+MAX_SPECS = 20_000
+_EOCD = b"PK\x05\x06"
+
+
+def check_package_file(path) -> None:
+    """The avatar path names a regular file of a sane size (a FIFO or device would block or never end)."""
+    fix = "pass the path of an avatar .usdz"
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise AssetError.at(path, "file", "does not exist", fix) from None
+    except OSError as e:
+        raise AssetError.at(path, "file", f"cannot be inspected ({e.strerror})", fix) from None
+    if stat.S_ISDIR(st.st_mode):
+        raise AssetError.at(path, "file", "is a folder", fix)
+    if not stat.S_ISREG(st.st_mode):
+        raise AssetError.at(path, "file", "is not a regular file", fix)
+    if st.st_size > MAX_PACKAGE_BYTES:
+        raise AssetError.at(path, "file", f"{st.st_size} bytes, more than {MAX_PACKAGE_BYTES}", fix)
+
+
+def check_zip_layout(path) -> None:
+    """Refuse a zip whose directory is oversized, whose names repeat, or whose entries overlap.
+
+    Reads only the end record, the central directory (at most MAX_ENTRIES) and the local headers,
+    so the work is bounded whatever the file declares.
+    """
+    bad = "pass an avatar written by dwg-export"
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        tail_len = min(size, 22 + 65535)
+        f.seek(size - tail_len)
+        tail = f.read(tail_len)
+        at = tail.rfind(_EOCD)
+        if at < 0 or len(tail) - at < 22:
+            raise AssetError.at(path, "file", "not a .usdz package (no zip end record)", bad)
+        _, disk, cd_disk, n_here, n_total, cd_size, cd_offset, _ = struct.unpack("<4sHHHHIIH", tail[at:at + 22])
+        if disk or cd_disk or n_here != n_total or n_total in (0, 0xFFFF) or cd_offset == 0xFFFFFFFF:
+            raise AssetError.at(path, "file", "not a single-volume zip of a few entries", bad)
+        if n_total > MAX_ENTRIES:
+            raise AssetError.at(path, "file", f"{n_total} entries, more than {MAX_ENTRIES}", bad)
+        if cd_offset + cd_size > size - tail_len + at:
+            raise AssetError.at(path, "file", "the zip directory lies outside the file", bad)
+    with zipfile.ZipFile(path) as zf:
+        infos = zf.infolist()
+        names = [i.filename for i in infos]
+        if len(set(names)) != len(names):
+            dup = next(n for n in names if names.count(n) > 1)
+            raise AssetError.at(path, dup, "the package holds this entry twice", bad)
+        spans = []
+        with open(path, "rb") as f:
+            for i in infos:
+                f.seek(i.header_offset)
+                head = f.read(30)
+                if len(head) < 30 or head[:4] != b"PK\x03\x04":
+                    raise AssetError.at(path, i.filename, "no local header where the directory says", bad)
+                name_len, extra_len = struct.unpack("<HH", head[26:30])
+                spans.append((i.header_offset, i.header_offset + 30 + name_len + extra_len + i.compress_size,
+                              i.filename))
+        spans.sort()
+        for (s0, e0, n0), (s1, _, n1) in zip(spans, spans[1:] + [(cd_offset, 0, "zip directory")]):
+            if e0 > s1:
+                raise AssetError.at(path, n0, f"overlaps {n1} in the zip", bad)
+
+
+def _asset_paths(value):
+    """Every Sdf.AssetPath in a layer value (an asset, an asset array, or a dict/list holding them)."""
+    from pxr import Sdf
+
+    if isinstance(value, Sdf.AssetPath):
+        yield value.path
+    elif isinstance(value, dict):
+        for v in value.values():
+            yield from _asset_paths(v)
+    elif isinstance(value, (list, tuple)) or type(value).__name__ == "AssetPathArray":
+        for v in value:
+            yield from _asset_paths(v)
+
+
+def check_layer_self_contained(path, names):
+    """Open the package's root layer without composing it; refuse anything that reaches outside.
+
+    No sublayer, reference or payload at all (a dwg avatar has none), no value clips, and every
+    asset-valued attribute and metadatum must name an entry of the package. Returns the layer.
+    """
+    from pxr import Sdf, Tf
+
+    fix = "pass an avatar written by dwg-export (a self-contained package)"
+    try:
+        layer = Sdf.Layer.FindOrOpen(path)
+    except Tf.ErrorException as e:
+        raise AssetError.at(path, STAGE_NAME, f"USD cannot read the layer ({str(e).strip().splitlines()[-1]})",
+                            "re-export the avatar") from None
+    if layer is None:
+        raise AssetError.at(path, STAGE_NAME, "USD cannot read the layer", "re-export the avatar")
+    deps = list(layer.subLayerPaths) + list(layer.GetCompositionAssetDependencies())
+    if deps:
+        raise AssetError.at(path, STAGE_NAME, f"the stage composes {deps[0]!r} (a sublayer, reference or payload)",
+                            fix)
+    specs = []
+
+    def visit(p):
+        specs.append(p)
+        if len(specs) > MAX_SPECS:
+            raise OverflowError
+
+    try:
+        layer.Traverse(Sdf.Path.absoluteRootPath, visit)
+    except OverflowError:
+        raise AssetError.at(path, STAGE_NAME, f"more than {MAX_SPECS} layer specs", fix) from None
+    for p in specs:
+        spec = layer.GetObjectAtPath(p)
+        if spec is None:
+            continue
+        keys = spec.ListInfoKeys()
+        if "clips" in keys or "clipSets" in keys:
+            raise AssetError.at(path, str(p), "value clips are not allowed", fix)
+        for key in keys:
+            if key in ("references", "payload", "inheritPaths", "specializes", "subLayers"):
+                continue  # composition arcs: external ones were refused above, internal ones are harmless
+            for ap in _asset_paths(spec.GetInfo(key)):
+                _package_entry(path, f"{p}.{key}", ap, names)
+        if isinstance(spec, Sdf.AttributeSpec) and spec.HasInfo("timeSamples"):
+            for t in layer.ListTimeSamplesForPath(p):
+                for ap in _asset_paths(layer.QueryTimeSample(p, t)):
+                    _package_entry(path, f"{p}.timeSamples", ap, names)
+    return layer
+
+
 def _open_package(path) -> dict:
     """Check the package's layout; return its entries other than the stage (name -> bytes)."""
     not_usdz = "pass an avatar written by dwg-export"
+    check_package_file(path)
+    try:
+        check_zip_layout(path)
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError, struct.error) as e:
+        if isinstance(e, AssetError):
+            raise
+        raise AssetError.at(path, "file", f"not a .usdz package ({e})", not_usdz) from None
     try:
         zf = zipfile.ZipFile(path)
     except FileNotFoundError:
@@ -59,11 +201,11 @@ def _open_package(path) -> dict:
         return {n: zf.read(n) for n in names[1:]}
 
 
-def _open_stage(path):
+def _open_stage(path, layer):
     from pxr import Tf, Usd
 
     try:
-        stage = Usd.Stage.Open(path, Usd.Stage.LoadAll)
+        stage = Usd.Stage.Open(layer, Usd.Stage.LoadAll)
     except Tf.ErrorException as e:
         raise AssetError.at(path, STAGE_NAME, f"USD cannot open the stage ({str(e).strip().splitlines()[-1]})",
                             "re-export the avatar") from None
@@ -214,9 +356,17 @@ def read_avatar(path) -> AvatarAsset:
     """Read and validate an avatar package written by :func:`dwg.usd.write_avatar`."""
     from pxr import UsdSkel
 
+    from pxr import UsdUtils
+
     path = os.fspath(path)
+    if path.endswith(os.sep):
+        raise AssetError.at(path, "file", "ends in a path separator", "pass the path of an avatar .usdz")
     entries = _open_package(path)
-    r = _StageReader(path, _open_stage(path))
+    # USD reports problems as diagnostics on stderr, not exceptions: collect them instead, so a bad
+    # package is one line; any error USD raised while reading becomes an AssetError.
+    diagnostics = UsdUtils.CoalescingDiagnosticDelegate()
+    layer = check_layer_self_contained(path, set(entries) | {STAGE_NAME})
+    r = _StageReader(path, _open_stage(path, layer))
     rp = r.prim(ROOT_PATH, "/Avatar")
     version, graphs = _read_header(r, rp, entries)
 
@@ -254,6 +404,10 @@ def read_avatar(path) -> AvatarAsset:
         body_model_is_free=bool(optional("dwg:bodyModelIsFree")), body_source=str(optional("dwg:bodySource") or ""),
         betas=r.array(optional("dwg:betas") or [], np.float32, "dwg:betas").ravel(), format_version=version,
     )
+    errors = [d for d in diagnostics.TakeUncoalescedDiagnostics() if "error" in str(d.diagnosticCode).lower()]
+    if errors:
+        raise AssetError.at(path, STAGE_NAME, f"USD reported {errors[0].commentary.strip()[:160]!r}",
+                            "re-export the avatar")
     validate(asset, path)
     return asset
 

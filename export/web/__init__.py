@@ -26,8 +26,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
-import tempfile
 from importlib import resources
 
 import numpy as np
@@ -37,6 +35,7 @@ from dwg.runtime.graphs import PARAM_SIZES
 from dwg.runtime.motion import load_motion, resample
 from dwg.runtime.play import sample_paths
 from dwg.usd import AssetError, AvatarAsset, read_avatar
+from dwg.usd.files import atomic_output_dir, check_output
 
 PAGE_FPS = 30.0
 MANIFEST = "avatar.json"
@@ -128,21 +127,9 @@ def _motion_name(path: str, taken: set) -> str:
     return name
 
 
-def _check_target(out_dir: str, inputs: list) -> str:
-    """The absolute target folder; AssetError when it cannot be (re)written without losing anything."""
-    target = os.path.abspath(out_dir)
-    parent = os.path.dirname(target)
-    if not os.path.isdir(parent) or not os.access(parent, os.W_OK):
-        raise AssetError(f"{out_dir}: --web: folder {parent} does not exist or is not writable; choose a writable location")
-    if os.path.exists(target):
-        if not os.path.isdir(target):
-            raise AssetError(f"{out_dir}: --web: exists and is not a folder; name a new folder")
-        if os.listdir(target) and not os.path.isfile(os.path.join(target, MANIFEST)):
-            raise AssetError(f"{out_dir}: --web: the folder holds files that dwg-export did not write; name a new or empty folder")
-    for p in inputs:
-        if os.path.commonpath([target, os.path.abspath(p)]) == target:
-            raise AssetError(f"{p}: --web: this input lies inside the output folder {out_dir}, which is replaced; move it out")
-    return target
+def _is_web_folder(folder: str) -> bool:
+    """A folder this exporter wrote earlier (it holds the manifest), which may be replaced."""
+    return os.path.isfile(os.path.join(folder, MANIFEST))
 
 
 def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, motion_fps=None) -> str:
@@ -155,7 +142,9 @@ def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, mot
         motion_paths = [sample_paths()[1]]
     if not np.isfinite(fps) or fps <= 0:
         raise AssetError(f"--fps: {fps} must be a positive number of frames per second")
-    target = _check_target(out_dir, [avatar_path, *motion_paths])
+    inputs = [avatar_path, *motion_paths]
+    target = os.path.abspath(out_dir)
+    check_output(target, field="--web", inputs=inputs, folder=True, error=AssetError, replaceable=_is_web_folder)
     asset = read_avatar(avatar_path)
     arrays, meta = web_arrays(asset)
     motions, rows, taken = [], [], set()
@@ -167,8 +156,8 @@ def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, mot
         rows.append(r)
     blob, table = _pack(arrays)
     manifest = dict(meta, format=WEB_FORMAT, fps=float(fps), arrays=table, motions=motions)
-    tmp = tempfile.mkdtemp(prefix=".tmp-web-", dir=os.path.dirname(target))
-    try:
+    with atomic_output_dir(target, field="--web", inputs=inputs, error=AssetError,
+                           replaceable=_is_web_folder) as tmp:
         static = resources.files("dwg.export.web") / "static"
         for f in STATIC_FILES:
             with open(os.path.join(tmp, f), "wb") as out:
@@ -181,19 +170,6 @@ def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, mot
                 out.write(r.astype("<f4").tobytes())
         with open(os.path.join(tmp, MANIFEST), "w") as out:
             json.dump(manifest, out, indent=1)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o777 & ~umask)
-        old = None
-        if os.path.exists(target):
-            old = tempfile.mkdtemp(prefix=".old-web-", dir=os.path.dirname(target))
-            os.replace(target, os.path.join(old, "web"))
-        os.replace(tmp, target)
-        if old:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return target
 
 
