@@ -18,6 +18,10 @@ import numpy as np
 
 from dwg.runtime.cameras import Camera, intrinsics, look_at
 from dwg.runtime.graphs import GRAPH_INPUTS, PARAM_SIZES
+
+# Outputs each graph returns: nrdeform (dpos, dscale, dquat); skinning (free positions, rotations,
+# bound positions, rotations, joints).
+GRAPH_OUTPUT_COUNTS = {"nrdeform": 3, "skinning": 5}
 from dwg.runtime.rotations import quat_from_rotmat, quat_to_rotmat, triangle_frames
 from dwg.runtime.splat import splat
 from dwg.usd import AssetError, AvatarAsset, read_avatar
@@ -116,7 +120,13 @@ class Avatar:
             if got != GRAPH_INPUTS[name]:
                 raise AssetError(f"{path}: dwg:graphs:{name}: inputs {got} differ from this player's "
                                  f"{GRAPH_INPUTS[name]}; re-export the avatar with this dwg")
-        self.feeds = static_feeds(asset)
+            if len(sess.get_outputs()) != GRAPH_OUTPUT_COUNTS[name]:
+                raise AssetError(f"{path}: dwg:graphs:{name}: {len(sess.get_outputs())} outputs, this player "
+                                 f"reads {GRAPH_OUTPUT_COUNTS[name]}; re-export the avatar with this dwg")
+        try:
+            self.feeds = static_feeds(asset)
+        except np.linalg.LinAlgError:
+            raise AssetError(f"{path}: Skeleton.bindTransforms: a bind matrix is singular; re-export the avatar") from None
         self.num_expression = int(self.feeds["part_exprdirs"].shape[0])
         self.opacities = np.concatenate([asset.free.opacities, asset.bound.opacities]).astype(np.float32)
         self.colors = np.concatenate([asset.free.sh, asset.bound.sh]).astype(np.float32)
@@ -145,6 +155,26 @@ class Avatar:
     def num_gaussians(self) -> int:
         return self.asset.num_free + self.asset.num_bound
 
+    def _run(self, name: str, feeds: dict, shapes: tuple) -> list:
+        """Run one graph; a foreign graph's failure (dtype, shape, rank, allocation) or outputs of the
+        wrong shape are an AssetError naming the graph. ``shapes``: expected shape per output
+        (None for a free dimension)."""
+        try:
+            outs = self.sessions[name].run(None, feeds)
+        except MemoryError:
+            raise AssetError(f"{self.path}: dwg:graphs:{name}: not enough memory to run the graph; "
+                             "pose fewer frames at a time (--chunk)") from None
+        except Exception as e:  # onnxruntime's own exception types (InvalidArgument, Fail, ...)
+            raise AssetError(f"{self.path}: dwg:graphs:{name}: onnxruntime failed "
+                             f"({' '.join(str(e).split())[:200]}); re-export the avatar") from None
+        for i, (o, want) in enumerate(zip(outs, shapes)):
+            o = np.asarray(o)
+            if o.ndim != len(want) or any(w is not None and w != g for w, g in zip(want, o.shape)) \
+                    or o.dtype != np.float32:
+                raise AssetError(f"{self.path}: dwg:graphs:{name}: output {i} is {o.dtype} {o.shape}, "
+                                 f"expected float32 {want}; re-export the avatar")
+        return outs
+
     def pose(self, params: dict) -> PosedGaussians:
         """Pose F frames. ``params``: the SMPL-X arrays of :meth:`Motion.params` ((F, n) float32 each;
         missing ones are zeros, expression is padded or cut to ``num_expression``)."""
@@ -166,7 +196,9 @@ class Avatar:
 
         t0 = time.perf_counter()
         pos, quat, scale = self._canon_free
-        dpos, dscale, dquat = self.sessions["nrdeform"].run(None, {"positions": pos, "body_pose": x["body_pose"]})
+        N, M = self.asset.num_free, self.asset.num_bound
+        dpos, dscale, dquat = self._run("nrdeform", {"positions": pos, "body_pose": x["body_pose"]},
+                                        ((F, N, 3), (F, N, 3), (F, N, 4)))
         free_pos = pos[None] + dpos
         q = quat[None] + dquat
         free_quat = q / np.linalg.norm(q, axis=-1, keepdims=True)
@@ -174,7 +206,8 @@ class Avatar:
         t1 = time.perf_counter()
         feeds = dict(self.feeds, **x, free_positions=np.ascontiguousarray(free_pos, np.float32),
                      free_rotations=np.ascontiguousarray(free_quat, np.float32))
-        fp, fq, bp, bq, joints = self.sessions["skinning"].run(None, feeds)
+        fp, fq, bp, bq, joints = self._run("skinning", feeds,
+                                           ((F, N, 3), (F, N, 4), (F, M, 3), (F, M, 4), (F, None, 3)))
         t2 = time.perf_counter()
         self.timings["deformation"] += t1 - t0
         self.timings["skinning"] += t2 - t1

@@ -96,6 +96,9 @@ def parse_background(value: str, size: int):
         raise PlayError(f"--background: {value!r} is not r,g,b; use e.g. 1,1,1 or 255,255,255")
     if os.path.isfile(value):
         import cv2
+
+        from dwg.runtime.imageheader import check_image_size
+        check_image_size(value, "--background", PlayError)
         img = cv2.imread(value, cv2.IMREAD_COLOR)
         if img is None:
             raise PlayError(f"{value}: --background: not a readable image; pass a PNG/JPEG or a colour")

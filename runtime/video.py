@@ -58,8 +58,21 @@ class _Sink:
         return False
 
 
+# The RGB -> YUV conversion the writer does (swscale, on each frame) and the tags it writes in the
+# colr box: BT.709 primaries, transfer and matrix, limited ("tv"/MPEG) range, the web's default for
+# untagged video too. ffmpeg's enum values: AVCOL_PRI_BT709 = AVCOL_TRC_BT709 = AVCOL_SPC_BT709 = 1,
+# AVCOL_RANGE_MPEG = 1.
+COLOURSPACE, COLOUR_RANGE = "ITU709", "MPEG"
+COLOUR_TAGS = {"color_primaries": 1, "color_trc": 1, "colorspace": 1, "color_range": 1}
+
+
 class Mp4Writer(_Sink):
-    """H.264 (libx264, yuv420p) mp4 writer. Width and height must be even (4:2:0 chroma)."""
+    """H.264 (libx264, yuv420p) mp4 writer. Width and height must be even (4:2:0 chroma).
+
+    For the web: the index (moov) comes before the data (``movflags=faststart``) so a browser can
+    start playing before the download ends, and the colour tags match the conversion used
+    (:data:`COLOURSPACE`, :data:`COLOUR_RANGE`).
+    """
 
     def __init__(self, path, width: int, height: int, fps: float, crf: int = 18, *, inputs=()):
         import av
@@ -71,12 +84,14 @@ class Mp4Writer(_Sink):
         self._tmp = self._open(atomic_output(self.path, inputs=inputs, suffix=".mp4", error=VideoError))
         self.frames = 0
         try:
-            self._container = av.open(self._tmp, mode="w", format="mp4")
+            self._container = av.open(self._tmp, mode="w", format="mp4", options={"movflags": "+faststart"})
             rate = Fraction(fps).limit_denominator(1001)
             self._stream = self._container.add_stream("libx264", rate=rate)
             self._stream.width, self._stream.height = int(width), int(height)
             self._stream.pix_fmt = "yuv420p"
             self._stream.options = {"crf": str(crf), "preset": "veryfast"}
+            for k, v in COLOUR_TAGS.items():
+                setattr(self._stream.codec_context, k, v)
         except Exception:
             self._discard()
             raise
@@ -85,7 +100,8 @@ class Mp4Writer(_Sink):
         import av
 
         frame = np.ascontiguousarray(frame, dtype=np.uint8)
-        vf = av.VideoFrame.from_ndarray(frame, format="rgb24")
+        vf = av.VideoFrame.from_ndarray(frame, format="rgb24").reformat(
+            format="yuv420p", dst_colorspace=COLOURSPACE, dst_color_range=COLOUR_RANGE)
         for packet in self._stream.encode(vf):
             self._container.mux(packet)
         self.frames += 1

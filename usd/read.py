@@ -37,6 +37,7 @@ def _package_entry(path, fld, asset_path, names):
 MAX_PACKAGE_BYTES = 4 << 30
 MAX_ENTRIES = 64
 MAX_SPECS = 20_000
+MAX_VALUES = 64_000_000  # elements of one array attribute (16M Gaussians' positions)
 _EOCD = b"PK\x05\x06"
 
 
@@ -234,6 +235,8 @@ class _StageReader:
         return v
 
     def array(self, v, dtype, fld):
+        if v is not None and hasattr(v, "__len__") and len(v) > MAX_VALUES:
+            raise AssetError.at(self.path, fld, f"{len(v)} values, more than {MAX_VALUES}", FIX)
         try:
             return np.array(v, dtype=dtype)
         except (TypeError, ValueError) as e:

@@ -187,6 +187,9 @@ def _validate_skeleton(path, sk: Skeleton, K):
     _array(path, "bind_transforms", sk.bind_transforms, (J, 4, 4), "f")
     if not np.allclose(sk.bind_transforms[:, 3], [0, 0, 0, 1]):
         raise AssetError.at(path, "Skeleton.bindTransforms", "last row must be (0, 0, 0, 1)", FIX)
+    det = np.linalg.det(np.asarray(sk.bind_transforms, np.float64)[:, :3, :3])
+    if not np.all(np.abs(det) > 1e-12):
+        raise AssetError.at(path, "Skeleton.bindTransforms", f"joint {int(np.argmin(np.abs(det)))}'s matrix is singular", FIX)
     kp = _array(path, "keypoints", sk.keypoints, (None, 3), "f")
     _array(path, "keypoint_joint_indices", sk.keypoint_joint_indices, (kp.shape[0], K), "iu")
     _array(path, "keypoint_joint_weights", sk.keypoint_joint_weights, (kp.shape[0], K), "f")
@@ -241,6 +244,8 @@ def validate(asset: AvatarAsset, path="<avatar>") -> None:
     _validate_gaussians(path, "free", free, C)
     _validate_gaussians(path, "bound", bound, C)
     N = asset.num_free
+    if N < 1:
+        raise AssetError.at(path, "FreeGaussians.positions", "no free Gaussians", FIX)
     _array(path, "free_joint_indices", free.joint_indices, (N, None), "iu")
     _array(path, "free_joint_weights", free.joint_weights, (N, free.joint_indices.shape[1]), "f")
     _check_skin(path, "free", free.joint_indices, free.joint_weights, J)
