@@ -145,7 +145,8 @@ def _array(path, data, key, width, F=None):
     if a.shape[0] > MAX_FRAMES:
         raise _fail(path, key, f"has {a.shape[0]} frames, more than {MAX_FRAMES}", "split the motion")
     # Finite after the cast the player uses: 1e300 is finite in float64 but infinite in float32.
-    a = a.astype(np.float32).astype(np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        a = a.astype(np.float32).astype(np.float64)
     if not np.isfinite(a).all():
         bad = int(np.argwhere(~np.isfinite(a))[0][0])
         raise _fail(path, key, f"holds NaN or infinite values (first at frame {bad})", "clean the motion")
@@ -257,7 +258,8 @@ def _read_motionx(path, a, fps):
     if a.shape[0] > MAX_FRAMES:
         raise _fail(path, key, f"has {a.shape[0]} frames, more than {MAX_FRAMES}", "split the motion")
     # Finite after the cast the player uses: 1e300 is finite in float64 but infinite in float32.
-    a = a.astype(np.float32).astype(np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        a = a.astype(np.float32).astype(np.float64)
     if not np.isfinite(a).all():
         bad = int(np.argwhere(~np.isfinite(a))[0][0])
         raise _fail(path, "array", f"holds NaN or infinite values (first at frame {bad})", "clean the motion")

@@ -8,13 +8,14 @@ Frames are (H, W, 3) uint8 RGB.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 from fractions import Fraction
 
 import numpy as np
 
 from dwg.usd.errors import DwgError
-from dwg.usd.files import atomic_output, atomic_output_dir
+from dwg.usd.files import atomic_output, atomic_output_dir, write_failure
 
 
 class VideoError(DwgError):
@@ -102,15 +103,28 @@ class Mp4Writer(_Sink):
         frame = np.ascontiguousarray(frame, dtype=np.uint8)
         vf = av.VideoFrame.from_ndarray(frame, format="rgb24").reformat(
             format="yuv420p", dst_colorspace=COLOURSPACE, dst_color_range=COLOUR_RANGE)
-        for packet in self._stream.encode(vf):
-            self._container.mux(packet)
+        with self._disk_errors():
+            for packet in self._stream.encode(vf):
+                self._container.mux(packet)
         self.frames += 1
 
     def close(self) -> None:
-        for packet in self._stream.encode():
-            self._container.mux(packet)
-        self._container.close()
+        with self._disk_errors():
+            for packet in self._stream.encode():
+                self._container.mux(packet)
+            self._container.close()
         self._publish()
+
+    @contextlib.contextmanager
+    def _disk_errors(self):
+        """ffmpeg's write failures (full disk, file too large) as one VideoError; the caller aborts."""
+        try:
+            yield
+        except OSError as e:
+            failure = write_failure(e, self.path, "-o/--output", VideoError)
+            if failure is None:
+                raise
+            raise failure from None
 
     def abort(self) -> None:
         try:
@@ -132,8 +146,18 @@ class PngWriter(_Sink):
         import cv2
 
         bgr = np.ascontiguousarray(np.asarray(frame, np.uint8)[..., ::-1])
-        if not cv2.imwrite(os.path.join(self._tmp, f"frame_{self.frames:06d}.png"), bgr):
-            raise VideoError(f"{self.path}: --png-dir: could not write frame {self.frames}; check free space")
+        ok, png = cv2.imencode(".png", bgr)
+        if not ok:
+            raise VideoError(f"{self.path}: --png-dir: could not encode frame {self.frames}")
+        # Written here, not by cv2.imwrite: OpenCV does not report a short write (a full disk).
+        try:
+            with open(os.path.join(self._tmp, f"frame_{self.frames:06d}.png"), "wb") as f:
+                f.write(png.tobytes())
+        except OSError as e:
+            failure = write_failure(e, self.path, "--png-dir", VideoError)
+            if failure is None:
+                raise
+            raise failure from None
         self.frames += 1
 
     def close(self) -> None:

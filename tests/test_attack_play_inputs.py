@@ -97,7 +97,9 @@ def _cases(root):
     cases = []
 
     def play(cid, argv, watch=(), fsize=None):
-        cases.append({"id": cid, "cli": PLAY, "argv": list(argv) + ["--quiet", "--size", "32"], "folder": root,
+        argv = list(argv) + ["--quiet"] + ([] if "--size" in argv else ["--size", "32"]) \
+            + ([] if "--max-frames" in argv else ["--max-frames", "2"])
+        cases.append({"id": cid, "cli": PLAY, "argv": argv, "folder": root,
                       "watch": [AVATAR, MOTION, *watch], "fsize": fsize})
 
     def export(cid, argv, watch=()):
@@ -115,7 +117,7 @@ def _cases(root):
                          "--motion-frame": ["up"], "--no-such-option": [""]}.items():
         for v in values:
             argv = [AVATAR, MOTION, "-o", o, flag] + ([v] if v else [])
-            play(f"option_{flag.strip('-')}_{v}", [a for a in argv if a != "--size" or flag == "--size"])
+            play(f"option_{flag.strip('-')}_{v}", argv)
     bomb = os.path.join(ins, "bomb.png")
     open(bomb, "wb").write(_png(60000, 60000))
     fake = os.path.join(ins, "fake.png")
@@ -154,7 +156,7 @@ def _cases(root):
         play(cid, argv, [p for p in (hard, av_inside, bomb, os.path.join(full, "keep.png")) if p in argv or p == hard])
     # A disk that fills up while the video or the PNGs are written (RLIMIT_FSIZE: writes fail with EFBIG).
     play("disk_full_mp4", [AVATAR, MOTION, "-o", o, "--max-frames", "6"], fsize=2000)
-    play("disk_full_png", [AVATAR, MOTION, "--png-dir", os.path.join(outs, "pngs"), "--max-frames", "3"], fsize=200)
+    play("disk_full_png", [AVATAR, MOTION, "--png-dir", os.path.join(outs, "pngs"), "--max-frames", "3"], fsize=40)
     u = os.path.join(outs, "a.usdz")
     for cid, argv in {
         "export_gaussians_0": ["-o", u, "--gaussians", "0"], "export_gaussians_1": ["-o", u, "--gaussians", "1"],
@@ -191,7 +193,7 @@ def test_every_bad_input_is_one_line_exit_2_and_leaves_nothing(results):
             check(res[c["id"]], "dwg-play" if c["cli"] == PLAY else "dwg-export")
         except AssertionError as e:
             failures[c["id"]] = str(e)[:300]
-    assert not failures, failures
+    assert not failures, "\n".join(f"{k}: {v}" for k, v in failures.items())
 
 
 def test_refusals_name_the_problem(results):

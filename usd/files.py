@@ -37,6 +37,15 @@ def _same_file(a: str, b: str) -> bool:
 _WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO, errno.EROFS, errno.EACCES, errno.EPERM}
 
 
+def write_failure(e: OSError, path, field: str = "output path", error: type = DwgError):
+    """The one-line error for a write that failed because of the machine (full disk, file too
+    large, read-only), or None when ``e`` is something else (then it is a bug and propagates)."""
+    if getattr(e, "errno", None) in _WRITE_ERRNOS:
+        return error.at(os.fspath(path), field, f"could not be written ({os.strerror(e.errno)})",
+                        "free some space or choose another location")
+    return None
+
+
 def _inside(inner: str, folder: str) -> bool:
     a, b = os.path.realpath(inner), os.path.realpath(folder)
     return os.path.commonpath([a, b]) == b
@@ -110,9 +119,9 @@ def atomic_output(path, *, field: str = "output path", inputs: Iterable = (), su
     except OSError as e:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        if e.errno in _WRITE_ERRNOS:
-            raise error.at(path, field, f"could not be written ({os.strerror(e.errno)})",
-                           "free some space or choose another location") from None
+        failure = write_failure(e, path, field, error)
+        if failure is not None:
+            raise failure from None
         raise
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -149,9 +158,9 @@ def atomic_output_dir(path, *, field: str = "output folder", inputs: Iterable = 
         done = True
     except OSError as e:
         shutil.rmtree(tmp, ignore_errors=True)
-        if e.errno in _WRITE_ERRNOS:
-            raise error.at(path, field, f"could not be written ({os.strerror(e.errno)})",
-                           "free some space or choose another location") from None
+        failure = write_failure(e, path, field, error)
+        if failure is not None:
+            raise failure from None
         raise
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
