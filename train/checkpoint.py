@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import stat
+import warnings
 
 import numpy as np
 import torch
@@ -40,7 +41,9 @@ def safe_torch_load(path, *, field: str = "checkpoint", fix: str = "pass a file 
     if st.st_size == 0:
         raise error.at(path, field, "is empty", fix)
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():  # torch warns about foreign pickle protocols: the refusal says it all
+            warnings.simplefilter("ignore")
+            return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError, EOFError, ...
         text = str(e)
         why = ("it needs code to load (only tensors and plain data are read)"
