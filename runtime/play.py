@@ -191,7 +191,7 @@ def play(args, out=sys.stderr) -> dict:
 
 def main(argv=None) -> int:
     """``dwg-play``: exit 0, or 2 with one line for bad input (see :func:`dwg.usd.cli.run_cli`)."""
-    return run_cli("dwg-play", lambda a: play(build_parser().parse_args(a)) and 0, argv)
+    return run_cli("dwg-play", lambda a: play(build_parser().parse_args(a)) and None, argv)
 
 
 if __name__ == "__main__":

@@ -118,9 +118,9 @@ def _overlapping(dst):
     open(dst, "wb").write(bytes(blob))
 
 
-def _many_entries(dst, n=200_000):
-    """About 10 MB of directory: far more entries than any avatar."""
-    _zip(dst, _entries()[:1] + [(f"x/{i:07d}.png", b"") for i in range(n)])
+def _many_entries(dst, n=60_000):
+    """About 10 MB of zip headers: far more entries than any avatar (and not zip64)."""
+    _zip(dst, _entries()[:1] + [(f"x/{i:07d}{'_' * 40}.png", b"") for i in range(n)])
 
 
 def _build(root):
@@ -333,7 +333,7 @@ def test_every_crafted_package_is_refused_in_one_line(results):
 def test_refusals_name_the_problem(results):
     _, res = results
     expect = {"duplicate_stage": "twice", "duplicate_graph": "twice", "overlapping": "overlaps",
-              "many_entries_10MB": "entries", "sublayer_fifo": "sublayer, reference or payload",
+              "many_entries_10MB": "entries, more than", "sublayer_fifo": "sublayer, reference or payload",
               "reference_fifo": "sublayer, reference or payload", "payload_file": "sublayer, reference or payload",
               "asset_fifo": "outside the package", "asset_array_outside": "outside the package",
               "clips": "clips", "dev_zero": "not a regular file", "fifo": "not a regular file",
