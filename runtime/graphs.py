@@ -38,6 +38,7 @@ NRDEFORM_INPUTS = ("positions", "body_pose")
 NRDEFORM_OUTPUTS = ("position_offsets", "scale_offsets", "rotation_offsets")
 # Inputs each graph must take, by the name the package stores it under (/Avatar/Graphs/<name>).
 GRAPH_INPUTS = {"skinning": SKINNING_INPUTS, "nrdeform": NRDEFORM_INPUTS}
+GRAPH_OUTPUTS = {"skinning": SKINNING_OUTPUTS, "nrdeform": NRDEFORM_OUTPUTS}
 # The registry: graph name -> the interface version this dwg reads (and its exporter writes).
 GRAPH_INTERFACES = {"skinning": 2, "nrdeform": 1}
 # Graphs every avatar carries; the others in GRAPH_INTERFACES are optional.

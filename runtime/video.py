@@ -8,13 +8,14 @@ Frames are (H, W, 3) uint8 RGB.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 from fractions import Fraction
 
 import numpy as np
 
 from dwg.usd.errors import DwgError
-from dwg.usd.files import atomic_output, atomic_output_dir
+from dwg.usd.files import atomic_output, atomic_output_dir, write_failure
 
 
 class VideoError(DwgError):
@@ -58,8 +59,21 @@ class _Sink:
         return False
 
 
+# The RGB -> YUV conversion the writer does (swscale, on each frame) and the tags it writes in the
+# colr box: BT.709 primaries, transfer and matrix, limited ("tv"/MPEG) range, the web's default for
+# untagged video too. ffmpeg's enum values: AVCOL_PRI_BT709 = AVCOL_TRC_BT709 = AVCOL_SPC_BT709 = 1,
+# AVCOL_RANGE_MPEG = 1.
+COLOURSPACE, COLOUR_RANGE = "ITU709", "MPEG"
+COLOUR_TAGS = {"color_primaries": 1, "color_trc": 1, "colorspace": 1, "color_range": 1}
+
+
 class Mp4Writer(_Sink):
-    """H.264 (libx264, yuv420p) mp4 writer. Width and height must be even (4:2:0 chroma)."""
+    """H.264 (libx264, yuv420p) mp4 writer. Width and height must be even (4:2:0 chroma).
+
+    For the web: the index (moov) comes before the data (``movflags=faststart``) so a browser can
+    start playing before the download ends, and the colour tags match the conversion used
+    (:data:`COLOURSPACE`, :data:`COLOUR_RANGE`).
+    """
 
     def __init__(self, path, width: int, height: int, fps: float, crf: int = 18, *, inputs=()):
         import av
@@ -71,12 +85,14 @@ class Mp4Writer(_Sink):
         self._tmp = self._open(atomic_output(self.path, inputs=inputs, suffix=".mp4", error=VideoError))
         self.frames = 0
         try:
-            self._container = av.open(self._tmp, mode="w", format="mp4")
+            self._container = av.open(self._tmp, mode="w", format="mp4", options={"movflags": "+faststart"})
             rate = Fraction(fps).limit_denominator(1001)
             self._stream = self._container.add_stream("libx264", rate=rate)
             self._stream.width, self._stream.height = int(width), int(height)
             self._stream.pix_fmt = "yuv420p"
             self._stream.options = {"crf": str(crf), "preset": "veryfast"}
+            for k, v in COLOUR_TAGS.items():
+                setattr(self._stream.codec_context, k, v)
         except Exception:
             self._discard()
             raise
@@ -85,16 +101,30 @@ class Mp4Writer(_Sink):
         import av
 
         frame = np.ascontiguousarray(frame, dtype=np.uint8)
-        vf = av.VideoFrame.from_ndarray(frame, format="rgb24")
-        for packet in self._stream.encode(vf):
-            self._container.mux(packet)
+        vf = av.VideoFrame.from_ndarray(frame, format="rgb24").reformat(
+            format="yuv420p", dst_colorspace=COLOURSPACE, dst_color_range=COLOUR_RANGE)
+        with self._disk_errors():
+            for packet in self._stream.encode(vf):
+                self._container.mux(packet)
         self.frames += 1
 
     def close(self) -> None:
-        for packet in self._stream.encode():
-            self._container.mux(packet)
-        self._container.close()
+        with self._disk_errors():
+            for packet in self._stream.encode():
+                self._container.mux(packet)
+            self._container.close()
         self._publish()
+
+    @contextlib.contextmanager
+    def _disk_errors(self):
+        """ffmpeg's write failures (full disk, file too large) as one VideoError; the caller aborts."""
+        try:
+            yield
+        except OSError as e:
+            failure = write_failure(e, self.path, "-o/--output", VideoError)
+            if failure is None:
+                raise
+            raise failure from None
 
     def abort(self) -> None:
         try:
@@ -116,8 +146,18 @@ class PngWriter(_Sink):
         import cv2
 
         bgr = np.ascontiguousarray(np.asarray(frame, np.uint8)[..., ::-1])
-        if not cv2.imwrite(os.path.join(self._tmp, f"frame_{self.frames:06d}.png"), bgr):
-            raise VideoError(f"{self.path}: --png-dir: could not write frame {self.frames}; check free space")
+        ok, png = cv2.imencode(".png", bgr)
+        if not ok:
+            raise VideoError(f"{self.path}: --png-dir: could not encode frame {self.frames}")
+        # Written here, not by cv2.imwrite: OpenCV does not report a short write (a full disk).
+        try:
+            with open(os.path.join(self._tmp, f"frame_{self.frames:06d}.png"), "wb") as f:
+                f.write(png.tobytes())
+        except OSError as e:
+            failure = write_failure(e, self.path, "--png-dir", VideoError)
+            if failure is None:
+                raise
+            raise failure from None
         self.frames += 1
 
     def close(self) -> None:

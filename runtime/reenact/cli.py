@@ -12,12 +12,12 @@ This module parses and opens the inputs; ``dwg.runtime.reenact.reenact`` does th
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
 from fractions import Fraction
 
+from dwg.usd.cli import ArgumentParser, run_cli
 from dwg.usd.errors import DwgError
 from dwg.usd.files import check_output
 
@@ -26,8 +26,8 @@ class ReenactError(DwgError):
     """A command-line option or input is unusable (the message names it and the fix)."""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="dwg-reenact", description="Put a dwg avatar into a video in place of a tracked person.")
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(prog="dwg-reenact", description="Put a dwg avatar into a video in place of a tracked person.")
     p.add_argument("avatar", help="avatar .usdz")
     p.add_argument("video", help="the source video")
     p.add_argument("track", help="dwg track .npz, Motion-X ReEnact JSON/zip, SMPLer-X or TRAM output folder")
@@ -190,17 +190,8 @@ def _frames(path, what, start, n):
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        run(args)
-    except DwgError as e:
-        print(f"dwg-reenact: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("dwg-reenact: interrupted; no output written", file=sys.stderr)
-        return 130
-    return 0
-
+    """``dwg-reenact``: exit 0, or 2 with one line for bad input (see :func:`dwg.usd.cli.run_cli`)."""
+    return run_cli("dwg-reenact", lambda a: run(build_parser().parse_args(a)) and None, argv)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -29,7 +29,7 @@ from __future__ import annotations
 import tempfile
 import time
 import zlib
-from typing import Callable, Iterable, Iterator
+from typing import Iterable, Iterator
 
 import numpy as np
 
