@@ -17,7 +17,7 @@ from dwg.runtime.cameras import Camera
 from dwg.runtime.reenact import (Track, decode_rle, load_track, rasterize_silhouette, read_rle_masks, reenact,
                                  save_track, track_motion)
 from dwg.runtime.reenact.cli import main as reenact_main
-from dwg.usd import read_avatar, write_avatar
+from dwg.usd import BODY_PART, read_avatar, write_avatar
 
 W, H, N = 64, 48, 10
 FPS = Fraction(25)
@@ -237,7 +237,11 @@ def test_gaps_show_the_background_and_the_fallback_silhouette_removes_the_person
     tr_full, bgs, frames, src_alpha = scenes[False]
     keep = [0, 1, 2, 5, 6, 7, 8, 9]
     tr = _scene_track(False, frames=keep)
-    other = Avatar(dataclasses.replace(assets[0], free=dataclasses.replace(assets[0].free, sh=-assets[0].free.sh)))
+    a0 = assets[0]  # the sample carries the template body mesh (format 2): take it out
+    free = dataclasses.replace(a0.free, sh=-a0.free.sh, body_triangles=np.zeros(0, np.int32),
+                               body_barycentrics=np.zeros((0, 3), np.float32))
+    other = Avatar(dataclasses.replace(a0, free=free, parts=tuple(p for p in a0.parts if p.name != BODY_PART)))
+    assert other.body_faces is None
     notes = []
     out = list(reenact(other, tr, lambda: iter(frames), (W, H), num_frames=N, notes=notes))
     assert any("no template body mesh" in n for n in notes)
