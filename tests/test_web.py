@@ -187,7 +187,7 @@ def test_view_dependent_colour_and_nrdeform_match_runtime(browser, tmp_path):
     from dwg.usd import write_avatar
     asset = sh3_asset()
     write_avatar(asset, tmp_path / "sh3.usdz")
-    asset.graphs = dict(asset.graphs, nrdeform=mlp_deform_graph())
+    asset.graphs = dict(asset.graphs, nrdeform=GraphRecord(mlp_deform_graph(), GRAPH_INTERFACES["nrdeform"]))
     write_avatar(asset, tmp_path / "sh3_deformed.usdz")
     folder = export_web(tmp_path / "site", tmp_path / "sh3_deformed.usdz", [sample_paths()[1]], nrdeform=True)
     assert sorted(os.listdir(os.path.join(folder, "vendor"))) == ["ort-wasm-simd-threaded.mjs",

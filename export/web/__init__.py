@@ -101,7 +101,7 @@ def web_arrays(asset: AvatarAsset) -> tuple[dict, dict, dict]:
     meta = {"joints": J, "parents": [int(p) for p in parents], "num_free": int(free[0].shape[0]),
             "num_bound": int(bound[0].shape[0]), "num_expression": int(feeds["part_exprdirs"].shape[0]),
             "bounds": [lo.tolist(), hi.tolist()], "prompt": prompt, "sh_degree": sh_degree}
-    graphs = {"nrdeform": bytes(asset.graphs["nrdeform"])}
+    graphs = {"nrdeform": bytes(asset.graphs["nrdeform"].onnx)}
     return arrays, meta, graphs
 
 
