@@ -184,7 +184,8 @@ def test_view_dependent_colour_and_nrdeform_match_runtime(browser, tmp_path):
     if not NPM:
         pytest.skip("npm is not installed (Debian: apt-get install npm): the page's onnxruntime-web comes from it")
     from dwg.runtime.avatar import Avatar
-    from dwg.usd import write_avatar
+    from dwg.runtime.graphs import GRAPH_INTERFACES
+    from dwg.usd import GraphRecord, write_avatar
     asset = sh3_asset()
     write_avatar(asset, tmp_path / "sh3.usdz")
     asset.graphs = dict(asset.graphs, nrdeform=GraphRecord(mlp_deform_graph(), GRAPH_INTERFACES["nrdeform"]))
