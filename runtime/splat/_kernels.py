@@ -44,12 +44,21 @@ def _fetch_add(typingctx, counter, index, value):
 
     return types.int64(counter, types.intp, types.int64), codegen
 
+_F0 = np.float32(0.0)
 _F0_5 = np.float32(0.5)
 _F1 = np.float32(1.0)
 _FM0_5 = np.float32(-0.5)
 _ALPHA_MAX = np.float32(ALPHA_MAX)
 _ALPHA_MIN = np.float32(ALPHA_MIN)
 _T_MIN = np.float32(T_MIN)
+# Cephes' expf: exp(x) = 2^n exp(x - n ln 2), ln 2 split in two for an exact product, and a degree-7
+# polynomial on [-ln2/2, ln2/2]; below _EXP_LO the result would be a denormal (and alpha < 1/255).
+_EXP_LO = np.float32(-87.0)
+_LOG2E = np.float32(1.44269504088896341)
+_LN2_HI = np.float32(0.693359375)
+_LN2_LO = np.float32(-2.12194440e-4)
+_EXP_P0, _EXP_P1, _EXP_P2, _EXP_P3, _EXP_P4, _EXP_P5 = (np.float32(c) for c in (
+    1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1))
 # Columns of the per-splat parameter rows handed to the compositor (front-to-back order).
 _U, _V, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _EX, _EY, _RE = range(13)
 _NPARAM = 13
@@ -313,35 +322,77 @@ def bin_splats(prep: Prepared):
     return _bin_tiles(prep.rects, prep.order, gx, gx * gy, numba.get_num_threads())
 
 
+@intrinsic
+def _pow2(typingctx, n):
+    """2^n as float32 for a float32 ``n`` holding a whole number in [-126, 127], built in the
+    exponent bits (int32 lanes only, so a row of them stays one SIMD vector)."""
+    if n != types.float32:
+        return None
+
+    def codegen(context, builder, signature, args):
+        i32 = context.get_value_type(types.int32)
+        e = builder.add(builder.fptosi(args[0], i32), i32(127))
+        return builder.bitcast(builder.shl(e, i32(23)), context.get_value_type(types.float32))
+
+    return types.float32(types.float32), codegen
+
+
+@numba.njit(cache=True, inline="always")
+def _exp_neg(x):
+    """exp(x) in float32 for x <= 0 (Cephes' expf: within 2 ulp of libm), branch-free so that a
+    row of pixels evaluates as one SIMD loop (numba has no vector exp without Intel's SVML)."""
+    x = max(x, _EXP_LO)
+    n = np.floor(x * _LOG2E + _F0_5)
+    x = x - n * _LN2_HI
+    x = x - n * _LN2_LO
+    z = x * x
+    y = ((((((_EXP_P0 * x + _EXP_P1) * x + _EXP_P2) * x + _EXP_P3) * x + _EXP_P4) * x + _EXP_P5) * z
+         + x + _F1)
+    return y * _pow2(n)
 
 
 @numba.njit(cache=True)
 def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, image, depth):
-    """Composite one 16x16 tile front to back (a plain function: the parallel loop only calls it)."""
+    """Composite one 16x16 tile front to back (a plain function: the parallel loop only calls it).
+
+    A splat is evaluated a tile row at a time: the 16 pixels of a row are one branch-free loop
+    that LLVM turns into SIMD (16 float32 lanes), pixels outside the splat's box, finished or off
+    the image getting alpha 0, which leaves them exactly unchanged. Rows and whole splats that
+    miss what is still compositing are skipped with bit tests, as before.
+    """
     full = (1 << TILE) - 1
     i0 = (t // grid_x) * TILE
     j0 = (t % grid_x) * TILE
     i1 = min(i0 + TILE, height)
     j1 = min(j0 + TILE, width)
-    trans = np.ones(TILE * TILE, np.float32)
-    acc = np.zeros((TILE * TILE, 4), np.float32)  # r, g, b, depth
+    # Planar per-pixel state (row-major 16x16), so a row is 16 consecutive lanes of each.
+    buf = np.zeros((6, TILE * TILE), np.float32)
+    trans, acc_r, acc_g, acc_b, acc_z, live = buf[0], buf[1], buf[2], buf[3], buf[4], buf[5]
     # One bit per pixel still compositing, per tile row: finished pixels cost nothing later.
     rows = np.zeros(TILE, np.int64)
     for i in range(i1 - i0):
         rows[i] = (1 << (j1 - j0)) - 1
+        for c in range(j1 - j0):
+            live[i * TILE + c] = _F1
+    for p in range(TILE * TILE):
+        trans[p] = _F1
     active = (i1 - i0) * (j1 - j0)
     # Bounding bits of what is still live: rows holding a live pixel and the union of live
     # columns; a splat whose box misses them costs one test (a body's inner tiles fill up early).
     live_rows = (1 << (i1 - i0)) - 1
     live_cols = rows[0]
+    # Pixel centres' x offsets in the tile, in float32 as the scalar loop had them.
+    xs = np.empty(TILE, np.float32)
+    for c in range(TILE):
+        xs[c] = np.float32(j0 + c) + _F0_5
     for s in range(offsets[t], offsets[t + 1]):
         k = ids[s]
-        # Scalars in locals: the stores into acc/trans could alias params for the compiler.
+        # Scalars in locals: the stores into the pixel state could alias params for the compiler.
         u, v, op = params[k, _U], params[k, _V], params[k, _OP]
         qa, qb, qc = params[k, _CA], params[k, _CB], params[k, _CC]
         cr, cg, cb_, cz = params[k, _R], params[k, _G], params[k, _B], params[k, _Z]
         ex, ey = params[k, _EX], params[k, _EY]
-        # power below this gives alpha < 1/255 (with a margin): skip the exp for those pixels.
+        # power below this gives alpha < 1/255 (with a margin): those pixels are skipped.
         low = _FM0_5 * params[k, _RE]
         # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, within the tile.
         ra = max(i0, int(np.ceil(v - ey - _F0_5)))
@@ -354,40 +405,26 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
         rspan = live_rows & (full >> (TILE - 1 - (rb - i0))) & ~((1 << (ra - i0)) - 1)
         if rspan == 0 or (live_cols & span) == 0:
             continue
-        stopped = False
+        # The box's columns as pixel-centre x (whole numbers + 0.5: exact in float32).
+        x_lo = np.float32(j0 + ca) + _F0_5
+        x_hi = np.float32(j0 + cb) + _F0_5
+        stopped = 0
         while rspan != 0:
             r = trailing_zeros(rspan)
             rspan &= rspan - 1
-            i = i0 + r
-            m = rows[r] & span
-            if m == 0:
+            if rows[r] & span == 0:
                 continue
-            dy = v - (np.float32(i) + _F0_5)
-            while m != 0:
-                c = trailing_zeros(m)
-                m &= m - 1
-                dx = u - (np.float32(j0 + c) + _F0_5)
-                power = _FM0_5 * (qa * dx * dx + qc * dy * dy) - qb * dx * dy
-                if power < low:
-                    continue
-                alpha = min(_ALPHA_MAX, op * np.exp(power))
-                # Branch-free skip (mispredictions cost more than the exp): a skipped splat gets
-                # alpha 0, which leaves T, the colour and the depth exactly unchanged below.
-                alpha = alpha if (power <= 0) & (alpha >= _ALPHA_MIN) else np.float32(0)
-                p = r * TILE + c
-                t_next = trans[p] * (_F1 - alpha)
-                if t_next < _T_MIN:
-                    rows[r] &= ~(1 << c)
-                    active -= 1
-                    stopped = True
-                    continue
-                w = alpha * trans[p]
-                acc[p, 0] += cr * w
-                acc[p, 1] += cg * w
-                acc[p, 2] += cb_ * w
-                acc[p, 3] += cz * w
-                trans[p] = t_next
+            dy = v - (np.float32(i0 + r) + _F0_5)
+            if _composite_row(buf, r * TILE, xs, u, dy, qa, qb, qc, op, low, cr, cg, cb_, cz, x_lo, x_hi):
+                m = 0
+                for c in range(TILE):
+                    if buf[5, r * TILE + c] != _F0:
+                        m |= 1 << c
+                    elif rows[r] & (1 << c):
+                        stopped += 1
+                rows[r] = m
         if stopped:
+            active -= stopped
             if active == 0:
                 break
             live_rows = 0
@@ -399,10 +436,50 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
     for i in range(i0, i1):
         for j in range(j0, j1):
             p = (i - i0) * TILE + (j - j0)
-            for c in range(3):
-                image[i, j, c] = acc[p, c] + trans[p] * background[c]
+            image[i, j, 0] = acc_r[p] + trans[p] * background[0]
+            image[i, j, 1] = acc_g[p] + trans[p] * background[1]
+            image[i, j, 2] = acc_b[p] + trans[p] * background[2]
             image[i, j, 3] = _F1 - trans[p]
-            depth[i, j] = acc[p, 3]
+            depth[i, j] = acc_z[p]
+
+
+@numba.njit(cache=True, inline="always", fastmath={"contract"})
+def _composite_row(buf, base, xs, u, dy, qa, qb, qc, op, low, cr, cg, cb_, cz, x_lo, x_hi):
+    """One splat over the 16 pixels of a tile row (buf[:, base:base + 16]: T, r, g, b, depth,
+    live; xs their centres' x), branch-free; returns whether it finished a pixel.
+
+    Pixels whose centre x is outside [x_lo, x_hi] are outside the splat's box. Everything is
+    float32 or a float32 comparison, so LLVM makes the loop SIMD (two 8-lane AVX registers here;
+    contract: multiply-adds fuse, each rounding once). An 8-lane pass for narrow boxes measured
+    twice slower (LLVM unrolls the short loop fully and then leaves it scalar), and so did a
+    per-row chord of the ellipse (its sqrt per row costs as much as the row's SIMD pass).
+    """
+    qdy = qc * dy * dy
+    stops = False
+    for c in range(TILE):
+        p = base + c
+        x = xs[c]
+        dx = u - x
+        power = _FM0_5 * (qa * dx * dx + qdy) - qb * dx * dy
+        alpha = min(_ALPHA_MAX, op * _exp_neg(min(power, _F0)))
+        # A pixel the splat does not reach, or one already finished, gets alpha 0: T, colour and
+        # depth stay exactly as they are.
+        keep = ((buf[5, p] != _F0) & (x >= x_lo) & (x <= x_hi) & (power >= low)
+                & (power <= _F0) & (alpha >= _ALPHA_MIN))
+        alpha = alpha if keep else _F0
+        t = buf[0, p]
+        t_next = t * (_F1 - alpha)
+        # The splat that would take T under 1e-4 is not drawn; the pixel stops before it.
+        stop = t_next < _T_MIN
+        w = _F0 if stop else alpha * t
+        buf[1, p] += cr * w
+        buf[2, p] += cg * w
+        buf[3, p] += cb_ * w
+        buf[4, p] += cz * w
+        buf[0, p] = t if stop else t_next
+        buf[5, p] = _F0 if stop else buf[5, p]
+        stops |= stop
+    return stops
 
 
 @numba.njit(parallel=True, cache=True)
