@@ -35,6 +35,7 @@ from typing import Callable, Iterable, Iterator, Union
 import numpy as np
 
 from dwg.runtime.cameras import Camera, intrinsics, look_at
+from dwg.runtime.pipeline import SinkThread, prefetched
 
 WHITE = (1.0, 1.0, 1.0)
 _END = object()  # what next() returns when cameras or backgrounds run out
@@ -45,37 +46,56 @@ Cameras = Union[Iterable[Camera], Callable[[int, np.ndarray], Camera]]
 
 
 def render_frames(avatar, motion, cameras: Cameras, backgrounds=WHITE, *, chunk: int = 8,
-                  max_frames: int | None = None) -> Iterator[np.ndarray]:
+                  max_frames: int | None = None, pose_ahead: int = 0) -> Iterator[np.ndarray]:
     """Yield the composited frames of ``motion`` played by ``avatar`` (see the module docstring).
 
     avatar: a :class:`~dwg.runtime.avatar.Avatar`; motion: a :class:`~dwg.runtime.motion.Motion`
     already at the output frame rate; max_frames: stop after this many (default: all).
+    pose_ahead: pose up to this many chunks ahead on a worker thread while frames render (the
+    same frames; motion.params and Avatar.pose then run on that thread); 0 poses a chunk only
+    when its first frame is asked for.
     The arguments are checked here, before the first frame; the frames come lazily.
     """
     n = _frame_count(motion, max_frames)
     if int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk: {chunk!r} must be a positive whole number of frames")
+    if int(pose_ahead) != pose_ahead or pose_ahead < 0:
+        raise ValueError(f"pose_ahead: {pose_ahead!r} must be a whole number of chunks >= 0")
     camera_at = _camera_source(cameras, n)
     colour, images = _background_source(backgrounds, n)
-    return _frames(avatar, motion, n, int(chunk), camera_at, colour, images)
+    chunks = _posed_chunks(avatar, motion, n, int(chunk))
+    if pose_ahead:
+        chunks = prefetched(chunks, int(pose_ahead))
+    return _frames(avatar, chunks, n, camera_at, colour, images)
 
 
 def play(avatar, motion, cameras: Cameras, backgrounds=WHITE, sinks: Iterable = (), *, chunk: int = 8,
-         max_frames: int | None = None, on_frame: Callable[[int], None] | None = None) -> dict:
+         max_frames: int | None = None, on_frame: Callable[[int], None] | None = None,
+         pose_ahead: int = 1, encode_ahead: int = 2) -> dict:
     """Play ``motion`` into every sink; return seconds per stage and the frame count.
 
     sinks: objects with ``write(rgb)`` ((H, W, 3) uint8), ``close()`` and ``abort()``, such as
     ``dwg.runtime.video.Mp4Writer`` / ``PngWriter``: each gets every frame, then ``close()``; on any
     error (or KeyboardInterrupt) every sink gets ``abort()`` instead and the error propagates.
     on_frame: called with the frame index once that frame has reached the sinks (progress bars).
+    pose_ahead: chunks posed ahead on a worker thread (see :func:`render_frames`); encode_ahead:
+    frames queued for the sinks, which then write (and on_frame runs) on a thread of their own;
+    both 0: the sequential loop on the calling thread. The frames and their order are the same.
     Returns {"deformation", "skinning", "splat", "encode": seconds this run spent in each,
     "frames": frames written}; "encode" is the time inside the sinks' write and close.
     """
     sinks = list(sinks)
     before = {k: avatar.timings[k] for k in STAGES}
+    if int(encode_ahead) != encode_ahead or encode_ahead < 0:
+        raise ValueError(f"encode_ahead: {encode_ahead!r} must be a whole number of frames >= 0")
+    if encode_ahead:
+        return _play_threaded(avatar, motion, cameras, backgrounds, sinks, before, chunk=chunk,
+                              max_frames=max_frames, on_frame=on_frame, pose_ahead=pose_ahead,
+                              encode_ahead=int(encode_ahead))
     encode, frames = 0.0, 0
     try:
-        for rgb in render_frames(avatar, motion, cameras, backgrounds, chunk=chunk, max_frames=max_frames):
+        for rgb in render_frames(avatar, motion, cameras, backgrounds, chunk=chunk, max_frames=max_frames,
+                                 pose_ahead=pose_ahead):
             t = time.perf_counter()
             for s in sinks:
                 s.write(rgb)
@@ -93,6 +113,31 @@ def play(avatar, motion, cameras: Cameras, backgrounds=WHITE, sinks: Iterable = 
         raise
     stats = {k: avatar.timings[k] - before[k] for k in STAGES}
     stats.update(encode=encode, frames=frames)
+    return stats
+
+
+def _play_threaded(avatar, motion, cameras, backgrounds, sinks, before, *, encode_ahead, **kw) -> dict:
+    """``play`` with the sinks on their own thread: this one poses (or waits for the posing
+    thread) and renders, the sink thread writes the frame before."""
+    writer = None
+    frames = None
+    try:
+        frames = render_frames(avatar, motion, cameras, backgrounds, chunk=kw["chunk"],
+                               max_frames=kw["max_frames"], pose_ahead=kw["pose_ahead"])
+        writer = SinkThread(sinks, encode_ahead, kw["on_frame"])
+        for rgb in frames:
+            writer.put(rgb)
+        writer.finish()
+    except BaseException:
+        if frames is not None:
+            frames.close()  # stops the posing thread
+        if writer is not None:
+            writer.abandon()  # the frames rendered before the error still reach the sinks
+        for s in sinks:
+            s.abort()
+        raise
+    stats = {k: avatar.timings[k] - before[k] for k in STAGES}
+    stats.update(encode=writer.encode, frames=writer.written)
     return stats
 
 
@@ -154,16 +199,23 @@ def _framing(avatar, size, fovy_deg, anchor=None):
 # --------------------------------------------------------------------------- the loop and its checks
 
 
-def _frames(avatar, motion, n, chunk, camera_at, colour, images):
+def _posed_chunks(avatar, motion, n, chunk):
     for start in range(0, n, chunk):
         stop = min(n, start + chunk)
-        posed = avatar.pose(avatar.motion_params(motion, start, stop))
-        for f in range(stop - start):
-            cam = camera_at(start + f, posed.joints[f])
-            if images is None:
-                yield avatar.render(posed, f, cam, background=colour)
-            else:
-                yield avatar.render(posed, f, cam, image=_image(next(images, _END), start + f, n, cam))
+        yield start, stop, avatar.pose(avatar.motion_params(motion, start, stop))
+
+
+def _frames(avatar, chunks, n, camera_at, colour, images):
+    try:
+        for start, stop, posed in chunks:
+            for f in range(stop - start):
+                cam = camera_at(start + f, posed.joints[f])
+                if images is None:
+                    yield avatar.render(posed, f, cam, background=colour)
+                else:
+                    yield avatar.render(posed, f, cam, image=_image(next(images, _END), start + f, n, cam))
+    finally:
+        chunks.close()  # a posing thread stops with the frames
 
 
 def _frame_count(motion, max_frames):
