@@ -1,6 +1,11 @@
 """End-to-end player speed and memory (CPU, no torch), through the player API (dwg.runtime.player).
 
     .venv/bin/python benchmarks/play.py [--frames 30] [--size 512] [--long 10000] [--threads N]
+                                        [--baseline 011805a]
+
+0. First frame: seconds from starting ``dwg-play --sample --max-frames 1`` in a fresh process to
+   its exit with the frame written, with NUMBA_CACHE_DIR an empty folder (a fresh install: numba
+   compiles every kernel) and again with that cache filled.
 
 1. Per-stage milliseconds per frame and end-to-end fps at --size for the built-in sample avatar and
    for a 100k-Gaussian avatar (the sample's free Gaussians tiled with jitter up to 100k in all; the
@@ -8,11 +13,16 @@
 2. Peak memory of a long motion (--long frames, looped sample motion) at 32x32 with a 4k-Gaussian
    subset of the sample, against a run 10x shorter: ru_maxrss of a fresh process for each, so a flat
    streaming player shows the same peak for both.
+Rows of 1.: "threaded" is play() as dwg-play runs it (posing ahead on a worker thread, sinks on
+theirs), "sequential" the same kernels with pose_ahead=0, encode_ahead=0 (the loop before the
+pipeline), and with --baseline REV "sequential @REV" also swaps in that revision's splat kernels
+(benchmarks/splat.py baseline_kernels): the code of REV, in the same run.
 Also writes benchmarks/figures/play_frame.png (one 512x512 frame of the sample).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -27,7 +37,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FPS = 30.0  # dwg-play's default output rate
 
 
-def run_clip(avatar_path, motion_path, frames, size, threads=None, png=None):
+def run_clip(avatar_path, motion_path, frames, size, threads=None, png=None, pipeline=True):
     """dwg-play's work through the player API: read the motion and avatar, play to an mp4 (and PNGs)."""
     from dwg.runtime import player
     from dwg.runtime.avatar import Avatar
@@ -39,8 +49,9 @@ def run_clip(avatar_path, motion_path, frames, size, threads=None, png=None):
         parse = time.perf_counter() - t0
         avatar = Avatar.load(avatar_path, threads=threads)
         sinks = [Mp4Writer(os.path.join(tmp, "o.mp4"), size, size, FPS)] + ([PngWriter(png)] if png else [])
+        ahead = {} if pipeline else {"pose_ahead": 0, "encode_ahead": 0}
         stages = player.play(avatar, motion, player.front_cameras(avatar, size), player.WHITE, sinks,
-                             max_frames=frames)
+                             max_frames=frames, **ahead)
         wall = time.perf_counter() - t0
     stages["motion parse"] = parse
     return wall, stages
@@ -88,13 +99,39 @@ def peak_memory(avatar_path, motion_path, frames):
     return r
 
 
+@contextlib.contextmanager
+def splat_kernels(module):
+    """dwg.runtime.splat.splat runs ``module``'s kernels inside the block (None: today's)."""
+    key = "dwg.runtime.splat._kernels"
+    if module is None:
+        yield
+        return
+    import dwg.runtime.splat._kernels  # noqa: F401
+    saved = sys.modules[key]
+    sys.modules[key] = module
+    try:
+        yield
+    finally:
+        sys.modules[key] = saved
+
+
+def first_frame(cache_dir):
+    """Seconds for ``dwg-play --sample`` to write one frame in a fresh process with this numba cache."""
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "dwg.runtime.play", "--sample", "-o", os.path.join(tmp, "o.mp4"),
+                        "--max-frames", "1", "--quiet"], env=env, check=True, capture_output=True)
+        return time.perf_counter() - t0
+
+
 def report(name, wall, st):
     n = st["frames"]
     stages = ("motion parse", "deformation", "skinning", "splat", "encode")
     ms = {k: 1000 * st[k] / n for k in stages}
     other = 1000 * wall / n - sum(ms.values())
     cells = "  ".join(f"{k} {v:7.2f}" for k, v in ms.items())
-    print(f"{name:<34} {n / wall:6.2f} fps | ms/frame: {cells}  other {other:6.2f}")
+    print(f"{name:<48} {n / wall:6.2f} fps | ms/frame: {cells}  other {other:6.2f}")
 
 
 def main():
@@ -103,7 +140,21 @@ def main():
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--long", type=int, default=10000)
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--baseline", default=None, metavar="REV", help="also play with this git revision's splat kernels")
     a = ap.parse_args()
+
+    with tempfile.TemporaryDirectory() as cache:
+        cold = first_frame(cache)
+        warm = first_frame(cache)
+    print(f"first frame (dwg-play --sample --max-frames 1, fresh process): {cold:.1f} s with an empty numba cache, "
+          f"{warm:.1f} s with it filled")
+    base = None
+    if a.baseline:
+        import importlib.util
+        spec = importlib.util.spec_from_file_location("bench_splat", os.path.join(ROOT, "benchmarks", "splat.py"))
+        bench_splat = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(bench_splat)
+        base = bench_splat.baseline_kernels(a.baseline)
 
     from dwg.runtime.motion import make_sample_motion
     from dwg.runtime.play import sample_paths
@@ -121,12 +172,20 @@ def main():
         np.savez(long_motion, **{k: np.tile(v, (reps, 1)) if v.ndim == 2 else v for k, v in m.items()})
 
         run_clip(avatar_path, motion_path, 2, 64)  # numba JIT cache and onnxruntime warm-up
+        with splat_kernels(base):
+            if base is not None:
+                run_clip(avatar_path, motion_path, 2, 64, pipeline=False)
         print(f"dwg-play (player API) at {a.size}x{a.size}, {a.frames} frames, threads={a.threads or 'default'} "
               f"(sample: {asset.num_free} free + {asset.num_bound} bound Gaussians)")
-        wall, st = run_clip(avatar_path, motion_path, a.frames, a.size, a.threads)
-        report(f"sample ({asset.num_free + asset.num_bound} Gaussians)", wall, st)
-        wall, st = run_clip(big, motion_path, a.frames, a.size, a.threads)
-        report("100k Gaussians", wall, st)
+        variants = [("threaded", None, True), ("sequential", None, False)]
+        if base is not None:
+            variants.append((f"sequential @{a.baseline}", base, False))
+        for label, path in ((f"sample ({asset.num_free + asset.num_bound} Gaussians)", avatar_path),
+                            ("100k Gaussians", big)):
+            for how, kernels, pipeline in variants:
+                with splat_kernels(kernels):
+                    wall, st = run_clip(path, motion_path, a.frames, a.size, a.threads, pipeline=pipeline)
+                report(f"{label}, {how}", wall, st)
         # The README frame from its own, untimed run: PNG writes would count as encode time above.
         fig = os.path.join(tmp, "png")
         run_clip(avatar_path, motion_path, min(46, a.frames), a.size, a.threads, png=fig)

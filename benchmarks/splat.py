@@ -9,6 +9,14 @@ ellipsoid-union body (1.9 m tall) with scales 0.005-0.02 m, seen from 2.4 m with
     .venv/bin/python benchmarks/splat.py                      # 512 and 1024, 10k/100k/300k
     .venv/bin/python benchmarks/splat.py --sizes 512 --counts 100000 --repeats 5
     .venv/bin/python benchmarks/splat.py --slow-limit 0        # fast path only
+    .venv/bin/python benchmarks/splat.py --baseline 011805a    # and the kernels of that commit
+
+With ``--baseline REV`` the fast path of git revision REV (its runtime/splat/_kernels.py, loaded
+from git into this process) runs next to today's, repeats interleaved, so their ratio holds on a
+machine whose speed drifts. The composite stage's throughput is printed as box-pixel evaluations
+(pixel centres inside a splat's alpha >= 1/255 box, per tile it is binned to) per second, per
+core, next to this CPU's SIMD peak (lanes x clock x vector ops per cycle / the row pass's ops per
+evaluation).
 
 Slow paths (reference, torch) run only where count x pixels is below ``--slow-limit``; skipped cells
 say so in the table.
@@ -77,9 +85,76 @@ def _best(fn, repeats):
     return min(times), out
 
 
-def _fast_frames(scene, viewmat, K, size, repeats):
-    from dwg.runtime.splat import bin_splats, composite_splats, prepare_splats
+def baseline_kernels(rev: str):
+    """The fast-path module (prepare_splats, bin_splats, composite_splats) of git revision ``rev``,
+    loaded from ``git show`` into this process (its numba cache goes to a temporary folder)."""
+    import importlib.util
+    import subprocess
+    import sys
+    import tempfile
 
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    src = subprocess.run(["git", "-C", root, "show", f"{rev}:runtime/splat/_kernels.py"], capture_output=True,
+                         text=True, check=True).stdout
+    path = os.path.join(tempfile.mkdtemp(prefix="dwg_kernels_"), f"kernels_{rev}.py")
+    with open(path, "w") as f:
+        f.write(src)
+    name = f"dwg_baseline_kernels_{rev}"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def box_evaluations(prep, offsets, ids) -> int:
+    """Pixel centres inside each binned splat's alpha >= 1/255 box within its tile, summed over
+    (tile, splat) pairs: the work a per-pixel compositor does before any saturation skip."""
+    from dwg.runtime.splat import TILE
+
+    gx = (prep.width + TILE - 1) // TILE
+    tile = np.repeat(np.arange(offsets.size - 1), np.diff(offsets))
+    p = prep.params[ids]
+    i0, j0 = (tile // gx) * TILE, (tile % gx) * TILE
+    u, v, ex, ey = p[:, 0], p[:, 1], p[:, 10], p[:, 11]
+    rows = np.minimum(np.minimum(i0 + TILE, prep.height) - 1, np.floor(v + ey - 0.5)) - np.maximum(i0, np.ceil(v - ey - 0.5)) + 1
+    cols = np.minimum(np.minimum(j0 + TILE, prep.width) - 1, np.floor(u + ex - 0.5)) - np.maximum(j0, np.ceil(u - ex - 0.5)) + 1
+    return int((np.maximum(rows, 0) * np.maximum(cols, 0)).sum())
+
+
+def simd_peak():
+    """(lanes, GHz, what): float32 lanes of the widest vector unit numba's LLVM uses here and the
+    clock /proc/cpuinfo reports (None where unknown)."""
+    flags, mhz = "", None
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags") and not flags:
+                    flags = line
+                if line.startswith("cpu MHz") and mhz is None:
+                    mhz = float(line.split(":")[1])
+    except OSError:
+        pass
+    # LLVM prefers 256-bit vectors even on AVX-512 parts (prefer-256-bit), so 8 lanes is what runs.
+    lanes = 8 if " avx2" in flags else 4
+    what = "AVX-512 present, LLVM emits 256-bit" if "avx512f" in flags else ("AVX2" if lanes == 8 else "SSE")
+    return lanes, (mhz / 1000 if mhz else None), what
+
+
+# Vector instructions per 8-lane step of the row pass (_composite_row's unrolled loop in the
+# assembly numba emits on this Xeon: 87 from one step's rounding to the next, 26 of them constant
+# broadcasts and register-spill reloads) and the 2 vector ports that issue them per cycle: the
+# throughput bound of the inner loop if every lane held a box pixel (a row pass is 16 lanes
+# whatever the box's width, so the box-pixel rate stays below it by design).
+ROW_OPS_PER_STEP = 87
+VECTOR_PORTS = 2
+
+
+def _fast_frames(scene, viewmat, K, size, repeats, kernels=None):
+    from dwg.runtime.splat import _kernels
+
+    k = kernels or _kernels
+    prepare_splats, bin_splats, composite_splats = k.prepare_splats, k.bin_splats, k.composite_splats
     stages = {"project": [], "bin/sort": [], "composite": [], "total": [], "cpu": []}
     for _ in range(repeats):
         c0 = time.process_time()
@@ -96,28 +171,31 @@ def _fast_frames(scene, viewmat, K, size, repeats):
     return stages
 
 
-def bench_fast(scene, viewmat, K, size, repeats):
+def bench_fast(scene, viewmat, K, size, repeats, kernels=None):
     import numba
 
-    from dwg.runtime.splat import bin_splats, composite_splats, prepare_splats
+    from dwg.runtime.splat import _kernels
 
-    warm = prepare_splats(*scene, viewmat, K, size, size)  # JIT (or cache load) outside the timings
-    composite_splats(warm, *bin_splats(warm))
+    k = kernels or _kernels
+    warm = k.prepare_splats(*scene, viewmat, K, size, size)  # JIT (or cache load) outside the timings
+    offsets, ids = k.bin_splats(warm)
+    k.composite_splats(warm, offsets, ids)
     threads = numba.get_num_threads()
     # One thread first: its CPU time per frame is the load-independent figure (others share the cores).
     numba.set_num_threads(1)
     try:
-        one = _fast_frames(scene, viewmat, K, size, repeats)
+        one = _fast_frames(scene, viewmat, K, size, repeats, k)
     finally:
         numba.set_num_threads(threads)
-    stages = _fast_frames(scene, viewmat, K, size, repeats)
+    stages = _fast_frames(scene, viewmat, K, size, repeats, k)
     # Per stage, the median over repeats (the machine is shared); fps from the median total.
     out = {k: float(np.median(v)) for k, v in stages.items()}
     out["cpu1"] = float(np.min(one["cpu"]))
     out["fps_mt"] = 1.0 / float(np.min(stages["total"]))
     # Per stage, the best wall time on one thread and on all: their ratio is the stage's scaling.
-    out["scaling"] = {k: (float(np.min(one[k])), float(np.min(stages[k])))
-                      for k in ("project", "bin/sort", "composite", "total")}
+    out["scaling"] = {s: (float(np.min(one[s])), float(np.min(stages[s])))
+                      for s in ("project", "bin/sort", "composite", "total")}
+    out["evals"] = box_evaluations(warm, offsets, ids)
     return out
 
 
@@ -184,7 +262,10 @@ def main(argv=None):
                     help="run the reference and torch paths only when count x pixels is below this")
     ap.add_argument("--sh-degree", type=int, default=None, help="SH colours of this degree instead of RGB")
     ap.add_argument("--torch-threads", type=int, default=os.cpu_count())
+    ap.add_argument("--baseline", default=None, metavar="REV",
+                    help="also time the fast path of this git revision (e.g. 011805a), interleaved")
     args = ap.parse_args(argv)
+    base = baseline_kernels(args.baseline) if args.baseline else None
     try:
         import torch
         torch.set_num_threads(args.torch_threads)
@@ -209,15 +290,19 @@ def main(argv=None):
         for n in args.counts:
             scene = avatar_scene(n, seed=0, sh_degree=args.sh_degree)
             slow_ok = n * size * size < args.slow_limit
-            for name, fn in (("fast", bench_fast), ("reference", bench_reference), ("torch", bench_torch)):
-                if name != "fast" and (not slow_ok or (name == "torch" and torch is None)):
+            paths = [("fast", bench_fast)]
+            if base is not None:
+                paths.append((f"fast@{args.baseline}"[:10], lambda *a: bench_fast(*a, kernels=base)))
+            paths += [("reference", bench_reference), ("torch", bench_torch)]
+            for name, fn in paths:
+                if not name.startswith("fast") and (not slow_ok or (name == "torch" and torch is None)):
                     why = "torch missing" if name == "torch" and torch is None else \
                         f"skipped (N x pixels > --slow-limit {args.slow_limit:.0e}: minutes)"
                     print(f"{name:<10} {size:>5} {n:>7} {why}")
                     continue
-                r = fn(scene, viewmat, K, size, args.repeats if name == "fast" else 1)
+                r = fn(scene, viewmat, K, size, args.repeats if name.startswith("fast") else 1)
                 ms = {k: (f"{1e3 * v:.1f}" if v == v else ("in comp." if k == "bin/sort" else "-"))
-                      for k, v in r.items() if k != "scaling"}
+                      for k, v in r.items() if k not in ("scaling", "evals")}
                 print(f"{name:<10} {size:>5} {n:>7} {1 / r['total']:>7.2f} {ms['project']:>9} "
                       f"{ms['bin/sort']:>9} {ms['composite']:>10} {ms['total']:>9} {ms['cpu']:>8} "
                       f"{ms['cpu1']:>8} {r['fps_mt']:>7.2f}", flush=True)
@@ -225,6 +310,17 @@ def main(argv=None):
                     print(f"{'':<10} {'':>5} {'':>7} best ms 1 thread -> {threads} threads: " + ", ".join(
                         f"{k} {1e3 * a:.1f} -> {1e3 * b:.1f} ({a / b:.2f}x)"
                         for k, (a, b) in r["scaling"].items()), flush=True)
+                if "evals" in r:
+                    lanes, ghz, what = simd_peak()
+                    one_core = r["evals"] / r["scaling"]["composite"][0]
+                    line = (f"{'':<10} {'':>5} {'':>7} composite: {r['evals'] / 1e6:.1f} M box-pixel evaluations "
+                            f"per frame, {one_core / 1e6:.0f} M/s on one core")
+                    if ghz:
+                        peak = lanes * ghz * 1e9 * VECTOR_PORTS / ROW_OPS_PER_STEP
+                        line += (f"; SIMD peak of the row pass {peak / 1e6:.0f} M/s per core ({lanes} lanes ({what}) "
+                                 f"x {ghz:.1f} GHz x {VECTOR_PORTS} ops/cycle / {ROW_OPS_PER_STEP} ops per step): "
+                                 f"{one_core / peak:.0%} of it")
+                    print(line, flush=True)
 
 
 if __name__ == "__main__":

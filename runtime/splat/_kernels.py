@@ -62,6 +62,9 @@ _EXP_P0, _EXP_P1, _EXP_P2, _EXP_P3, _EXP_P4, _EXP_P5 = (np.float32(c) for c in (
 # Columns of the per-splat parameter rows handed to the compositor (front-to-back order).
 _U, _V, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _EX, _EY, _RE = range(13)
 _NPARAM = 13
+# Boxes narrower than this many columns in a tile are composited pixel by pixel, wider ones a
+# 16-lane row at a time (measured: the sample's mesh-bound splats are 1-3 px wide).
+_NARROW = 4
 
 
 @dataclass
@@ -408,14 +411,41 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
         # The box's columns as pixel-centre x (whole numbers + 0.5: exact in float32).
         x_lo = np.float32(j0 + ca) + _F0_5
         x_hi = np.float32(j0 + cb) + _F0_5
+        narrow = cb - ca < _NARROW
         stopped = 0
         while rspan != 0:
             r = trailing_zeros(rspan)
             rspan &= rspan - 1
-            if rows[r] & span == 0:
+            m = rows[r] & span
+            if m == 0:
                 continue
             dy = v - (np.float32(i0 + r) + _F0_5)
-            if _composite_row(buf, r * TILE, xs, u, dy, qa, qb, qc, op, low, cr, cg, cb_, cz, x_lo, x_hi):
+            if narrow:
+                # A box a few pixels wide (mesh-bound splats): pixel by pixel, as a row pass
+                # would spend 16 lanes on 2 or 3 of them.
+                while m != 0:
+                    c = trailing_zeros(m)
+                    m &= m - 1
+                    dx = u - xs[c]
+                    power = _FM0_5 * (qa * dx * dx + qc * dy * dy) - qb * dx * dy
+                    if power < low:
+                        continue
+                    alpha = min(_ALPHA_MAX, op * np.exp(power))
+                    alpha = alpha if (power <= 0) & (alpha >= _ALPHA_MIN) else _F0
+                    p = r * TILE + c
+                    t_next = trans[p] * (_F1 - alpha)
+                    if t_next < _T_MIN:
+                        rows[r] &= ~(1 << c)
+                        live[p] = _F0
+                        stopped += 1
+                        continue
+                    w = alpha * trans[p]
+                    acc_r[p] += cr * w
+                    acc_g[p] += cg * w
+                    acc_b[p] += cb_ * w
+                    acc_z[p] += cz * w
+                    trans[p] = t_next
+            elif _composite_row(buf, r * TILE, xs, u, dy, qa, qb, qc, op, low, cr, cg, cb_, cz, x_lo, x_hi):
                 m = 0
                 for c in range(TILE):
                     if buf[5, r * TILE + c] != _F0:
