@@ -140,7 +140,8 @@ def main():
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--long", type=int, default=10000)
     ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--baseline", default=None, metavar="REV", help="also play with this git revision's splat kernels")
+    ap.add_argument("--baseline", default=None, metavar="REV",
+                    help="also play with this git revision's splat kernels")
     a = ap.parse_args()
 
     with tempfile.TemporaryDirectory() as cache:

@@ -117,8 +117,9 @@ def box_evaluations(prep, offsets, ids) -> int:
     p = prep.params[ids]
     i0, j0 = (tile // gx) * TILE, (tile % gx) * TILE
     u, v, ex, ey = p[:, 0], p[:, 1], p[:, 10], p[:, 11]
-    rows = np.minimum(np.minimum(i0 + TILE, prep.height) - 1, np.floor(v + ey - 0.5)) - np.maximum(i0, np.ceil(v - ey - 0.5)) + 1
-    cols = np.minimum(np.minimum(j0 + TILE, prep.width) - 1, np.floor(u + ex - 0.5)) - np.maximum(j0, np.ceil(u - ex - 0.5)) + 1
+    i1, j1 = np.minimum(i0 + TILE, prep.height) - 1, np.minimum(j0 + TILE, prep.width) - 1
+    rows = np.minimum(i1, np.floor(v + ey - 0.5)) - np.maximum(i0, np.ceil(v - ey - 0.5)) + 1
+    cols = np.minimum(j1, np.floor(u + ex - 0.5)) - np.maximum(j0, np.ceil(u - ex - 0.5)) + 1
     return int((np.maximum(rows, 0) * np.maximum(cols, 0)).sum())
 
 
