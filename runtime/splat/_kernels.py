@@ -241,12 +241,14 @@ def _depth_order_fast(depths: np.ndarray, drawn: np.ndarray) -> np.ndarray:
     return _keys_to_order(keys, m, depths, np.uint64(shift))
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(cache=True)
 def _depth_keys(depths, drawn, shift):
+    # Serial: one pass of shifts is memory-bound; parallel it measured 11 ms vs 0.26 ms serial for
+    # 100k on the loaded 2-core box (it waits for the busy core), and compiles 1 s slower.
     bits = depths.view(np.uint64)
     keys = np.empty(depths.size, np.uint64)
     m = 0
-    for g in numba.prange(depths.size):
+    for g in range(depths.size):
         if drawn[g]:  # drawn depths are > NEAR > 0
             keys[g] = ((bits[g] >> shift) << shift) | np.uint64(g)
             m += 1
