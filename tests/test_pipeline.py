@@ -128,8 +128,11 @@ def test_sink_thread_keeps_at_most_depth_frames_waiting():
     frames = [np.full((2, 2, 3), k, np.uint8) for k in range(6)]
     putter = threading.Thread(target=lambda: [w.put(f) for f in frames])
     putter.start()
-    time.sleep(0.3)
-    # one in write (blocked), two queued; the fourth put waits
+    deadline = time.monotonic() + 10
+    while w._q.qsize() < 2 and time.monotonic() < deadline:  # a loaded machine may be slow to get there
+        time.sleep(0.01)
+    time.sleep(0.2)
+    # one in write (blocked), two queued; the fourth put waits however long the sink takes
     assert putter.is_alive() and w._q.qsize() == 2 and not written
     gate.set()
     putter.join()
