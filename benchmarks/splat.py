@@ -320,7 +320,7 @@ def main(argv=None):
                         peak = lanes * ghz * 1e9 * VECTOR_PORTS / ROW_OPS_PER_STEP
                         line += (f"; SIMD peak of the row pass {peak / 1e6:.0f} M/s per core ({lanes} lanes ({what}) "
                                  f"x {ghz:.1f} GHz x {VECTOR_PORTS} ops/cycle / {ROW_OPS_PER_STEP} ops per step): "
-                                 f"{one_core / peak:.0%} of it")
+                                 f"{one_core / peak:.0%} of it (box pixels skipped as saturated count as evaluated)")
                     print(line, flush=True)
 
 
