@@ -36,6 +36,7 @@ import numpy as np
 
 from dwg.runtime.cameras import Camera, intrinsics, look_at
 from dwg.runtime.smplx_tables import SMPLX_JOINT_NAMES
+from dwg.runtime.pipeline import SinkThread, prefetched
 
 WHITE = (1.0, 1.0, 1.0)
 _END = object()  # what next() returns when cameras or backgrounds run out
@@ -46,7 +47,8 @@ Cameras = Union[Iterable[Camera], Callable[[int, np.ndarray], Camera]]
 
 
 def render_frames(avatar, motion, cameras: Cameras, backgrounds=WHITE, *, chunk: int = 8,
-                  max_frames: int | None = None, rgba: bool = False, betas=None) -> Iterator[np.ndarray]:
+                  max_frames: int | None = None, rgba: bool = False, betas=None,
+                  pose_ahead: int = 0) -> Iterator[np.ndarray]:
     """Yield the composited frames of ``motion`` played by ``avatar`` (see the module docstring).
 
     avatar: a :class:`~dwg.runtime.avatar.Avatar`; motion: a :class:`~dwg.runtime.motion.Motion`
@@ -55,19 +57,28 @@ def render_frames(avatar, motion, cameras: Cameras, backgrounds=WHITE, *, chunk:
     leave compositing to the caller (``backgrounds`` is then not used; dwg.runtime.reenact does this).
     betas: shape coefficients for :meth:`Avatar.pose`, (B,) for every frame or a callable
     frame index -> (B,) (None: the avatar's own shape).
+    pose_ahead: pose up to this many chunks ahead on a worker thread while frames render (the
+    same frames; motion.params and Avatar.pose then run on that thread); 0 poses a chunk only
+    when its first frame is asked for.
     The arguments are checked here, before the first frame; the frames come lazily.
     """
     n = _frame_count(motion, max_frames)
     if int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk: {chunk!r} must be a positive whole number of frames")
+    if int(pose_ahead) != pose_ahead or pose_ahead < 0:
+        raise ValueError(f"pose_ahead: {pose_ahead!r} must be a whole number of chunks >= 0")
     camera_at = _camera_source(cameras, n)
     colour, images = _background_source(backgrounds, n)
     betas_at = _betas_source(avatar, betas)
-    return _frames(avatar, motion, n, int(chunk), camera_at, colour, None if rgba else images, betas_at, rgba)
+    chunks = _posed_chunks(avatar, motion, n, int(chunk), betas_at)
+    if pose_ahead:
+        chunks = prefetched(chunks, int(pose_ahead))
+    return _frames(avatar, chunks, n, camera_at, colour, None if rgba else images, rgba)
 
 
 def play(avatar, motion, cameras: Cameras, backgrounds=WHITE, sinks: Iterable = (), *, chunk: int = 8,
-         max_frames: int | None = None, on_frame: Callable[[int], None] | None = None, betas=None) -> dict:
+         max_frames: int | None = None, on_frame: Callable[[int], None] | None = None, betas=None,
+         pose_ahead: int = 1, encode_ahead: int = 2) -> dict:
     """Play ``motion`` into every sink; return seconds per stage and the frame count.
 
     sinks: objects with ``write(rgb)`` ((H, W, 3) uint8), ``close()`` and ``abort()``, such as
@@ -75,22 +86,33 @@ def play(avatar, motion, cameras: Cameras, backgrounds=WHITE, sinks: Iterable = 
     error (or KeyboardInterrupt) every sink gets ``abort()`` instead and the error propagates.
     on_frame: called with the frame index once that frame has reached the sinks (progress bars).
     betas: as for :func:`render_frames`.
+    pose_ahead: chunks posed ahead on a worker thread (see :func:`render_frames`); encode_ahead:
+    frames queued for the sinks, which then write (and on_frame runs) on a thread of their own;
+    both 0: the sequential loop on the calling thread. The frames and their order are the same.
     Returns {"deformation", "skinning", "splat", "encode": seconds this run spent in each,
     "frames": frames written}; "encode" is the time inside the sinks' write and close.
     """
     before = {k: avatar.timings[k] for k in STAGES}
     encode, frames = to_sinks(lambda: render_frames(avatar, motion, cameras, backgrounds, chunk=chunk,
-                                                    max_frames=max_frames, betas=betas), sinks, on_frame)
+                                                    max_frames=max_frames, betas=betas, pose_ahead=pose_ahead),
+                              sinks, on_frame, encode_ahead=encode_ahead)
     stats = {k: avatar.timings[k] - before[k] for k in STAGES}
     stats.update(encode=encode, frames=frames)
     return stats
 
 
-def to_sinks(frames: Callable[[], Iterable[np.ndarray]], sinks: Iterable = (), on_frame=None) -> tuple[float, int]:
+def to_sinks(frames: Callable[[], Iterable[np.ndarray]], sinks: Iterable = (), on_frame=None,
+             encode_ahead: int = 0) -> tuple[float, int]:
     """Write every frame of ``frames()`` to every sink, then close them; on any error (the argument
     checks ``frames()`` makes included) abort them all and re-raise. Returns (seconds inside the
-    sinks, frames written). The loop :func:`play` and ``dwg.runtime.scene.Scene.play`` share."""
+    sinks, frames written). The loop :func:`play` and ``dwg.runtime.scene.Scene.play`` share.
+    encode_ahead: frames queued for the sinks, which then write (and on_frame runs) on a thread of
+    their own (``dwg.runtime.pipeline.SinkThread``); 0: on the calling thread."""
     sinks = list(sinks)
+    if int(encode_ahead) != encode_ahead or encode_ahead < 0:
+        raise ValueError(f"encode_ahead: {encode_ahead!r} must be a whole number of frames >= 0")
+    if encode_ahead:
+        return _to_sinks_threaded(frames, sinks, on_frame, int(encode_ahead))
     encode, count = 0.0, 0
     try:
         for rgb in frames():
@@ -190,6 +212,27 @@ def _framing(avatar, size, fovy_deg, anchor=None):
 # --------------------------------------------------------------------------- the loop and its checks
 
 
+def _to_sinks_threaded(frames_fn, sinks, on_frame, depth):
+    """:func:`to_sinks` with the sinks on their own thread: this one renders (or waits for the
+    posing thread), the sink thread writes the frame before."""
+    writer = frames = None
+    try:
+        frames = frames_fn()
+        writer = SinkThread(sinks, depth, on_frame)
+        for rgb in frames:
+            writer.put(rgb)
+        writer.finish()
+    except BaseException:
+        if frames is not None and hasattr(frames, "close"):
+            frames.close()  # stops a posing thread
+        if writer is not None:
+            writer.abandon()  # the frames rendered before the error still reach the sinks
+        for s in sinks:
+            s.abort()
+        raise
+    return writer.encode, writer.written
+
+
 def _betas_source(avatar, betas):
     """(start, stop) -> (F, B) shape coefficients for those frames, or None; checked on frame 0."""
     if betas is None:
@@ -208,18 +251,25 @@ def _betas_source(avatar, betas):
     return at
 
 
-def _frames(avatar, motion, n, chunk, camera_at, colour, images, betas_at, rgba=False):
+def _posed_chunks(avatar, motion, n, chunk, betas_at):
     for start in range(0, n, chunk):
         stop = min(n, start + chunk)
-        posed = avatar.pose(avatar.motion_params(motion, start, stop), betas=betas_at(start, stop))
-        for f in range(stop - start):
-            cam = camera_at(start + f, posed.joints[f])
-            if rgba:
-                yield avatar.render_rgba(posed, f, cam)
-            elif images is None:
-                yield avatar.render(posed, f, cam, background=colour)
-            else:
-                yield avatar.render(posed, f, cam, image=_image(next(images, _END), start + f, n, cam))
+        yield start, stop, avatar.pose(avatar.motion_params(motion, start, stop), betas=betas_at(start, stop))
+
+
+def _frames(avatar, chunks, n, camera_at, colour, images, rgba=False):
+    try:
+        for start, stop, posed in chunks:
+            for f in range(stop - start):
+                cam = camera_at(start + f, posed.joints[f])
+                if rgba:
+                    yield avatar.render_rgba(posed, f, cam)
+                elif images is None:
+                    yield avatar.render(posed, f, cam, background=colour)
+                else:
+                    yield avatar.render(posed, f, cam, image=_image(next(images, _END), start + f, n, cam))
+    finally:
+        chunks.close()  # a posing thread stops with the frames
 
 
 def _frame_count(motion, max_frames):
