@@ -49,7 +49,7 @@ def run_clip(avatar_path, motion_path, frames, size, threads=None, png=None, pip
         parse = time.perf_counter() - t0
         avatar = Avatar.load(avatar_path, threads=threads)
         sinks = [Mp4Writer(os.path.join(tmp, "o.mp4"), size, size, FPS)] + ([PngWriter(png)] if png else [])
-        ahead = {} if pipeline else {"pose_ahead": 0, "encode_ahead": 0}
+        ahead = {"pose_ahead": 1, "encode_ahead": 2} if pipeline else {"pose_ahead": 0, "encode_ahead": 0}
         stages = player.play(avatar, motion, player.front_cameras(avatar, size), player.WHITE, sinks,
                              max_frames=frames, **ahead)
         wall = time.perf_counter() - t0

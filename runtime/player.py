@@ -78,7 +78,7 @@ def render_frames(avatar, motion, cameras: Cameras, backgrounds=WHITE, *, chunk:
 
 def play(avatar, motion, cameras: Cameras, backgrounds=WHITE, sinks: Iterable = (), *, chunk: int = 8,
          max_frames: int | None = None, on_frame: Callable[[int], None] | None = None, betas=None,
-         pose_ahead: int = 1, encode_ahead: int = 2) -> dict:
+         pose_ahead: int = 0, encode_ahead: int = 0) -> dict:
     """Play ``motion`` into every sink; return seconds per stage and the frame count.
 
     sinks: objects with ``write(rgb)`` ((H, W, 3) uint8), ``close()`` and ``abort()``, such as
@@ -87,8 +87,11 @@ def play(avatar, motion, cameras: Cameras, backgrounds=WHITE, sinks: Iterable = 
     on_frame: called with the frame index once that frame has reached the sinks (progress bars).
     betas: as for :func:`render_frames`.
     pose_ahead: chunks posed ahead on a worker thread (see :func:`render_frames`); encode_ahead:
-    frames queued for the sinks, which then write (and on_frame runs) on a thread of their own;
-    both 0: the sequential loop on the calling thread. The frames and their order are the same.
+    frames queued for the sinks, which then write (and on_frame runs) on a thread of their own.
+    Both default to 0, the sequential loop on the calling thread: on this project's 2-core machine
+    the threads measured no gain (posing and splatting share the cores), and a signal test once
+    hung with them on (not reproduced); e.g. pose_ahead=1, encode_ahead=2 overlap the stages on
+    bigger machines. The frames and their order are the same either way.
     Returns {"deformation", "skinning", "splat", "encode": seconds this run spent in each,
     "frames": frames written}; "encode" is the time inside the sinks' write and close.
     """
