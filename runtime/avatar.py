@@ -174,15 +174,15 @@ class Avatar:
                 self.sessions[name] = ort.InferenceSession(bytes(asset.graphs[name].onnx), opts,
                                                            providers=["CPUExecutionProvider"])
             except Exception as e:  # onnxruntime raises its own exception types
-                raise AssetError(f"{path}: dwg:graphs:{name}: onnxruntime cannot load the graph "
+                raise AssetError(f"{path}: Graphs/{name}.dwg:onnx: onnxruntime cannot load the graph "
                                  f"({str(e).splitlines()[0][:160]}); re-export the avatar") from None
         for name, sess in self.sessions.items():
             got = tuple(i.name for i in sess.get_inputs())
             if got != GRAPH_INPUTS[name]:
-                raise AssetError(f"{path}: dwg:graphs:{name}: inputs {got} differ from this player's "
+                raise AssetError(f"{path}: Graphs/{name}.dwg:onnx: inputs {got} differ from this player's "
                                  f"{GRAPH_INPUTS[name]}; re-export the avatar with this dwg")
             if len(sess.get_outputs()) != len(GRAPH_OUTPUTS[name]):
-                raise AssetError(f"{path}: dwg:graphs:{name}: {len(sess.get_outputs())} outputs, this player "
+                raise AssetError(f"{path}: Graphs/{name}.dwg:onnx: {len(sess.get_outputs())} outputs, this player "
                                  f"reads {len(GRAPH_OUTPUTS[name])}; re-export the avatar with this dwg")
         try:
             self.feeds = static_feeds(asset)
@@ -226,16 +226,16 @@ class Avatar:
         try:
             outs = self.sessions[name].run(None, feeds)
         except MemoryError:
-            raise AssetError(f"{self.path}: dwg:graphs:{name}: not enough memory to run the graph; "
+            raise AssetError(f"{self.path}: Graphs/{name}.dwg:onnx: not enough memory to run the graph; "
                              "pose fewer frames at a time (--chunk)") from None
         except Exception as e:  # onnxruntime's own exception types (InvalidArgument, Fail, ...)
-            raise AssetError(f"{self.path}: dwg:graphs:{name}: onnxruntime failed "
+            raise AssetError(f"{self.path}: Graphs/{name}.dwg:onnx: onnxruntime failed "
                              f"({' '.join(str(e).split())[:200]}); re-export the avatar") from None
         for i, (o, want) in enumerate(zip(outs, shapes)):
             o = np.asarray(o)
             if o.ndim != len(want) or any(w is not None and w != g for w, g in zip(want, o.shape)) \
                     or o.dtype != np.float32:
-                raise AssetError(f"{self.path}: dwg:graphs:{name}: output {i} is {o.dtype} {o.shape}, "
+                raise AssetError(f"{self.path}: Graphs/{name}.dwg:onnx: output {i} is {o.dtype} {o.shape}, "
                                  f"expected float32 {want}; re-export the avatar")
         return outs
 

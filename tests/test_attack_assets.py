@@ -3,7 +3,10 @@
 Crafted here from the sample avatar: files that are not packages, zip layouts that lie (repeated,
 overlapping, compressed entries, oversized directories), stages that reach outside the package
 (sublayers to a FIFO, references, payloads, clips, asset paths), malformed schema values, and
-foreign ONNX graphs (wrong outputs, dtypes, ranks, an allocation that cannot succeed).
+graph records in the stage (/Avatar/Graphs/<name>: missing, unknown, of another interface version,
+unreadable bytes) and foreign ONNX graphs put there (wrong inputs, outputs, dtypes, ranks, an
+allocation that cannot succeed). The package holds only the stage (format 2), so the zip-layout cases
+add the extra entries they need themselves.
 """
 from __future__ import annotations
 
@@ -36,13 +39,17 @@ def _zip(dst, entries, compress=zipfile.ZIP_STORED):
                 zf.writestr(zipfile.ZipInfo(n), b, compress_type=compress)
 
 
-def _restage(dst, work, edit, graphs=None):
-    """The sample with its stage edited by ``edit(stage, layer)`` (and graphs replaced), packed by USD."""
+def _extras(n):
+    """``n`` small extra zip entries (the sample package holds only its stage)."""
+    return [(f"extra/{i}.bin", bytes([i]) * 100) for i in range(n)]
+
+
+def _restage(dst, work, edit):
+    """The sample with its stage edited by ``edit(stage, layer)``, packed by USD."""
     from pxr import Sdf, Usd
 
     os.makedirs(work, exist_ok=True)
     entries = dict(_entries())
-    entries.update(graphs or {})
     for n, b in entries.items():
         os.makedirs(os.path.dirname(os.path.join(work, n)) or work, exist_ok=True)
         with open(os.path.join(work, n), "wb") as f:
@@ -72,6 +79,27 @@ def _free(name, fn):
     return edit
 
 
+def _set_graph(name, blob=None, version=None, type_name="uchar[]"):
+    """An edit storing ``blob`` as /Avatar/Graphs/<name>.dwg:onnx (a new graph prim if needed) and/or
+    ``version`` as its dwg:interfaceVersion; ``type_name`` is the attribute's USD type."""
+    def edit(stage, layer):
+        from pxr import Vt
+        gp = stage.DefinePrim(f"/Avatar/Graphs/{name}")
+        if blob is not None:
+            gp.RemoveProperty("dwg:onnx")
+            value = Vt.UCharArray.FromNumpy(np.frombuffer(blob, np.uint8)) if type_name == "uchar[]" else blob
+            gp.CreateAttribute("dwg:onnx", _type(type_name)).Set(value)
+        if version is not None:
+            gp.RemoveProperty("dwg:interfaceVersion")
+            gp.CreateAttribute("dwg:interfaceVersion", _type("int" if isinstance(version, int) else "string")).Set(version)
+    return edit
+
+
+def _sample_graph(name):
+    from dwg.usd import read_avatar
+    return bytes(read_avatar(AVATAR).graphs[name].onnx)
+
+
 def _graph(inputs, outputs, nodes):
     import onnx
     from onnx import helper
@@ -85,6 +113,7 @@ def _graph(inputs, outputs, nodes):
 
 
 def _foreign_graphs():
+    """nrdeform stand-ins: valid ONNX with the right inputs, each breaking another part of the contract."""
     from onnx import TensorProto as T, helper
 
     F_ = T.FLOAT
@@ -99,12 +128,19 @@ def _foreign_graphs():
                               [ident(n, "positions") for n in "abc"]),
         "int_outputs": _graph([pos, pose], [(n, T.INT64, ["N", 3]) for n in "abc"],
                               [helper.make_node("Cast", ["positions"], [n], to=T.INT64) for n in "abc"]),
+        "renamed_input": _graph([("points", F_, ["N", 3]), pose], [(n, F_, ["N", 3]) for n in "abc"],
+                                [ident(n, "points") for n in "abc"]),
+        # Right names, dtypes and ranks, but each output is 12 TB: the allocation cannot succeed.
+        "huge_allocation": _graph([pos, pose], [(n, F_, ["M", "K", 3]) for n in "abc"],
+                                  [helper.make_node("Constant", [], ["shape"], value=helper.make_tensor(
+                                      "shape", T.INT64, [3], [1 << 20, 1 << 20, 3]))]
+                                  + [helper.make_node("ConstantOfShape", ["shape"], [n]) for n in "abc"]),
     }
 
 
 def _overlapping(dst):
     """A package whose last two directory entries point at the same bytes."""
-    _zip(dst, _entries())
+    _zip(dst, _entries() + _extras(2))
     blob = bytearray(open(dst, "rb").read())
     eocd = blob.rfind(b"PK\x05\x06")
     cd = struct.unpack("<I", blob[eocd + 16:eocd + 20])[0]
@@ -161,18 +197,18 @@ def _build(root):
     ents = _entries()
     out["duplicate_stage"] = f("dup.usdz")
     _zip(out["duplicate_stage"], ents + ents[:1])
-    out["duplicate_graph"] = f("dup_graph.usdz")
-    _zip(out["duplicate_graph"], ents + ents[1:2])
+    out["duplicate_entry"] = f("dup_entry.usdz")
+    _zip(out["duplicate_entry"], ents + _extras(1) * 2)
     out["overlapping"] = f("overlap.usdz")
     _overlapping(out["overlapping"])
     out["deflated"] = f("deflated.usdz")
     _zip(out["deflated"], ents, zipfile.ZIP_DEFLATED)
     out["stage_not_first"] = f("order.usdz")
-    _zip(out["stage_not_first"], ents[1:] + ents[:1])
-    out["no_graphs"] = f("nographs.usdz")
-    _zip(out["no_graphs"], ents[:1])
+    _zip(out["stage_not_first"], _extras(1) + ents)
+    out["no_stage"] = f("nostage.usdz")
+    _zip(out["no_stage"], _extras(3))
     out["ascii_stage"] = f("ascii.usdz")
-    _zip(out["ascii_stage"], [(STAGE, b"#usda 1.0\n")] + ents[1:])
+    _zip(out["ascii_stage"], [(STAGE, b"#usda 1.0\n")] + _extras(1))
     out["many_entries_10MB"] = f("many.usdz")
     _many_entries(out["many_entries_10MB"])
     out["random_10MB_with_end_record"] = f("random10.usdz")
@@ -224,9 +260,8 @@ def _build(root):
         from pxr import Sdf, Usd
         Usd.ClipsAPI(stage.GetPrimAtPath("/Avatar")).SetClipAssetPaths([Sdf.AssetPath(outside)])
 
-    def graph_path(value):
-        from pxr import Sdf
-        return _attr("/Avatar", "dwg:graphs:skinning", Sdf.AssetPath(value))
+    def graph_path(value):  # an asset path on a graph record, pointing at ONNX bytes elsewhere
+        return asset_attr(value, prim="/Avatar/Graphs/skinning", name="dwg:onnxFile")
 
     edits = {
         "sublayer_fifo": sublayer(fifo_target), "sublayer_file": sublayer(outside),
@@ -235,7 +270,7 @@ def _build(root):
         "asset_absolute": asset_attr("/etc/passwd"), "asset_dotdot": asset_attr("../outside.usda"),
         "asset_fifo": asset_attr(fifo_target), "asset_url": asset_attr("http://example.com/x.usda"),
         "asset_on_skeleton": asset_attr(outside, prim="/Avatar/Skeleton"),
-        "asset_array_outside": asset_array(["graphs/skinning.onnx", outside]), "clips": clips,
+        "asset_array_outside": asset_array([STAGE, outside]), "clips": clips,
         "graph_absolute": graph_path("/etc/passwd"), "graph_dotdot": graph_path("graphs/../../x.onnx"),
         "graph_missing": graph_path("graphs/none.onnx"), "graph_drive": graph_path("C:/x.onnx"),
         "graph_fifo": graph_path(fifo_target),
@@ -272,14 +307,35 @@ def _build(root):
         out[name] = f(name + ".usdz")
         _restage(out[name], f("work_" + name), edit)
     # --- foreign graphs (valid ONNX, wrong contract)
-    for name, blob in _foreign_graphs().items():
-        if blob is None:
-            continue
-        out["graph_" + name] = f("graph_" + name + ".usdz")
-        _restage(out["graph_" + name], f("work_graph_" + name), None, {"graphs/nrdeform.onnx": blob})
-    for name, blob in (("garbage", b"\x08\x01garbage" * 50), ("one_byte", b"\x00")):
-        out["graph_bytes_" + name] = f("graph_bytes_" + name + ".usdz")
-        _restage(out["graph_bytes_" + name], f("work_gb_" + name), None, {"graphs/skinning.onnx": blob})
+    # --- graph records in the stage (/Avatar/Graphs/<name>: dwg:onnx bytes, dwg:interfaceVersion)
+    skinning, nrdeform = _sample_graph("skinning"), _sample_graph("nrdeform")
+    graph_edits = {
+        "no_graphs": lambda stage, layer: stage.RemovePrim("/Avatar/Graphs"),
+        "graph_nrdeform_missing": lambda stage, layer: stage.RemovePrim("/Avatar/Graphs/nrdeform"),
+        "graph_unknown_name": _set_graph("extra", nrdeform, 1),
+        "graph_interface_newer": _set_graph("skinning", version=99),
+        "graph_interface_older": _set_graph("skinning", version=1),
+        "graph_interface_zero": _set_graph("nrdeform", version=0),
+        "graph_interface_string": _set_graph("nrdeform", version="1"),
+        "graph_interface_missing": lambda stage, layer: stage.GetPrimAtPath("/Avatar/Graphs/skinning").RemoveProperty(
+            "dwg:interfaceVersion"),
+        "graph_onnx_missing": lambda stage, layer: stage.GetPrimAtPath("/Avatar/Graphs/nrdeform").RemoveProperty(
+            "dwg:onnx"),
+        "graph_onnx_empty": _set_graph("skinning", b""),
+        "graph_onnx_string": _set_graph("nrdeform", "not bytes", type_name="string"),
+        "graph_onnx_ints_300": _set_graph("nrdeform", [300] * 16, type_name="int[]"),
+        "graph_onnx_floats": _set_graph("nrdeform", [0.5] * 16, type_name="float[]"),
+        "graph_swapped": lambda stage, layer: (_set_graph("skinning", nrdeform)(stage, layer),
+                                               _set_graph("nrdeform", skinning)(stage, layer)),
+        "graph_skinning_as_nrdeform": _set_graph("nrdeform", skinning),
+        "graph_truncated": _set_graph("skinning", skinning[:len(skinning) // 2]),
+        "graph_bytes_garbage": _set_graph("skinning", b"\x08\x01garbage" * 50),
+        "graph_bytes_one_byte": _set_graph("skinning", b"\x00"),
+    }
+    graph_edits.update({"graph_" + name: _set_graph("nrdeform", blob) for name, blob in _foreign_graphs().items()})
+    for name, edit in graph_edits.items():
+        out[name] = f(name + ".usdz")
+        _restage(out[name], f("work_" + name), edit)
     for d in os.listdir(root):
         if d.startswith("work_"):
             shutil.rmtree(f(d))
@@ -320,7 +376,7 @@ def results(tmp_path_factory):
 
 def test_every_crafted_package_is_refused_in_one_line(results):
     crafted, res = results
-    assert len(crafted) >= 85
+    assert len(crafted) >= 100
     failures = {}
     for name in crafted:
         try:
@@ -332,7 +388,7 @@ def test_every_crafted_package_is_refused_in_one_line(results):
 
 def test_refusals_name_the_problem(results):
     _, res = results
-    expect = {"duplicate_stage": "twice", "duplicate_graph": "twice", "overlapping": "overlaps",
+    expect = {"duplicate_stage": "twice", "duplicate_entry": "twice", "overlapping": "overlaps",
               "many_entries_10MB": "entries, more than", "sublayer_fifo": "sublayer, reference or payload",
               "reference_fifo": "sublayer, reference or payload", "payload_file": "sublayer, reference or payload",
               "asset_fifo": "outside the package", "asset_array_outside": "outside the package",
@@ -340,6 +396,13 @@ def test_refusals_name_the_problem(results):
               "bind_singular": "singular", "no_free_gaussians": "no free Gaussians",
               "graph_two_outputs": "outputs", "graph_wrong_shapes": "output 0", "graph_int_input": "onnxruntime failed",
               "graph_rank3_input": "onnxruntime failed", "graph_int_outputs": "float32",
-              "trailing_sep": "separator"}
+              "trailing_sep": "separator", "stage_not_first": "does not start with the avatar stage",
+              "no_graphs": "Graphs", "graph_nrdeform_missing": "no such graph",
+              "graph_unknown_name": "unknown to this dwg", "graph_interface_newer": "newer",
+              "graph_interface_older": "older", "graph_interface_zero": "positive int", "graph_interface_string": "expected an int",
+              "graph_onnx_missing": "dwg:onnx", "graph_onnx_ints_300": "expected uchar[]", "graph_onnx_floats": "expected uchar[]",
+              "graph_huge_allocation": "Graphs/nrdeform.dwg:onnx",
+              "graph_swapped": "differ from this player's", "graph_renamed_input": "differ from this player's",
+              "graph_bytes_garbage": "cannot load the graph"}
     wrong = {k: res[k]["stderr"] for k, v in expect.items() if v not in res[k]["stderr"]}
     assert not wrong, wrong

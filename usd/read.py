@@ -282,6 +282,9 @@ def _read_graphs(r: _StageReader) -> dict:
     for gp in r.prim(f"{ROOT_PATH}/Graphs", "Graphs").GetChildren():
         label = f"Graphs/{gp.GetName()}"
         blob = r.get(gp, "dwg:onnx", f"{label}.dwg:onnx")
+        typ = str(gp.GetAttribute("dwg:onnx").GetTypeName())
+        if typ != "uchar[]":  # numpy would wrap ints or truncate floats into "bytes" without a word
+            raise AssetError.at(r.path, f"{label}.dwg:onnx", f"expected uchar[] (the ONNX bytes), got {typ}", FIX)
         version = r.get(gp, "dwg:interfaceVersion", f"{label}.dwg:interfaceVersion")
         if not isinstance(version, int):
             raise AssetError.at(r.path, f"{label}.dwg:interfaceVersion", f"expected an int, got {version!r}", FIX)
