@@ -43,7 +43,7 @@ NUM_CONTOUR = 17
 LANDMARK_START = NUM_JOINTS + len(SMPLX_EXTRA_JOINTS)  # 76
 NUM_OUTPUTS = LANDMARK_START + NUM_LANDMARKS + NUM_CONTOUR  # 144
 
-# OpenPose layouts (ControlNet v1.1 openpose), as indices into the 144 SMPL-X outputs (REFERENCE 4).
+# OpenPose layouts (ControlNet v1.1 openpose), as indices into the 144 SMPL-X outputs (the smplx package's OpenPose joint mapping, as ControlNet's openpose annotator draws it).
 OPENPOSE_BODY18 = np.array([55, 12, 17, 19, 21, 16, 18, 20, 2, 5, 8, 1, 4, 7, 56, 57, 58, 59], dtype=np.int64)
 OPENPOSE_LEFT_HAND21 = np.array(
     [20, 37, 38, 39, 66, 25, 26, 27, 67, 28, 29, 30, 68, 34, 35, 36, 69, 31, 32, 33, 70], dtype=np.int64)

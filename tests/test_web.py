@@ -32,10 +32,13 @@ def chromium_options():
     return o
 
 
+# Only where Chromium cannot be installed: .ci/run installs Debian's chromium and chromium-driver.
+needs_browser = pytest.mark.skipif(not (CHROMIUM and CHROMEDRIVER), reason="Chromium and chromedriver are not "
+                                   "installed (Debian: apt-get install chromium chromium-driver)")
+
+
 @pytest.fixture(scope="module")
 def browser():
-    if not (CHROMIUM and CHROMEDRIVER):
-        pytest.skip("Chromium and chromedriver are not installed (Debian: apt-get install chromium chromium-driver)")
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
     driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=chromium_options())
@@ -109,6 +112,7 @@ def test_folder_is_self_contained(served):
     assert end == os.path.getsize(os.path.join(folder, "avatar.bin"))
 
 
+@needs_browser
 def test_page_matches_runtime_render(browser, served):
     from dwg.runtime.avatar import Avatar
     folder, url = served
@@ -178,11 +182,12 @@ def mlp_deform_graph(num_layers=4, width=64, seed=0, position_scale=0.02, scale_
 NPM = shutil.which("npm")
 
 
+@needs_browser
+@pytest.mark.skipif(not NPM, reason="npm is not installed (Debian: apt-get install npm): the page's "
+                    "onnxruntime-web comes from it")
 def test_view_dependent_colour_and_nrdeform_match_runtime(browser, tmp_path):
     """An SH degree 3 avatar from two sides, in the worker and on the page's thread; then with a
     pose-dependent NRDeform graph run by onnxruntime-web in the page vs dwg.runtime's onnxruntime."""
-    if not NPM:
-        pytest.skip("npm is not installed (Debian: apt-get install npm): the page's onnxruntime-web comes from it")
     from dwg.runtime.avatar import Avatar
     from dwg.runtime.graphs import GRAPH_INTERFACES
     from dwg.usd import GraphRecord, write_avatar
@@ -269,6 +274,7 @@ def test_cli_bad_input_is_one_line_and_touches_nothing(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine", "old"]
 
 
+@needs_browser
 def test_mouse_orbit_zoom_play_and_background(browser, served):
     """Drag and wheel move the page's camera as dwg.runtime.cameras.spherical_camera places it."""
     from selenium.webdriver import ActionChains

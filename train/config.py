@@ -299,7 +299,11 @@ def safe_yaml(text: str, source: str):
     if len(text) > MAX_YAML_BYTES:
         raise ConfigError(f"{source}: larger than {MAX_YAML_BYTES} bytes; a config is a few keys")
     try:
-        return yaml.load(text, Loader=BoundedLoader)  # a SafeLoader: only plain data types are built
+        loader = BoundedLoader(text)  # a SafeLoader: only plain data types are built
+        try:
+            return loader.get_single_data()
+        finally:
+            loader.dispose()
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
