@@ -36,6 +36,20 @@ def _listing(folder):
     return out
 
 
+def _warm_splatter():
+    """Render one small frame of the sample avatar, so numba compiles and caches the splatter's
+    kernels before a case limits the file size (a fresh cache would otherwise be written under
+    that case's RLIMIT_FSIZE, and the case would test numba's cache rather than our output)."""
+    import numpy as np
+
+    from dwg.runtime.avatar import Avatar
+    from dwg.runtime.play import sample_paths
+
+    avatar = Avatar.load(sample_paths()[0])
+    posed = avatar.pose({"global_orient": np.zeros((1, 3), np.float32)})
+    avatar.render(posed, 0, avatar.front_camera(32))
+
+
 def _child(cases_file, results_file, mem_bytes, cpu_seconds):
     import contextlib
     import importlib
@@ -51,6 +65,8 @@ def _child(cases_file, results_file, mem_bytes, cpu_seconds):
     fsize_hard = resource.getrlimit(resource.RLIMIT_FSIZE)[1]
     with open(cases_file) as f:
         cases = json.load(f)
+    if any(case.get("fsize") for case in cases):
+        _warm_splatter()
     results = {}
     for case in cases:
         mod, fn = case["cli"].split(":")
