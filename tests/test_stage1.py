@@ -20,8 +20,11 @@ from dwg.train.template_mesh import Template
 
 @pytest.fixture(scope="module")
 def template():
-    """The built-in free body in the A-pose, as Stage I trains against it by default."""
-    return Template.from_body_model(load_body_model())
+    """The built-in free body in the canonical A-pose, as Stage I trains against it by default."""
+    from dwg.train.config import Stage1Config
+    from dwg.train.stage1 import load_template
+
+    return load_template(Stage1Config())
 
 
 @pytest.fixture(scope="module")
@@ -56,14 +59,14 @@ def test_template_pretraining_reaches_silhouette_iou(template, tmp_path):
     Test override: the learning rates are raised from the paper's 1e-2 (grid) / 1e-3 (MLP) to 5e-2 / 1e-2,
     so ~100 CPU steps at 48x48 stand in for the paper's ~5000; the paper preset keeps the paper's numbers.
     """
-    cfg = tiny_cfg(**{"pretrain.steps": PRETRAIN_STEPS, "sds_steps": 0, "pretrain.resolution": 48,
+    cfg = tiny_cfg(**{"pretrain.steps": PRETRAIN_STEPS, "sds_steps": 0, "pretrain.resolution": 64,
                       "march.max_steps": 128, "march.grid_resolution": 32, "march.warmup_steps": 4,
                       "march.update_every": 8, "snapshot_every": 0, "checkpoint_every": 0,
                       "optim.lr_grid": 5e-2, "optim.lr_mlp": 1e-2})
     assert build_stage1_config("paper").optim.lr_grid == 1e-2 and build_stage1_config("paper").optim.lr_mlp == 1e-3
     tr = Stage1Trainer(cfg, tmp_path, template=template, progress=False)
-    # Whole-body views (the body spans y -1.25 .. 0.45) at azimuths the IoU is measured from.
-    cams = [spherical_camera(2.4, az, 90.0, 50.0, (0.0, -0.4, 0.0), 64, 64) for az in (0, 70, 160, 250)]
+    # Whole-body views (the pelvis-centred body spans y -0.9 .. 0.8) at azimuths the IoU is measured from.
+    cams = [spherical_camera(2.4, az, 90.0, 50.0, (0.0, -0.05, 0.0), 64, 64) for az in (0, 70, 160, 250)]
     before = [_iou(tr, c) for c in cams]
     tr.run()
     ious = [_iou(tr, c) for c in cams]
@@ -80,7 +83,9 @@ def test_trainer_defaults_to_the_free_body_in_the_a_pose(tmp_path):
     model = load_body_model()
     tr = Stage1Trainer(tiny_cfg(), tmp_path, progress=False)
     with torch.no_grad():
-        out = model(body_pose=torch.as_tensor(a_pose(), dtype=torch.float32)[None])
+        pelvis = model(body_pose=torch.as_tensor(a_pose(), dtype=torch.float32)[None]).joints[0, 0]
+        out = model(body_pose=torch.as_tensor(a_pose(), dtype=torch.float32)[None], transl=-pelvis[None])
+    assert torch.allclose(out.joints[0, 0], torch.zeros(3), atol=1e-6)  # canonical space: pelvis at the origin
     np.testing.assert_allclose(tr.template.vertices, out.vertices[0].numpy(), atol=1e-6)
     np.testing.assert_allclose(tr.template.keypoints["body"], out.keypoints["body"][0].numpy(), atol=1e-6)
     for part in ("left_hand", "right_hand", "face"):

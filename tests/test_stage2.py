@@ -208,7 +208,7 @@ def standin(tmp_path_factory):
     return load_guidance_models(str(sd), str(cn))
 
 
-def test_stage2_steps_run_and_reach_every_trained_part(body, standin):
+def test_stage2_steps_run_and_reach_every_trained_part(body, standin, tmp_path):
     from dwg.train.config import apply_overrides
     from dwg.train.poses import Curriculum
     from dwg.train.stage2 import Stage2Config, Stage2System
@@ -224,7 +224,12 @@ def test_stage2_steps_run_and_reach_every_trained_part(body, standin):
     assert system.build_stats["free"] > 50 and system.model.num_bound > 1000
     m = system.model
     before = m.free_positions.detach().clone(), m.hand_betas.detach().clone()
-    records = [system.step(i) for i in (0, 2)]
+    from dwg.train.run import LoopConfig, RunLoop
+
+    loop = RunLoop(system, tmp_path, {}, LoopConfig(), progress=False)
+    records = [loop.train_step()]
+    loop.step = 2
+    records.append(loop.train_step())
     assert [r["phase"] for r in records] == ["canonical", "random"]
     assert all(np.isfinite(r["loss"]) and not r["skipped"] for r in records)
     for name, prm in (("free_positions", m.free_positions), ("free_log_scales", m.free_log_scales),

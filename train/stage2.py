@@ -21,11 +21,13 @@ import torch
 
 from dwg.train.avatar.extraction import ExtractionConfig, extract_free_points
 from dwg.train.avatar.h3ga import H3GA
-from dwg.train.avatar.lbs import barycentric_weights, smooth_weights
+from dwg.train.avatar.lbs import barycentric_weights, keep_strongest, smooth_weights
 from dwg.train.avatar.nrdeform import NRDeform, NRDeformConfig
 from dwg.train.cameras import CameraSamplerConfig, landmarks_from_body18, sample_camera, view_prompt
 from dwg.train.config import ConfigError, GuidanceConfig
+from dwg.train.guidance.sds import build_sds, sds_background
 from dwg.train.poses import Curriculum, a_pose, body_pose_sampler, curriculum_pose
+from dwg.usd import FREE_INFLUENCES
 
 
 @dataclass
@@ -80,6 +82,10 @@ class Stage2Config:
     optim: Stage2Optim = field(default_factory=Stage2Optim)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     camera: CameraSamplerConfig = field(default_factory=CameraSamplerConfig)
+    checkpoint_every: int = 1000  # steps between checkpoints/stage2_last.pt (0: only at the end)
+    snapshot_every: int = 500  # steps between snapshots/stage2_step_XXXXXX.png (render | skeleton)
+    log_every: int = 10  # steps between stage2_log.jsonl records
+    max_consecutive_bad_steps: int = 20  # non-finite steps in a row that stop the run
 
     @property
     def parts(self) -> tuple[str, ...]:
@@ -93,6 +99,37 @@ class Stage2Config:
         if self.steps < 0 or self.resolution < 1 or self.extraction.resolution < 2 or self.lbs.passes < 0:
             raise ConfigError("steps / resolution / extraction.resolution / lbs.passes: out of range")
         return self
+
+
+AVATAR_FILE = "avatar.pt"
+
+# Overrides of Stage2Config per preset (dotted keys, as dwg.train.config.apply_overrides takes them).
+PRESETS: dict[str, dict] = {
+    "paper": {},
+    # CPU in seconds: stand-in guidance, a coarse lattice, few smoothing passes, a small NRDeform.
+    "smoke": {
+        "steps": 24, "resolution": 48, "checkpoint_every": 12, "snapshot_every": 12, "log_every": 1,
+        "expressions": False, "curriculum.stage_steps": 8,
+        "extraction.resolution": 40, "lbs.passes": 20, "lbs.k": 8,
+        "nrdeform.num_levels": 4, "nrdeform.log2_table_size": 12, "nrdeform.finest_resolution": 64.0,
+        "nrdeform.hidden_dim": 32,
+        "guidance.standin": True, "guidance.resolution": 64,
+    },
+}
+
+
+def build_stage2_config(preset: str = "paper", yaml_path=None, overrides: dict | None = None) -> Stage2Config:
+    """Preset, then the YAML file, then dotted overrides; validated."""
+    from dwg.train.config import apply_overrides, load_yaml
+
+    if preset not in PRESETS:
+        raise ConfigError(f"preset {preset!r}: choose one of {', '.join(PRESETS)}")
+    cfg = apply_overrides(Stage2Config(), PRESETS[preset], f"preset {preset}")
+    if yaml_path:
+        cfg = apply_overrides(cfg, load_yaml(yaml_path), str(yaml_path))
+    if overrides:
+        cfg = apply_overrides(cfg, overrides, "--set")
+    return cfg.validate()
 
 
 def canonical_body(body, canonical_pose=None, canonical_transl=(0.0, 0.0, 0.0)):
@@ -120,6 +157,7 @@ def build_h3ga(cfg: Stage2Config, field_module, body, canonical_pose=None, canon
     W0 = barycentric_weights(ext.near, faces, body.lbs_weights.double().cpu().numpy())
     W = smooth_weights(W0, ext.positions, ext.near.sq_distance, cfg.lbs.passes, cfg.lbs.k, cfg.lbs.min_distance,
                        device=device)
+    W = keep_strongest(W, FREE_INFLUENCES)
     nrd = NRDeform(cfg.nrdeform, centre=pelvis)
     model = H3GA(body, field_module, ext.positions, W, nrd, pose, canonical_transl, cfg.parts, cfg.init_scale)
     stats = {"threshold": ext.threshold, "above_threshold": ext.above_threshold,
@@ -127,42 +165,36 @@ def build_h3ga(cfg: Stage2Config, field_module, body, canonical_pose=None, canon
     return model.to(device), stats
 
 
-def build_sds(g: GuidanceConfig, device, models=None, standin_root=None):
-    """SkelSDS from a guidance config (the stand-in stack under ``standin_root`` when g.standin)."""
-    from dwg.train.guidance.loading import load_guidance_models
-    from dwg.train.guidance.sds import DEFAULT_NEGATIVE_PROMPT, SkelSDS
-
-    if models is None:
-        sd, cn = g.sd_model, g.controlnet_model
-        if g.standin:
-            from dwg.train.guidance.standin import ensure_standin
-
-            sd, cn = ensure_standin(Path(g.standin_dir) if g.standin_dir else Path(standin_root or "."))
-        dtype = torch.float16 if (torch.device(device).type == "cuda" and g.fp16) else torch.float32
-        models = load_guidance_models(str(sd), str(cn), device, dtype, g.local_files_only)
-    return SkelSDS(models, g.guidance_scale, g.conditioning_scale, tuple(g.t_range), g.resolution, g.weight,
-                   g.negative_prompt or DEFAULT_NEGATIVE_PROMPT)
-
-
 class Stage2System:
-    """Stage II's model, optimiser and samplers; ``step(i)`` runs training step i and returns its losses.
+    """Stage II as a run-loop system (``dwg.train.run``): the H3GA, its optimiser and samplers;
+    ``losses(step)`` renders step ``step`` and returns its SkelSDS loss and logged values.
 
     field_module: Stage I's NGPField (trained further here); body: the BodyModel it was trained with;
-    model: a prebuilt H3GA (else ``build_h3ga``); guidance_models: prebuilt GuidanceModels (else loaded
-    from cfg.guidance); standin_root: where the stand-in guidance is built when cfg.guidance.standin.
+    canonical: (body pose (63,), transl (3,)) of the field's canonical space (field.pt's body record;
+    default ``dwg.train.canonical.canonical_placement(body)``); model: a prebuilt H3GA (else
+    ``build_h3ga``); guidance_models: prebuilt GuidanceModels (else loaded from cfg.guidance);
+    standin_root: where the stand-in guidance is built when cfg.guidance.standin; body_record and
+    field_kwargs: field.pt's, carried into avatar.pt (``train_stage2`` passes them).
     """
 
+    name = "stage 2"
+
     def __init__(self, cfg: Stage2Config, field_module, body, model: H3GA | None = None, guidance_models=None,
-                 standin_root=None):
+                 standin_root=None, canonical=None, body_record: dict | None = None, field_kwargs: dict | None = None):
+        from dwg.train.canonical import canonical_placement
         from dwg.train.stage1 import resolve_device
 
         self.cfg = cfg.validate()
         self.device = resolve_device(cfg.device)
         torch.manual_seed(cfg.seed)
         self.body = body.to(self.device)
+        self.canonical = canonical if canonical is not None else canonical_placement(self.body)
+        self.body_record = dict(body_record or {})
+        self.field_kwargs = dict(field_kwargs or {})  # NGPField arguments, recorded in avatar.pt
         self.build_stats = {}
         if model is None:
-            model, self.build_stats = build_h3ga(cfg, field_module.to(self.device), self.body, device=self.device)
+            model, self.build_stats = build_h3ga(cfg, field_module.to(self.device), self.body, self.canonical[0],
+                                                 self.canonical[1], device=self.device)
         self.model = model
         o = cfg.optim
         self.lr = {"position": o.position_lr * o.spatial_scale, "scale": o.scale_lr, "rotation": o.rotation_lr,
@@ -178,6 +210,10 @@ class Stage2System:
         self._sds = None
 
     @property
+    def total_steps(self) -> int:
+        return self.cfg.steps
+
+    @property
     def sds(self):
         if self._sds is None:
             self._sds = build_sds(self.cfg.guidance, self.device, self._guidance_models, self._standin_root)
@@ -188,14 +224,6 @@ class Stage2System:
         o = self.cfg.optim
         t = min(max(step / max(self.cfg.steps, 1), 0.0), 1.0)
         return float(np.exp((1 - t) * np.log(o.position_lr) + t * np.log(o.position_lr_final))) * o.spatial_scale
-
-    def _background(self):
-        bg = self.cfg.background
-        if bg == "white":
-            return torch.ones(3, device=self.device)
-        if bg == "black":
-            return torch.zeros(3, device=self.device)
-        return torch.rand(3, generator=self.gen, device=self.device)
 
     def sample_pose(self, step: int):
         E = self.body.num_expression if self.cfg.expressions else 0
@@ -212,8 +240,17 @@ class Stage2System:
         return rasterize(g.means[0], g.quats[0], g.scales[0], g.opacities, g.colours, viewmat, K, cam.width,
                          cam.height, background=background)
 
-    def step(self, step: int) -> dict:
-        """One optimisation step; returns {loss, sds, grad_norm, t, phase, prompt, skipped, ...}."""
+    # ---- the run loop's interface --------------------------------------------------------------
+    def parameters(self):
+        return self.model.parameters()
+
+    def before_step(self, step: int) -> None:
+        for group in self.optim.param_groups:
+            if group["name"] == "position":
+                group["lr"] = self.position_lr(step)
+
+    def losses(self, step: int) -> dict:
+        """Step ``step``: {loss, sds, grad_norm, t, phase, prompt, position_lr, alpha_mean, ...}."""
         from dwg.train.openpose import skeleton_image
         from dwg.train.stage1 import scaled_camera
 
@@ -225,29 +262,76 @@ class Stage2System:
         landmarks = landmarks_from_body18(kp["body"].double().cpu().numpy())
         landmarks["centre_xz"] = posed.joints[0, 0, [0, 2]].double().cpu().numpy()
         cam, info = sample_camera(self.rng, cfg.camera, landmarks, cfg.resolution, cfg.resolution)
-        for group in self.optim.param_groups:
-            if group["name"] == "position":
-                group["lr"] = self.position_lr(step)
-        self.optim.zero_grad(set_to_none=True)
-        out = self.render(params, cam, self._background())
+        out = self.render(params, cam, sds_background(cfg.background, self.gen, self.device))
         image = out["rgb"].permute(2, 0, 1)[None].clamp(0, 1)
         g = cfg.guidance
         skel = skeleton_image(kp, posed.vertices[0].cpu().numpy(), self.body.faces.cpu().numpy(),
                               scaled_camera(cam, g.resolution), cull=g.cull)
         prompt = view_prompt(cfg.prompt, info["azimuth"], info["elevation"])
         res = self.sds(image, skel, prompt, generator=self.gen)
-        loss = res["loss"]
-        ok = bool(torch.isfinite(loss))
-        if ok:
-            loss.backward()
-            ok = all(bool(torch.isfinite(p.grad).all()) for p in self.model.parameters() if p.grad is not None)
-        if ok:
-            self.optim.step()
-        else:
-            self.optim.zero_grad(set_to_none=True)
         phase = ("canonical" if step < cfg.curriculum.stage_steps else
                  "variants" if step < 2 * cfg.curriculum.stage_steps else "random")
-        return {"step": step, "phase": phase, "loss": float(loss.detach()), "sds": float(res["loss"].detach()),
-                "grad_norm": res["grad_norm"], "t": int(res["t"][0]), "prompt": prompt, "skipped": not ok,
+        return {"loss": res["loss"], "phase": phase, "sds": float(res["loss"].detach()),
+                "grad_norm": res["grad_norm"], "t": int(res["t"][0]), "prompt": prompt,
                 "position_lr": self.position_lr(step), "alpha_mean": float(out["alpha"].detach().mean()),
                 "_image": out, "_skeleton": skel}
+
+    def snapshot(self, record: dict, last: dict):
+        """render | skeleton of the last step, (H, 2W, 3) uint8."""
+        import cv2
+
+        rgb = (last["_image"]["rgb"].detach().clamp(0, 1).cpu().numpy() * 255).astype(np.uint8)
+        skel = cv2.resize(last["_skeleton"], (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_AREA)
+        return np.concatenate([rgb, skel], axis=1)
+
+    def state_dict(self) -> dict:
+        from dwg.train.run import rng_state
+
+        return {"model": self.model.state_dict(), "optim": self.optim.state_dict(), "gen": self.gen.get_state(),
+                "rng": rng_state(self.rng)}
+
+    def load_state_dict(self, d: dict) -> None:
+        from dwg.train.run import set_rng_state
+
+        self.model.load_state_dict(d["model"])
+        self.optim.load_state_dict(d["optim"])
+        self.gen.set_state(d["gen"].cpu())
+        set_rng_state(self.rng, d["rng"])
+
+    def finish(self, out) -> Path:
+        from dwg.train.avatar.io import save_avatar
+
+        return save_avatar(Path(out) / AVATAR_FILE, self)
+
+
+def train_stage2(cfg: Stage2Config, run_dir, resume: bool = False, body=None, guidance_models=None,
+                 progress: bool = True, stop_at: int | None = None) -> dict:
+    """Stage II in a run directory holding Stage I's field.pt; writes RUN/avatar.pt at the end.
+
+    body: the body model (default: the one field.pt records, by its path); it must be the recorded
+    model (BodyMismatch otherwise). Files: stage2_config.yaml, checkpoints/stage2_last.pt,
+    stage2_log.jsonl, snapshots/stage2_step_XXXXXX.png (``dwg.train.run``)."""
+    from dwg.train.canonical import check_body
+    from dwg.train.config import save_yaml, to_dict
+    from dwg.train.nerf.io import load_field, read_field_file
+    from dwg.train.run import LoopConfig, RunLoop
+
+    run_dir = Path(run_dir)
+    data = read_field_file(run_dir)
+    record = data["body"]
+    if body is None:
+        from dwg.train.body import load_body_model
+
+        body = load_body_model(record.get("path") or None)
+    if record:
+        check_body(record, body, data["path"])
+    canonical = ((np.asarray(record["canonical_pose"]), np.asarray(record["transl"])) if record else None)
+    field_module = load_field(data["path"]).train()
+    system = Stage2System(cfg, field_module, body, guidance_models=guidance_models, standin_root=run_dir / "standin",
+                          canonical=canonical, body_record=record, field_kwargs=data["kwargs"])
+    loop = RunLoop(system, run_dir, to_dict(cfg),
+                   LoopConfig(cfg.checkpoint_every, cfg.snapshot_every, cfg.log_every, cfg.max_consecutive_bad_steps),
+                   progress, save_config=lambda out: save_yaml(cfg, out / "stage2_config.yaml"), tag="stage2_")
+    summary = loop.run(resume, stop_at)
+    summary["build"] = system.build_stats
+    return summary

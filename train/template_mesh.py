@@ -22,8 +22,9 @@ class Template:
     _mesh: object = field(default=None, repr=False)
 
     @classmethod
-    def from_body_model(cls, model, body_pose=None) -> "Template":
-        """Pose a dwg.train.body BodyModel (default: the A-pose of dwg.train.poses) and keep batch 0."""
+    def from_body_model(cls, model, body_pose=None, transl=None) -> "Template":
+        """Pose a dwg.train.body BodyModel (default: the A-pose of dwg.train.poses), move it by ``transl``
+        (3,) (default none) and keep batch 0."""
         import torch
 
         if body_pose is None:
@@ -31,7 +32,8 @@ class Template:
 
             body_pose = a_pose()
         with torch.no_grad():
-            out = model(body_pose=torch.as_tensor(np.asarray(body_pose), dtype=torch.float32)[None])
+            t = None if transl is None else torch.as_tensor(np.asarray(transl), dtype=torch.float32).reshape(1, 3)
+            out = model(body_pose=torch.as_tensor(np.asarray(body_pose), dtype=torch.float32)[None], transl=t)
         kp = {k: v[0].cpu().numpy().astype(np.float64) for k, v in out.keypoints.items()}
         parts = {}
         if getattr(model, "has_parts", False):

@@ -81,3 +81,17 @@ def smooth_weights(weights, points, sq_template_distance, passes: int, k: int = 
             W = W.index_copy(0, rows, A @ W)
     W = W.clamp(min=0)
     return (W / W.sum(1, keepdim=True).clamp(min=1e-12)).cpu().numpy()
+
+
+def keep_strongest(W: np.ndarray, k: int) -> np.ndarray:
+    """(N, J) weights with all but each row's k largest set to zero and the rest renormalised: the
+    avatar trains with the influences its asset stores (dwg.usd.FREE_INFLUENCES per Gaussian)."""
+    W = np.asarray(W, np.float64)
+    if W.shape[1] <= k:
+        return W
+    idx = np.argsort(-W, axis=1, kind="stable")[:, :k]
+    out = np.zeros_like(W)
+    rows = np.arange(W.shape[0])[:, None]
+    out[rows, idx] = np.clip(W[rows, idx], 0.0, None)
+    s = out.sum(1, keepdims=True)
+    return np.where(s > 0, out / np.where(s > 0, s, 1.0), W)

@@ -123,3 +123,31 @@ class SkelSDS:
         loss = 0.5 * F.mse_loss(latents, target, reduction="sum") / b
         return {"loss": loss, "grad_norm": float(grad.norm()), "t": t.detach(), "latents": latents.detach(),
                 "grad": grad}
+
+
+def build_sds(g, device, models=None, standin_root=None) -> SkelSDS:
+    """SkelSDS from a ``dwg.train.config.GuidanceConfig`` ``g``: ``models`` when given, else the models
+    g names (the offline stand-in stack, built under g.standin_dir or ``standin_root``, when g.standin)."""
+    from pathlib import Path
+
+    from dwg.train.guidance.loading import load_guidance_models
+
+    if models is None:
+        sd, cn = g.sd_model, g.controlnet_model
+        if g.standin:
+            from dwg.train.guidance.standin import ensure_standin
+
+            sd, cn = ensure_standin(Path(g.standin_dir) if g.standin_dir else Path(standin_root or "."))
+        dtype = torch.float16 if (torch.device(device).type == "cuda" and g.fp16) else torch.float32
+        models = load_guidance_models(str(sd), str(cn), device, dtype, g.local_files_only)
+    return SkelSDS(models, g.guidance_scale, g.conditioning_scale, tuple(g.t_range), g.resolution, g.weight,
+                   g.negative_prompt or DEFAULT_NEGATIVE_PROMPT)
+
+
+def sds_background(kind: str, generator: torch.Generator, device) -> torch.Tensor:
+    """(3,) colour behind an SDS render: "white", "black" or "random" (uniform, from ``generator``)."""
+    if kind == "white":
+        return torch.ones(3, device=device)
+    if kind == "black":
+        return torch.zeros(3, device=device)
+    return torch.rand(3, generator=generator, device=device)

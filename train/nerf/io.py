@@ -2,12 +2,14 @@
 
 Layout (a torch.save'd dict, loadable with ``weights_only=True``):
     format        "dwg.stage1.field"
-    version       1
+    version       2
     kwargs        NGPField constructor arguments (grid_backend is the backend the tables were made by)
     state_dict    NGPField weights
     grid          {"resolution", "bound", "state_dict"} of the OccupancyGrid, or absent
     config        the resolved Stage I config as a plain dict (may be empty)
     step          the training step the field was saved at
+    body          the body model the field was trained around (dwg.train.canonical.body_record:
+                  name, path, sha256, canonical_pose, transl); empty for a test's own template
 
 ``load_field(run_dir_or_file)`` accepts a run directory (reads ``DIR/field.pt``) or the file itself.
 """
@@ -24,7 +26,7 @@ from .field import NGPField
 from .renderer import OccupancyGrid
 
 FORMAT = "dwg.stage1.field"
-VERSION = 1
+VERSION = 2  # 2: the body record, canonical space centred on the pelvis
 
 
 class FieldFileError(DwgError):
@@ -32,14 +34,15 @@ class FieldFileError(DwgError):
 
 
 def save_field(path, field: NGPField, kwargs: dict, grid: OccupancyGrid | None = None, config: dict | None = None,
-               step: int = 0) -> Path:
+               step: int = 0, body: dict | None = None) -> Path:
     """Write ``field.pt`` atomically (temporary name, then rename)."""
     path = Path(path)
     kwargs = dict(kwargs)
     kwargs["grid_backend"] = "tcnn" if isinstance(field.encoding, TcnnHashGridEncoding) else "torch"
     payload = {"format": FORMAT, "version": VERSION, "kwargs": kwargs,
                "state_dict": {k: v.detach().cpu() for k, v in field.state_dict().items()},
-               "config": config or {}, "step": int(step)}
+               "config": config or {}, "step": int(step),
+               "body": dict(body or {})}
     if grid is not None:
         payload["grid"] = {"resolution": grid.resolution, "bound": grid.bound,
                            "state_dict": {k: v.cpu() for k, v in grid.state_dict().items()}}
@@ -76,7 +79,7 @@ def read_field_file(path) -> dict:
     if data.get("version") != VERSION:
         raise FieldFileError(f"{p}: field file version {data.get('version')!r}, this dwg reads {VERSION}; "
                              f"re-run Stage I or upgrade dwg")
-    for key in ("kwargs", "state_dict"):
+    for key in ("kwargs", "state_dict", "body"):
         if not isinstance(data.get(key), dict):
             raise FieldFileError(f"{p}: field file lacks {key!r}; the file is truncated, re-run Stage I")
     data["path"] = str(p)
