@@ -1,12 +1,14 @@
 """``dwg-export``: write an avatar .usdz (and optionally a 3DGS PLY).
 
     dwg-export -o avatar.usdz [--smplx PATH] [--gaussians 20000] [--seed 0] [--prompt TEXT] [--ply out.ply]
+    dwg-export --run RUN -o avatar.usdz [--ply avatar.ply] [--half-field]
+                                 the trained avatar of a dwg-train run (RUN/avatar.pt, Stage II)
     dwg-export --sample          rebuild the player's built-in sample avatar and motion (package data)
     dwg-export --web DIR --avatar A.usdz [--motion M.npz ...] [--fps 30] [--serve [--port 8000]]
                                  a static folder that plays the avatar in a WebGL2 page (dwg.export.web)
 
-Until Stage II writes trained avatars, this writes the template avatar of the body model (the
-built-in free body unless --smplx / $DWG_SMPLX_DIR names SMPL-X). Bad input: one line, exit 2.
+Without --run this writes the template avatar of the body model (the built-in free body unless
+--smplx / $DWG_SMPLX_DIR names SMPL-X). Bad input: one line, exit 2.
 """
 from __future__ import annotations
 
@@ -28,6 +30,8 @@ def build_parser():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--prompt", default="", help="stored as the avatar's prompt")
     p.add_argument("--ply", default=None, help="also write the canonical Gaussians as a standard 3DGS PLY")
+    p.add_argument("--run", default=None, help="export the trained avatar of this dwg-train run directory")
+    p.add_argument("--half-field", action="store_true", help="with --run: store the field's hash tables in float16")
     p.add_argument("--sample", action="store_true", help="rebuild dwg/runtime/data/sample_avatar.usdz + sample_motion.npz")
     web = p.add_argument_group("web player (dwg.export.web)")
     web.add_argument("--web", metavar="DIR", help="write a static web page playing --avatar into this new folder")
@@ -81,7 +85,7 @@ def write_sample(folder=None) -> tuple[str, str]:
 
 def main(argv=None) -> int:
     from dwg.train.body import BodyModelError, load_body_model
-    from dwg.usd import AssetError, check_output, write_avatar
+    from dwg.usd import AssetError, DwgError, check_output, write_avatar
     from dwg.runtime.motion import MotionError
     args = build_parser().parse_args(argv)
     try:
@@ -102,9 +106,14 @@ def main(argv=None) -> int:
         if args.ply:
             check_output(args.ply, field="--ply", inputs=(args.output,), error=AssetError)
         from dwg.export.ply import write_ply
-        from dwg.export.template_avatar import template_avatar
-        model = load_body_model(getattr(args, "smplx", None), num_expression=10)
-        asset = template_avatar(model, num_free=args.gaussians, seed=args.seed, prompt=args.prompt)
+        if args.run:
+            from dwg.export.trained_avatar import export_run
+            body = load_body_model(args.smplx) if getattr(args, "smplx", None) else None
+            asset = export_run(args.run, body, half_field=args.half_field)
+        else:
+            from dwg.export.template_avatar import template_avatar
+            model = load_body_model(getattr(args, "smplx", None), num_expression=10)
+            asset = template_avatar(model, num_free=args.gaussians, seed=args.seed, prompt=args.prompt)
         write_avatar(asset, args.output)
         if args.ply:
             write_ply(args.ply, np.concatenate([asset.free.positions, asset.bound.positions]),
@@ -112,7 +121,7 @@ def main(argv=None) -> int:
                       np.concatenate([asset.free.scales, asset.bound.scales]),
                       np.concatenate([asset.free.opacities, asset.bound.opacities]),
                       np.concatenate([asset.free.sh, asset.bound.sh]), field="--ply", inputs=(args.output,))
-    except (AssetError, BodyModelError, MotionError) as e:
+    except (AssetError, BodyModelError, MotionError, DwgError) as e:
         print(f"dwg-export: error: {e}", file=sys.stderr)
         return 2
     return 0

@@ -105,6 +105,8 @@ class Avatar:
         opts.log_severity_level = 3
         self.sessions = {}
         for name in GRAPH_INPUTS:
+            if name not in asset.graphs:  # the optional field graph of trained avatars
+                continue
             try:
                 self.sessions[name] = ort.InferenceSession(bytes(asset.graphs[name]), opts,
                                                            providers=["CPUExecutionProvider"])
@@ -123,9 +125,18 @@ class Avatar:
         self._canon_free = (asset.free.positions.astype(np.float32), asset.free.orientations.astype(np.float32),
                             asset.free.scales.astype(np.float32))
         self._bound_scales = asset.bound.scales.astype(np.float32)
+        self.deform_features = self._deform_features()
         # Canonical box of the free Gaussians (lo, hi) (3,) each: the cameras frame it every frame.
         self.bounds = (asset.free.positions.min(0), asset.free.positions.max(0))
         self.timings = {"deformation": 0.0, "skinning": 0.0, "splat": 0.0}
+
+    def _deform_features(self) -> np.ndarray:
+        """NRDeform's per-Gaussian static input, once per avatar: the field graph's features at the
+        canonical free positions (trained avatars), else the positions themselves (identity deform)."""
+        pos = self._canon_free[0]
+        if "field" not in self.sessions:
+            return pos
+        return self.sessions["field"].run(["deform_features"], {"positions": pos})[0]
 
     @classmethod
     def load(cls, path, threads: int | None = None) -> "Avatar":
@@ -166,7 +177,8 @@ class Avatar:
 
         t0 = time.perf_counter()
         pos, quat, scale = self._canon_free
-        dpos, dscale, dquat = self.sessions["nrdeform"].run(None, {"positions": pos, "body_pose": x["body_pose"]})
+        dpos, dscale, dquat = self.sessions["nrdeform"].run(None, {"deform_features": self.deform_features,
+                                                                   "body_pose": x["body_pose"]})
         free_pos = pos[None] + dpos
         q = quat[None] + dquat
         free_quat = q / np.linalg.norm(q, axis=-1, keepdims=True)

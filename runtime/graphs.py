@@ -1,4 +1,4 @@
-"""The interface of an avatar's two ONNX graphs: their input and output names, in order.
+"""The interface of an avatar's ONNX graphs: their input and output names, in order.
 
 ``dwg.export.skinning`` exports graphs with exactly these names and ``dwg.runtime.avatar.Avatar``
 refuses a package whose graphs take others, so a player and an exporter of the same dwg agree.
@@ -8,8 +8,16 @@ load time (``dwg.runtime.avatar.static_feeds``) and fed on every call.
 - ``skinning`` (``SKINNING_INPUTS`` -> ``SKINNING_OUTPUTS``): per-frame SMPL-X parameters (F, n),
   the deformed free Gaussians (F, N, 3) / (F, N, 4), then ``STATIC_INPUTS``; it returns the posed
   free and mesh-bound Gaussians and the 144 SMPL-X output joints (F, 144, 3).
-- ``nrdeform`` (``NRDEFORM_INPUTS`` -> ``NRDEFORM_OUTPUTS``): canonical free positions (N, 3) and
-  ``body_pose`` (F, 63) -> per-frame position, scale and rotation offsets of the free Gaussians.
+- ``nrdeform`` (``NRDEFORM_INPUTS`` -> ``NRDEFORM_OUTPUTS``): per-Gaussian static features (N, D) and
+  ``body_pose`` (F, 63) -> per-frame position, scale and rotation offsets of the free Gaussians. A
+  trained NRDeform takes as features its first layer's position share (encoding times weights, plus
+  bias), which the ``field`` graph computes once at load; each frame adds the pose share and runs the
+  hidden layers. Without a ``field`` graph (template avatars) the features are the canonical positions
+  and the graph returns zero offsets.
+- ``field`` (optional; ``FIELD_INPUTS`` -> ``FIELD_OUTPUTS``): canonical positions (N, 3) -> NRDeform's
+  static features (N, H), colour (N, 3) in [0, 1] and opacity (N,) of the trained field (Stage I's hash
+  grid and colour/density head, as Stage II left them). The asset's Gaussians carry the colours and
+  opacities it gives at their canonical positions, baked at export.
 """
 from __future__ import annotations
 
@@ -27,7 +35,10 @@ STATIC_INPUTS = ("free_weights", "rest_joints", "bind_inverse", "keypoints", "ke
 SKINNING_INPUTS = PARAM_INPUTS + ("free_positions", "free_rotations") + STATIC_INPUTS
 SKINNING_OUTPUTS = ("posed_free_positions", "posed_free_rotations", "posed_bound_positions",
                     "posed_bound_rotations", "joints")
-NRDEFORM_INPUTS = ("positions", "body_pose")
+NRDEFORM_INPUTS = ("deform_features", "body_pose")
 NRDEFORM_OUTPUTS = ("position_offsets", "scale_offsets", "rotation_offsets")
-# Inputs each graph must take, by the name the package stores it under (dwg.usd.GRAPH_NAMES).
-GRAPH_INPUTS = {"skinning": SKINNING_INPUTS, "nrdeform": NRDEFORM_INPUTS}
+FIELD_INPUTS = ("positions",)
+FIELD_OUTPUTS = ("deform_features", "colours", "opacities")
+# Inputs each graph must take, by the name the package stores it under (dwg.usd.GRAPH_NAMES, and
+# dwg.usd.OPTIONAL_GRAPH_NAMES for "field").
+GRAPH_INPUTS = {"skinning": SKINNING_INPUTS, "nrdeform": NRDEFORM_INPUTS, "field": FIELD_INPUTS}

@@ -129,19 +129,32 @@ def random_params(body, F=2, seed=3):
 
 
 def test_bound_gaussians_stay_on_their_triangles(body):
+    """With zero hand betas the part vertices are the body model's own forward (pose, expression, jaw);
+    hand betas reshape the hands; the Gaussians sit at their barycentrics on the posed triangles."""
     model = tiny_h3ga(body)
-    with torch.no_grad():
-        model.hand_betas.copy_(torch.linspace(-1.5, 1.5, body.num_betas))
-        model.bound.barycentric_logits.add_(0.5 * torch.randn_like(model.bound.barycentric_logits))
-        p = random_params(body)
-        out = model(p)
-        hands = body(betas=model.hand_betas[None].expand(2, -1), **p).vertices
-        plain = body(**p).vertices
+    p = random_params(body)
     vid = model.part_vertex_ids
-    verts = torch.where(model.part_is_hand[None, :, None], hands[:, vid], plain[:, vid]).double()
     tri = model.bound.triangles[model.bound.triangle_index]
+    with torch.no_grad():
+        model.bound.barycentric_logits.add_(0.5 * torch.randn_like(model.bound.barycentric_logits))
+        plain = body(**p).vertices[:, vid].double()
+        got0 = model(p).means[:, model.num_free:].double()
+        model.hand_betas.copy_(torch.linspace(-1.5, 1.5, body.num_betas))
+        out = model(p)
+        pp, F = model._params(p)
+        pose = torch.cat([pp[n] for n in ("global_orient", "body_pose", "jaw_pose", "leye_pose", "reye_pose",
+                                          "left_hand_pose", "right_hand_pose")], 1).reshape(F, -1, 3)
+        from dwg.train.avatar.posing import skinning_transforms
+
+        _, S64 = skinning_transforms(pose, model.rest_joints, model.bind_inverse, model.parents)
+        verts = model.part_vertices(pp, F, S64)[0] + pp["transl"][:, None].double()
+    bary = model.bound.barycentrics().double()[None, :, :, None]
+    # The body model runs in float32 from the zero pose; the model skins float32 canonical vertices.
+    assert torch.abs(got0 - (bary * plain[:, tri]).sum(2)).max() < 2e-4
+    hand_moved = (verts - plain).norm(dim=-1)
+    assert float(hand_moved[:, model.part_is_hand].max()) > 1e-3 and float(hand_moved[:, ~model.part_is_hand].max()) < 2e-4
     corners = verts[:, tri]  # (F, M, 3, 3)
-    want = (model.bound.barycentrics().double()[None, :, :, None] * corners).sum(2)
+    want = (bary * corners).sum(2)
     got = out.means[:, model.num_free:].double()
     assert torch.abs(got - want).max() < 1e-5
     assert model.part_is_hand.any() and (~model.part_is_hand).any()

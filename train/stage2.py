@@ -108,9 +108,9 @@ PRESETS: dict[str, dict] = {
     "paper": {},
     # CPU in seconds: stand-in guidance, a coarse lattice, few smoothing passes, a small NRDeform.
     "smoke": {
-        "steps": 24, "resolution": 48, "checkpoint_every": 12, "snapshot_every": 12, "log_every": 1,
-        "expressions": False, "curriculum.stage_steps": 8,
-        "extraction.resolution": 40, "lbs.passes": 20, "lbs.k": 8,
+        "steps": 12, "resolution": 32, "checkpoint_every": 6, "snapshot_every": 6, "log_every": 1,
+        "expressions": False, "curriculum.stage_steps": 4,
+        "extraction.resolution": 24, "lbs.passes": 20, "lbs.k": 8,
         "nrdeform.num_levels": 4, "nrdeform.log2_table_size": 12, "nrdeform.finest_resolution": 64.0,
         "nrdeform.hidden_dim": 32,
         "guidance.standin": True, "guidance.resolution": 64,

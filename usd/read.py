@@ -13,7 +13,7 @@ import numpy as np
 
 from dwg.usd.errors import AssetError
 from dwg.usd.schema import (
-    FIX, FORMAT_VERSION, GRAPH_NAMES, ROOT_PATH, STAGE_NAME, AvatarAsset, BoundGaussians, FreeGaussians, PartMesh,
+    FIX, FORMAT_VERSION, GRAPH_NAMES, OPTIONAL_GRAPH_NAMES, ROOT_PATH, STAGE_NAME, AvatarAsset, BoundGaussians, FreeGaussians, PartMesh,
     Skeleton, validate,
 )
 
@@ -129,7 +129,7 @@ def _read_header(r: _StageReader, rp, entries):
     if UsdGeom.GetStageUpAxis(r.stage) != UsdGeom.Tokens.y or UsdGeom.GetStageMetersPerUnit(r.stage) != 1.0:
         raise AssetError.at(r.path, "stage metadata", "expected upAxis Y and metersPerUnit 1", FIX)
     graphs = {}
-    for name in GRAPH_NAMES:
+    for name in GRAPH_NAMES + tuple(n for n in OPTIONAL_GRAPH_NAMES if rp.HasAttribute(f"dwg:graphs:{n}")):
         ap = r.get(rp, f"dwg:graphs:{name}")
         graphs[name] = entries[_package_entry(r.path, f"dwg:graphs:{name}", ap.path, entries)]
     return version, graphs

@@ -5,6 +5,7 @@ Layout of the package (format version 1)::
     avatar.usdc                      the stage (metersPerUnit 1, upAxis Y, defaultPrim /Avatar)
     graphs/skinning.onnx             LBS + mesh-bound posing, a pure function of its inputs
     graphs/nrdeform.onnx             non-rigid deformation (identity until Stage II)
+    graphs/field.onnx                trained avatars: the field (NRDeform's static features, colour, opacity)
 
     /Avatar                          SkelRoot; dwg:formatVersion, dwg:prompt, dwg:bodyModel,
                                      dwg:bodyModelIsFree, dwg:bodySource, dwg:betas,
@@ -40,12 +41,13 @@ import numpy as np
 
 from dwg.usd.errors import AssetError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 3  # 3: optional "field" graph; nrdeform takes (deform_features, body_pose)
 # Free Gaussians keep their K strongest joint influences, renormalised to sum to one.
 FREE_INFLUENCES = 8
 ROOT_PATH = "/Avatar"
 STAGE_NAME = "avatar.usdc"
 GRAPH_NAMES = ("skinning", "nrdeform")
+OPTIONAL_GRAPH_NAMES = ("field",)  # trained avatars only (dwg.runtime.graphs)
 
 
 @dataclass
@@ -121,7 +123,7 @@ class AvatarAsset:
     bound: BoundGaussians
     parts: tuple                  # PartMesh, ...
     expression_names: tuple       # (E,) str
-    graphs: dict                  # name -> ONNX bytes, names GRAPH_NAMES
+    graphs: dict                  # name -> ONNX bytes, names GRAPH_NAMES (+ any of OPTIONAL_GRAPH_NAMES)
     sh_degree: int = 0
     prompt: str = ""
     body_model: str = ""

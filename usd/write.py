@@ -11,7 +11,7 @@ import numpy as np
 
 from dwg.usd.errors import AssetError
 from dwg.usd.files import atomic_output, check_output
-from dwg.usd.schema import GRAPH_NAMES, ROOT_PATH, STAGE_NAME, AvatarAsset, Gaussians, PartMesh, Skeleton, validate
+from dwg.usd.schema import GRAPH_NAMES, OPTIONAL_GRAPH_NAMES, ROOT_PATH, STAGE_NAME, AvatarAsset, Gaussians, PartMesh, Skeleton, validate
 
 
 def _joint_paths(names, parents):
@@ -170,7 +170,7 @@ def write_avatar(asset: AvatarAsset, path, *, inputs=()) -> None:
     check_output(path, inputs=inputs, error=AssetError)
     with tempfile.TemporaryDirectory(prefix="dwg-usd-") as tmp:
         graph_paths = {}
-        for name in GRAPH_NAMES:
+        for name in GRAPH_NAMES + tuple(n for n in OPTIONAL_GRAPH_NAMES if n in asset.graphs):
             rel = f"graphs/{name}.onnx"
             os.makedirs(os.path.join(tmp, "graphs"), exist_ok=True)
             with open(os.path.join(tmp, rel), "wb") as f:

@@ -5,9 +5,10 @@ Canonical space is the one Stage I's field was trained in: the body posed with `
 (the A-pose) and moved by ``canonical_transl``. A free Gaussian's skinning transform is
 S_j = G_j(pose) B_j^-1 with B_j the canonical joint transform (``bind_inverse``), so canonical points
 map straight to posed space; NRDeform's offsets are added in canonical space first. Mesh-bound
-Gaussians take their part vertices from the body model's own forward (shape, expression, jaw and eye
-poses, pose correctives, LBS): the hands with the learnable ``hand_betas``, the face with the avatar's
-fixed shape. Colour = sigmoid(raw colour) and opacity = sigmoid(raw density) of the field at each
+Gaussians ride on the part vertices: canonical ones from the body model's forward in the canonical
+pose (shape, expression; the hands with the learnable ``hand_betas``, the face with the avatar's fixed
+shape), skinned by the same transforms as the free Gaussians with the body's weights (jaw and eye
+poses included), as the exported skinning graph does; hand betas reshape the hands, not the skeleton. Colour = sigmoid(raw colour) and opacity = sigmoid(raw density) of the field at each
 Gaussian's canonical position, for both kinds (the field keeps training).
 
 Shapes: F frames, N free, M bound Gaussians (G = N + M, free first), J = 55 joints.
@@ -98,6 +99,7 @@ class H3GA(nn.Module):
         self.parts = tuple(parts)
         self.register_buffer("part_vertex_ids", torch.as_tensor(np.concatenate(vids), device=dev))
         self.register_buffer("part_is_hand", torch.as_tensor(np.concatenate(hand), device=dev))
+        self.register_buffer("part_weights", body.lbs_weights.double()[self.part_vertex_ids])
         self.bound = BoundGaussians(np.concatenate(tris)).to(dev)
 
     @property
@@ -133,18 +135,31 @@ class H3GA(nn.Module):
             out[n] = v.expand(F, -1)
         return out, F
 
-    def part_vertices(self, p: dict, F: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Posed part vertices (F, Vp, 3) for params ``p`` and the canonical ones (Vp, 3): one body
-        forward of 2 (F + 1) rows, hands with the learnable betas, the face with the fixed shape."""
-        canon = {n: torch.zeros_like(v[:1]) for n, v in p.items()}
-        canon["body_pose"] = self.canonical_pose[None]
-        canon["transl"] = self.canonical_transl[None]
-        rows = {n: torch.cat([p[n], canon[n]]).repeat(2, 1) for n in p}
+    def canonical_part_vertices(self, expression: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Canonical part vertices with each frame's expression (F, Vp, 3) and neutral (Vp, 3): one body
+        forward of 2 (F + 1) rows in the canonical pose, hands with the learnable betas (their shape),
+        the face with the fixed shape."""
+        F = expression.shape[0]
+        rows = {"expression": torch.cat([expression, torch.zeros_like(expression[:1])]),
+                "body_pose": self.canonical_pose[None].expand(F + 1, -1),
+                "transl": self.canonical_transl[None].expand(F + 1, -1)}
+        rows = {n: v.repeat(2, 1) for n, v in rows.items()}
         betas = torch.cat([self.hand_betas[None].expand(F + 1, -1), torch.zeros_like(self.hand_betas)[None].expand(F + 1, -1)])
         v = self.body(betas=betas, **rows).vertices[:, self.part_vertex_ids]  # (2 (F + 1), Vp, 3)
-        hand, fixed = v[:F + 1], v[F + 1:]
-        v = torch.where(self.part_is_hand[None, :, None], hand, fixed)
+        v = torch.where(self.part_is_hand[None, :, None], v[:F + 1], v[F + 1:])
         return v[:F], v[F]
+
+    def part_vertices(self, p: dict, F: int, S64: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Posed part vertices (F, Vp, 3) float64 without ``transl``, and the canonical ones (Vp, 3):
+        the canonical vertices (shape, expression) skinned by the skinning transforms S64
+        (F, J, 3, 4) with the body's weights, which is what the exported skinning graph computes
+        (exactly the body model's own forward here: every part vertex is weighted to joints below
+        the ones the canonical pose turns, and the body has no pose correctives; a body model with
+        pose correctives needs them added here and in the graph alike)."""
+        expr, canon = self.canonical_part_vertices(p["expression"])
+        L = torch.einsum("vj,fjrc->fvrc", self.part_weights, S64)
+        posed = (L[..., :3] @ expr.double()[..., None])[..., 0] + L[..., 3]
+        return posed, canon
 
     def appearance(self, canonical_positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Opacity (G,) and colour (G, 3) predicted by the field at canonical positions (G, 3)."""
@@ -164,8 +179,8 @@ class H3GA(nn.Module):
         free_scales = (self.free_log_scales.exp()[None] + ds).clamp(min=1e-8)
         free_pos, free_rot = skin_gaussians(self.free_weights, S, pos_c, rot_c, t)
 
-        verts, canon = self.part_vertices(p, F)
-        bound_pos, bound_rot = self.bound(verts, torch.zeros_like(t))  # the body forward added transl
+        verts, canon = self.part_vertices(p, F, S64)
+        bound_pos, bound_rot = self.bound(verts, t)
         bound_scales = self.bound.scales(canon)[None].expand(F, -1, -1)
 
         opacity, colour = self.appearance(torch.cat([self.free_positions, self.bound.canonical_positions(canon)]))

@@ -1,0 +1,114 @@
+"""A trained avatar (Stage II's H3GA) as an ``AvatarAsset``: ``dwg-export --run RUN`` writes it.
+
+- Canonical space is Stage I's (A-pose, pelvis at the origin): the skeleton's bind transforms are the
+  canonical joint transforms (the inverses of H3GA's ``bind_inverse``), rest joints the zero-pose ones.
+- Free Gaussians: the trained canonical positions, unit orientations and scales, the smoothed LBS
+  weights (the model keeps FREE_INFLUENCES per Gaussian, so the top-K cut changes nothing).
+- Mesh-bound Gaussians: on the part meshes' canonical vertices (the hands with the learnt hand betas),
+  at their learnt barycentrics, flat, with their learnt in-plane scales; the part meshes keep their
+  exact LBS weights and the expression blend shapes.
+- Colours and opacities of both kinds are baked: the field's colour head (sigmoid) at each Gaussian's
+  canonical position, computed by the torch module (``H3GA.appearance``), stored as degree-0 SH; any USD
+  or PLY viewer shows the trained appearance.
+- Graphs: ``skinning`` (``dwg.export.skinning``), ``nrdeform`` and ``field`` (``dwg.export.trained_graphs``).
+- The 89 non-kinematic SMPL-X outputs ride along as keypoints skinned like their nearest canonical vertex.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dwg.runtime.rotations import quat_from_rotmat, triangle_frames
+from dwg.runtime.smplx_tables import SMPLX_JOINT_NAMES, SMPLX_PARENTS
+from dwg.usd import FREE_INFLUENCES, AvatarAsset, BoundGaussians, FreeGaussians, PartMesh, Skeleton
+
+from .template_avatar import PART_PRIMS, exact_weights, rgb_to_sh0, top_k
+
+
+@torch.no_grad()
+def baked_appearance(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(canonical positions (G, 3), colours (G, 3), opacities (G,)) of free then bound Gaussians."""
+    _, canon = model.canonical_part_vertices(torch.zeros(1, model.body.num_expression))
+    pos = torch.cat([model.free_positions, model.bound.canonical_positions(canon)])
+    opacity, colour = model.appearance(pos)
+    return pos.numpy().astype(np.float32), colour.numpy().astype(np.float32), opacity.numpy().astype(np.float32)
+
+
+@torch.no_grad()
+def trained_avatar(model, prompt: str = "", half_field: bool = False, graphs: dict | None = None) -> AvatarAsset:
+    """The AvatarAsset of a trained H3GA ``model`` (eval mode, on the CPU; its body attached)."""
+    body = model.body
+    N = model.num_free
+    _, canon_parts = model.canonical_part_vertices(torch.zeros(1, model.body.num_expression))
+    canon_parts = canon_parts.double().numpy()
+    pos, colour, opacity = baked_appearance(model)
+
+    W = model.free_weights.double().numpy()
+    fidx, fw = top_k(W, FREE_INFLUENCES)
+    q = model.free_quats / model.free_quats.norm(dim=-1, keepdim=True)
+
+    # Part meshes, in H3GA's part order (its bound triangles index their concatenation).
+    faces = body.faces.numpy().astype(np.int64)
+    Wb = body.lbs_weights.double().numpy()
+    exprdirs = body.exprdirs.double().numpy()
+    parts, offset = [], 0
+    for name in model.parts:
+        vid = np.asarray(body.parts.vertex_ids[name], np.int64)
+        remap = -np.ones(body.num_vertices, np.int64)
+        remap[vid] = np.arange(len(vid))
+        pf = remap[faces[np.asarray(body.parts.face_ids[name], np.int64)]]
+        pidx, pw = exact_weights(Wb[vid])
+        offs = np.ascontiguousarray(exprdirs[vid].transpose(2, 0, 1))
+        parts.append(PartMesh(PART_PRIMS[name], canon_parts[offset:offset + len(vid)].astype(np.float32),
+                              pf.astype(np.int32), pidx, pw, offs.astype(np.float32)))
+        offset += len(vid)
+    b = model.bound
+    tris = canon_parts[b.triangles.numpy()]  # (T, 3, 3)
+    bound_q = quat_from_rotmat(triangle_frames(tris))[b.triangle_index.numpy()]
+    bound_scales = b.scales(torch.as_tensor(canon_parts)).numpy()
+
+    # Skeleton: canonical bind transforms; keypoints at their canonical places.
+    bind = np.linalg.inv(model.bind_inverse.double().numpy())
+    out = body(body_pose=model.canonical_pose[None], transl=model.canonical_transl[None])
+    kp = out.joints[0, len(SMPLX_JOINT_NAMES):].double().numpy()
+    verts = out.vertices[0].double().numpy()
+    near = np.argmin(((kp[:, None, :] - verts[None]) ** 2).sum(-1), axis=1)
+    kidx, kw = top_k(Wb[near], FREE_INFLUENCES)
+    E = exprdirs.shape[2]
+    meta = dict(body.meta)
+    M = model.num_bound
+    asset = AvatarAsset(
+        skeleton=Skeleton(joint_names=SMPLX_JOINT_NAMES, parents=SMPLX_PARENTS.astype(np.int32),
+                          rest_joints=model.rest_joints.numpy().astype(np.float32), bind_transforms=bind,
+                          keypoints=kp.astype(np.float32), keypoint_joint_indices=kidx, keypoint_joint_weights=kw),
+        free=FreeGaussians(positions=pos[:N], orientations=q.numpy().astype(np.float32),
+                           scales=model.free_log_scales.exp().numpy().astype(np.float32), opacities=opacity[:N],
+                           sh=rgb_to_sh0(colour[:N]), joint_indices=fidx, joint_weights=fw),
+        bound=BoundGaussians(positions=pos[N:], orientations=bound_q.astype(np.float32),
+                             scales=bound_scales.astype(np.float32), opacities=opacity[N:], sh=rgb_to_sh0(colour[N:]),
+                             triangles=b.triangle_index.numpy().astype(np.int32),
+                             barycentrics=b.barycentrics().numpy().astype(np.float32)),
+        parts=tuple(parts), expression_names=tuple(f"expression{e:03d}" for e in range(E)), graphs=graphs or {},
+        sh_degree=0, prompt=prompt, body_model=str(meta.get("name", "")),
+        body_model_is_free=not bool(meta.get("is_smplx", False)), body_source=str(meta.get("source", "")),
+        betas=np.zeros(0, np.float32))
+    assert M == len(asset.bound)
+    if not graphs:
+        from dwg.export.skinning import export_skinning
+        from dwg.export.trained_graphs import export_field, export_nrdeform
+
+        asset.graphs = {"skinning": export_skinning(), "nrdeform": export_nrdeform(model.nrdeform),
+                        "field": export_field(model, half=half_field)}
+    return asset
+
+
+def export_run(run, body=None, half_field: bool = False) -> AvatarAsset:
+    """The asset of a Stage II run directory (``body``: default the model field.pt records)."""
+    from dwg.train.avatar.io import load_avatar, read_avatar_file
+
+    if body is None:
+        from dwg.train.body import load_body_model
+
+        body = load_body_model(read_avatar_file(run)["body"].get("path") or None)
+    model, data = load_avatar(run, body)
+    return trained_avatar(model, str(data["config"].get("prompt", "")), half_field)

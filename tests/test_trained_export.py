@@ -1,0 +1,210 @@
+"""A trained avatar's export: field and NRDeform graphs against their torch modules, baked colours
+against the field graph, the torch render of the trained H3GA against the runtime render of its .usdz,
+and the smoke run dwg-train --stage all -> dwg-export --run -> dwg-play end to end."""
+import json
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from dwg.runtime.cameras import spherical_camera
+
+SMOKE = ["--set", "pretrain.steps=3", "--set", "sds_steps=2", "--set", "march.warmup_steps=2",
+         "--set", "stage2.steps=3", "--set", "stage2.extraction.resolution=20", "--set", "stage2.resolution=32",
+         "--set", "stage2.lbs.passes=5", "--set", "stage2.curriculum.stage_steps=1", "--set", "stage2.checkpoint_every=2"]
+
+
+def _session(data: bytes):
+    return ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+
+
+def _poses(n=5, seed=0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        p = {"global_orient": 0.3 * rng.standard_normal((1, 3)), "body_pose": 0.3 * rng.standard_normal((1, 63)),
+             "left_hand_pose": 0.3 * rng.standard_normal((1, 45)), "right_hand_pose": 0.3 * rng.standard_normal((1, 45)),
+             "jaw_pose": 0.1 * rng.standard_normal((1, 3)), "transl": 0.05 * rng.standard_normal((1, 3))}
+        if i == 0:
+            p = {k: np.zeros_like(v) for k, v in p.items()}
+        out.append({k: v.astype(np.float32) for k, v in p.items()})
+    return out
+
+
+def psnr(a, b):
+    mse = float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
+    return 10 * np.log10(1.0 / max(mse, 1e-20))
+
+
+def check_graphs(model, asset, rng):
+    """field and nrdeform graphs vs their torch modules, at the avatar's own and at random inputs."""
+    from dwg.train.avatar.graph_modules import FieldGraph, NRDeformGraph
+
+    field, nrd = _session(asset.graphs["field"]), _session(asset.graphs["nrdeform"])
+    own = np.concatenate([asset.free.positions, asset.bound.positions])
+    rand = (own[rng.integers(0, len(own), 300)] + 0.05 * rng.standard_normal((300, 3))).astype(np.float32)
+    for x in (own, rand):
+        with torch.no_grad():
+            want = FieldGraph(model)(torch.as_tensor(x))
+        got = field.run(None, {"positions": x})
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(g.reshape(w.shape), w.numpy(), atol=1e-5, rtol=0)
+    feats = field.run(["deform_features"], {"positions": asset.free.positions})[0]
+    pose = (0.5 * rng.standard_normal((3, 63))).astype(np.float32)
+    with torch.no_grad():
+        want = model.nrdeform(torch.as_tensor(asset.free.positions), torch.as_tensor(pose))  # concatenated layer
+        split = NRDeformGraph(model.nrdeform)(torch.as_tensor(feats), torch.as_tensor(pose))
+    got = nrd.run(None, {"deform_features": feats, "body_pose": pose})
+    for g, w, s in zip(got, want, split):
+        np.testing.assert_allclose(g, w.numpy(), atol=1e-5, rtol=0)
+        np.testing.assert_allclose(s.numpy(), w.numpy(), atol=1e-6, rtol=0)
+    # float16 hash tables (dwg-export --half-field): within 1e-3 of the float32 module.
+    from dwg.export.trained_graphs import export_field
+
+    half = _session(export_field(model, half=True)).run(None, {"positions": own})
+    with torch.no_grad():
+        want = FieldGraph(model)(torch.as_tensor(own))
+    for g, w in zip(half, want):
+        assert float(np.abs(g.reshape(w.shape) - w.numpy()).max()) <= 1e-3
+    # Baked colours and opacities are the field graph's at the Gaussians' canonical positions.
+    _, colours, opacities = field.run(None, {"positions": own})
+    sh = np.concatenate([asset.free.sh, asset.bound.sh])[:, 0]
+    from dwg.runtime.splat import SH_C0
+
+    np.testing.assert_allclose(0.5 + SH_C0 * sh, colours, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(np.concatenate([asset.free.opacities, asset.bound.opacities]), opacities.reshape(-1),
+                               atol=1e-5, rtol=0)
+
+
+def check_renders(model, avatar_path, size=64):
+    """The torch render of the H3GA vs the runtime render of its package in 5 poses: PSNR >= 50 dB."""
+    from dwg.runtime import Avatar
+    from dwg.runtime.splat import splat
+    from dwg.train.render import rasterize
+
+    avatar = Avatar.load(avatar_path)
+    scores = []
+    for i, p in enumerate(_poses()):
+        cam = spherical_camera(2.4, 40.0 * i, 90.0, 50.0, (0.0, 0.0, 0.0), size, size)
+        with torch.no_grad():
+            g = model({k: torch.as_tensor(v) for k, v in p.items()})
+            ref = rasterize(g.means[0], g.quats[0], g.scales[0], g.opacities, g.colours,
+                            torch.as_tensor(cam.viewmat, dtype=torch.float32), torch.as_tensor(cam.K, dtype=torch.float32),
+                            size, size, background=torch.ones(3))["rgb"].numpy()
+        posed = avatar.pose(p)
+        got = splat(posed.means[0], posed.quats[0], posed.scales[0], posed.opacities, posed.colors, cam.viewmat, cam.K,
+                    size, size, background=np.ones(3), sh_degree=posed.sh_degree)[..., :3]
+        assert (ref < 0.9).mean() > 0.02  # the avatar is in view
+        scores.append(psnr(ref, got))
+    assert min(scores) >= 50.0, scores
+    return scores
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    """dwg-train --stage all --preset smoke, shortened further (a few steps per stage)."""
+    from dwg.train.cli import main
+
+    out = tmp_path_factory.mktemp("smoke") / "run"
+    args = ["--prompt", "a dancer", "--out", str(out), "--stage", "all", "--preset", "smoke", "--no-progress",
+            "--set", "guidance.standin_dir=" + str(out.parent / "si"), "--set",
+            "stage2.guidance.standin_dir=" + str(out.parent / "si")] + SMOKE
+    assert main(args) == 0
+    return out
+
+
+def test_smoke_train_export_play(smoke_run, tmp_path, capsys):
+    from dwg.export.cli import main as export_main
+    from dwg.runtime.play import main as play_main
+    from dwg.runtime.play import sample_paths
+    from dwg.train.avatar.io import load_avatar
+    from dwg.train.body import load_body_model
+    from dwg.usd import read_avatar
+
+    logs = [json.loads(r) for r in (smoke_run / "stage2_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in logs] == [0, 1, 2] and all(np.isfinite(r["loss"]) for r in logs)
+    usdz, ply = tmp_path / "avatar.usdz", tmp_path / "avatar.ply"
+    assert export_main(["--run", str(smoke_run), "-o", str(usdz), "--ply", str(ply)]) == 0
+    assert ply.stat().st_size > 0
+    asset = read_avatar(usdz)
+    assert set(asset.graphs) == {"skinning", "nrdeform", "field"}
+    model, _ = load_avatar(smoke_run, load_body_model())
+    assert float(model.nrdeform.heads.weight.abs().max()) > 0  # Stage II trained NRDeform
+    check_graphs(model, asset, np.random.default_rng(1))
+    check_renders(model, usdz)
+    video = tmp_path / "play.mp4"
+    assert play_main([str(usdz), str(sample_paths()[1]), "--max-frames", "3", "--size", "48", "-o", str(video), "--quiet"]) == 0
+    assert video.stat().st_size > 0
+
+
+def test_stage2_resume_is_exact(smoke_run, tmp_path):
+    """Stage II stopped after its checkpoint at step 2 and resumed repeats step 2's loss."""
+    import shutil
+
+    from dwg.train.cli import main
+
+    part = tmp_path / "run"
+    shutil.copytree(smoke_run, part)
+    for f in ("avatar.pt", "stage2_log.jsonl", "checkpoints/stage2_last.pt"):
+        (part / f).unlink()
+    from dwg.train.stage2 import build_stage2_config, train_stage2
+
+    over = {a.split("=", 1)[0][len("stage2."):]: a.split("=", 1)[1] for a in SMOKE[1::2] if a.startswith("stage2.")}
+    over = {k: json.loads(v) if v[0].isdigit() else v for k, v in over.items()}
+    over["guidance.standin_dir"] = str(smoke_run.parent / "si")
+    cfg = build_stage2_config("smoke", overrides=dict(over, prompt="a dancer"))
+    train_stage2(cfg, part, progress=False, stop_at=2)
+    assert main(["--out", str(part), "--stage", "2", "--resume", "--no-progress", "--preset", "smoke"]) == 0
+    a = {r["step"]: r["loss"] for r in map(json.loads, (smoke_run / "stage2_log.jsonl").read_text().splitlines())}
+    b = {r["step"]: r["loss"] for r in map(json.loads, (part / "stage2_log.jsonl").read_text().splitlines())}
+    assert sorted(b) == [0, 1, 2] and b == a
+
+
+def test_bad_runs_fail_with_one_line(smoke_run, tmp_path, capsys):
+    """--stage 2 without a field, a field of another body, a corrupt or crafted checkpoint: one line, exit 2."""
+    import pickle
+    import shutil
+
+    from dwg.train.cli import main
+    from dwg.train.run import CheckpointError, load_checkpoint
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["--out", str(empty), "--stage", "2", "--preset", "smoke", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "field.pt" in err and str(empty) in err
+
+    other = tmp_path / "other"
+    shutil.copytree(smoke_run, other)
+    data = torch.load(other / "field.pt", weights_only=True)
+    data["body"]["sha256"] = "0" * 64
+    torch.save(data, other / "field.pt")
+    assert main(["--out", str(other), "--stage", "2", "--preset", "smoke", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "field.pt" in err and "trained on body model" in err
+
+    # A checkpoint that would run code when unpickled: refused, and the code never runs.
+    marker = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    ck = other / "checkpoints" / "stage2_last.pt"
+    with open(ck, "wb") as f:
+        pickle.dump({"format": "dwg.train.checkpoint", "x": Evil()}, f)
+    with pytest.raises(CheckpointError, match="not a dwg-train checkpoint"):
+        load_checkpoint(ck)
+    assert not marker.exists()
+    data["body"] = torch.load(smoke_run / "field.pt", weights_only=True)["body"]
+    torch.save(data, other / "field.pt")
+    for content in (b"garbage", None):
+        if content is None:
+            torch.save({"weights": torch.zeros(2)}, ck)
+        else:
+            ck.write_bytes(content)
+        assert main(["--out", str(other), "--stage", "2", "--resume", "--preset", "smoke", "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and str(ck) in err and "checkpoint" in err
+    assert not marker.exists()
