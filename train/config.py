@@ -276,16 +276,21 @@ def parse_set(items) -> dict:
     return out
 
 
-def build_stage1_config(preset: str = "paper", yaml_path=None, overrides: dict | None = None) -> Stage1Config:
-    """Preset, then the YAML file, then dotted overrides; validated."""
-    if preset not in PRESETS:
-        raise ConfigError(f"preset {preset!r}: choose one of {', '.join(PRESETS)}")
-    cfg = apply_overrides(Stage1Config(), PRESETS[preset], f"preset {preset}")
+def build_config(cfg, presets: dict, preset: str = "paper", yaml_path=None, overrides: dict | None = None):
+    """A default config ``cfg``, then the preset's overrides, the YAML file, dotted overrides; validated."""
+    if preset not in presets:
+        raise ConfigError(f"preset {preset!r}: choose one of {', '.join(presets)}")
+    cfg = apply_overrides(cfg, presets[preset], f"preset {preset}")
     if yaml_path:
         cfg = apply_overrides(cfg, load_yaml(yaml_path), str(yaml_path))
     if overrides:
         cfg = apply_overrides(cfg, overrides, "--set")
     return cfg.validate()
+
+
+def build_stage1_config(preset: str = "paper", yaml_path=None, overrides: dict | None = None) -> Stage1Config:
+    """Preset, then the YAML file, then dotted overrides; validated."""
+    return build_config(Stage1Config(), PRESETS, preset, yaml_path, overrides)
 
 
 def save_yaml(cfg, path) -> None:

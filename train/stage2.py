@@ -120,16 +120,9 @@ PRESETS: dict[str, dict] = {
 
 def build_stage2_config(preset: str = "paper", yaml_path=None, overrides: dict | None = None) -> Stage2Config:
     """Preset, then the YAML file, then dotted overrides; validated."""
-    from dwg.train.config import apply_overrides, load_yaml
+    from dwg.train.config import build_config
 
-    if preset not in PRESETS:
-        raise ConfigError(f"preset {preset!r}: choose one of {', '.join(PRESETS)}")
-    cfg = apply_overrides(Stage2Config(), PRESETS[preset], f"preset {preset}")
-    if yaml_path:
-        cfg = apply_overrides(cfg, load_yaml(yaml_path), str(yaml_path))
-    if overrides:
-        cfg = apply_overrides(cfg, overrides, "--set")
-    return cfg.validate()
+    return build_config(Stage2Config(), PRESETS, preset, yaml_path, overrides)
 
 
 def canonical_body(body, canonical_pose=None, canonical_transl=(0.0, 0.0, 0.0)):
