@@ -2,7 +2,7 @@
 
 Both carry the trained networks (hash tables and MLP weights) as graph constants: they are the code
 of the graph, the same for every Gaussian; every per-Gaussian array (positions, features) is an input.
-The ``field`` graph's hash tables can be stored in float16 (``half=True``: half the size; the graph
+The ``field`` graph's hash tables (Stage I's and NRDeform's) can be stored in float16 (``half=True``: half the size; the graph
 casts them back to float32 before use).
 """
 from __future__ import annotations
@@ -23,6 +23,7 @@ class _HalfTables(torch.nn.Module):
     def __init__(self, encoding):
         super().__init__()
         self.inner = encoding
+        self.output_dim = int(encoding.output_dim)
         self.register_buffer("half_table", encoding.embeddings.detach().half())
         del encoding.embeddings
 
@@ -32,9 +33,11 @@ class _HalfTables(torch.nn.Module):
 
 
 def halve_field_tables(model) -> "torch.nn.Module":
-    """A copy of ``model`` (an H3GA) whose Stage I field stores its hash tables in float16."""
+    """A copy of ``model`` (an H3GA) whose field graph stores its hash tables (Stage I's field and
+    NRDeform's encoding) in float16."""
     m = copy.deepcopy(model)
     m.field.encoding = _HalfTables(m.field.encoding)
+    m.nrdeform.encoding = _HalfTables(m.nrdeform.encoding)
     return m
 
 
