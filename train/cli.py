@@ -83,6 +83,9 @@ def main(argv=None) -> int:
         if args.stage in ("1", "all"):
             from dwg.train.stage1 import train_stage1
 
+            face = args.stage == "all" and args.config is None and "geometry.parts" not in over1
+            if face and _stage2_config(args, out, dict(over2), False).expressions:
+                over1["geometry.parts"] = ["left_hand", "right_hand", "face"]  # L_geo on the face too
             cfg = _stage1_config(args, out, over1)
             summary = train_stage1(cfg, out, resume=args.resume, progress=not args.no_progress)
             print(f"stage 1 done: step {summary['step']}, {summary['bad_steps']} skipped steps, "

@@ -102,7 +102,8 @@ class GeometryConfig:
     """Local geometry loss on the hands and face (paper, Stage I; settings from the authors' code), on raw density."""
 
     enabled: bool = True
-    parts: tuple[str, ...] = ("left_hand", "right_hand", "face")
+    # Hands by default, as the authors; dwg-train --stage all adds "face" when Stage II trains expressions.
+    parts: tuple[str, ...] = ("left_hand", "right_hand")
     num_points: int = 5000
     normal_offset: float = 0.025
     min_distance: float = 0.005
