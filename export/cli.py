@@ -1,13 +1,15 @@
 """``dwg-export``: write an avatar .usdz (and optionally a 3DGS PLY).
 
     dwg-export -o avatar.usdz [--smplx PATH] [--gaussians 20000] [--seed 0] [--prompt TEXT] [--ply out.ply]
+    dwg-export --run RUN -o avatar.usdz [--ply avatar.ply] [--half-field]
+                                 the trained avatar of a dwg-train run (RUN/avatar.pt, Stage II)
     dwg-export --sample          rebuild the player's built-in sample avatar and motion (package data)
     dwg-export --web DIR (--avatar A.usdz | --run RUN) [--motion M.npz ...] [--fps 30] [--nrdeform]
                [--serve [--port 8000]]
                                  a static folder that plays the avatar in a WebGL2 page (dwg.export.web)
 
-Until Stage II writes trained avatars, this writes the template avatar of the body model (the
-built-in free body unless --smplx / $DWG_SMPLX_DIR names SMPL-X). Bad input: one line, exit 2.
+Without --run this writes the template avatar of the body model (the built-in free body unless
+--smplx / $DWG_SMPLX_DIR names SMPL-X). Bad input: one line, exit 2.
 """
 from __future__ import annotations
 
@@ -35,11 +37,12 @@ def build_parser():
     p.add_argument("--ply", default=None, help="also write the canonical Gaussians as a standard 3DGS PLY")
     p.add_argument("--ply-frame", default="3dgs", choices=PLY_FRAMES,
                    help="3dgs (default): the COLMAP frame 3DGS viewers expect (-Y up); yup: the avatar's own")
+    p.add_argument("--run", default=None, help="export the trained avatar of this dwg-train run directory (with --web: play it instead of --avatar)")
+    p.add_argument("--half-field", action="store_true", help="with --run: store the field's hash tables in float16")
     p.add_argument("--sample", action="store_true", help="rebuild dwg/runtime/data/sample_avatar.usdz + sample_motion.npz")
     web = p.add_argument_group("web player (dwg.export.web)")
     web.add_argument("--web", metavar="DIR", help="write a static web page playing --avatar into this new folder")
     web.add_argument("--avatar", help="with --web: the avatar .usdz to play")
-    web.add_argument("--run", help="with --web: a Stage II run folder whose trained avatar to play (instead of --avatar)")
     web.add_argument("--nrdeform", action="store_true",
                      help="with --web: add the NRDeform graph + onnxruntime-web (npm, ~11 MB) for the page's toggle")
     web.add_argument("--motion", action="append", default=[], help="with --web: a motion file (repeat; default the sample)")
@@ -57,13 +60,21 @@ def run_web(args) -> None:
     if args.run:
         if args.avatar:
             raise AssetError("--run: give --avatar or --run, not both")
-        # Exporting a run's trained avatar is Stage II's exporter (dwg-export --run RUN -o A.usdz).
-        raise AssetError(f"{args.run}: --run needs a Stage II run exporter, which this dwg does not have yet; "
-                         f"export the run's avatar to a .usdz and pass --avatar")
-    if not args.avatar:
+        import tempfile
+
+        from dwg.export.trained_avatar import export_run
+        from dwg.usd import write_avatar
+        asset = export_run(args.run, None, half_field=args.half_field)
+        with tempfile.TemporaryDirectory(prefix="dwg-web-") as tmp:
+            avatar = f"{tmp}/avatar.usdz"
+            write_avatar(asset, avatar)
+            folder = export_web(args.web, avatar, args.motion, fps=args.fps, motion_fps=args.motion_fps,
+                                nrdeform=args.nrdeform)
+    elif not args.avatar:
         raise AssetError("--avatar: --web needs the avatar .usdz to play (or --run RUN)")
-    folder = export_web(args.web, args.avatar, args.motion, fps=args.fps, motion_fps=args.motion_fps,
-                        nrdeform=args.nrdeform)
+    else:
+        folder = export_web(args.web, args.avatar, args.motion, fps=args.fps, motion_fps=args.motion_fps,
+                            nrdeform=args.nrdeform)
     print(folder)
     if args.serve:
         server = make_server(folder, args.port)
@@ -122,9 +133,14 @@ def export(argv=None) -> None:
     if args.ply:
         check_output(args.ply, field="--ply", inputs=inputs + [args.output], error=AssetError)
     from dwg.export.ply import write_ply
-    from dwg.export.template_avatar import template_avatar
-    model = load_body_model(smplx, num_expression=10)
-    asset = template_avatar(model, num_free=args.gaussians, seed=args.seed, prompt=args.prompt)
+    if args.run:
+        from dwg.export.trained_avatar import export_run
+        body = load_body_model(smplx) if smplx else None
+        asset = export_run(args.run, body, half_field=args.half_field)
+    else:
+        from dwg.export.template_avatar import template_avatar
+        model = load_body_model(smplx, num_expression=10)
+        asset = template_avatar(model, num_free=args.gaussians, seed=args.seed, prompt=args.prompt)
     write_avatar(asset, args.output, inputs=inputs + [args.ply])
     if args.ply:
         write_ply(args.ply, np.concatenate([asset.free.positions, asset.bound.positions]),

@@ -11,9 +11,10 @@ one home is the USD stage, see ``dwg.usd.schema``):
     is documented with the module it freezes, ``dwg.train.avatar.posing.Skinning``.
 
 ``nrdeform`` (inputs ``NRDEFORM_INPUTS``, outputs ``NRDEFORM_OUTPUTS``)
-    Canonical free Gaussian positions (N, 3) and body pose (F, 63) -> offsets added in canonical
-    space before skinning: position (F, N, 3), linear scale (F, N, 3), quaternion (F, N, 4) (added,
-    then normalised). Until Stage II trains one it is the identity (all offsets zero).
+    Per-Gaussian static features ``deform_features`` (N, D; a template avatar's runtime feeds its
+    canonical free positions, D = 3) and body pose (F, 63) -> offsets added in canonical space before skinning: position (F, N, 3), linear scale (F, N, 3), quaternion (F, N, 4) (added,
+    then normalised). Until Stage II trains one it is the identity (all offsets zero); a trained one
+    is ``dwg.export.trained_graphs.export_nrdeform``, with its ``field`` graph.
 
 Both are stored with their interface version (``dwg.runtime.graphs.GRAPH_INTERFACES``):
 ``default_graphs`` gives the records of a template avatar.

@@ -261,7 +261,7 @@ def test_cli_bad_input_is_one_line_and_touches_nothing(tmp_path, capsys):
              (["--web", str(tmp_path / "x"), "--avatar", avatar, "--motion", str(tmp_path / "none.npz")], "none.npz"),
              (["--web", str(inside), "--avatar", str(inside / "a.usdz")], "inside the output folder"),
              (["--web", str(tmp_path / "x")], "--avatar"),
-             (["--web", str(tmp_path / "x"), "--run", str(tmp_path / "run")], "--run needs a Stage II run")]
+             (["--web", str(tmp_path / "x"), "--run", str(tmp_path / "run")], "no Stage II avatar here")]
     for argv, names in cases:
         rc, err = run_cli(argv, capsys)
         assert rc == 2 and len(err) == 1 and names in err[0], (argv, err)

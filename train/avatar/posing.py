@@ -271,6 +271,6 @@ class Skinning(nn.Module):
 class IdentityDeform(nn.Module):
     """NRDeform until Stage II: zero offsets with the shapes a trained deformer returns."""
 
-    def forward(self, positions, body_pose):
-        zero = positions[None, :, :1] * 0.0 + body_pose[:, None, :1] * 0.0  # (F, N, 1), keeps both inputs live
+    def forward(self, deform_features, body_pose):
+        zero = deform_features[None, :, :1] * 0.0 + body_pose[:, None, :1] * 0.0  # (F, N, 1), keeps both inputs live
         return zero.expand(-1, -1, 3), zero.expand(-1, -1, 3), zero.expand(-1, -1, 4)

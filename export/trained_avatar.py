@@ -1,0 +1,130 @@
+"""A trained avatar (Stage II's H3GA) as an ``AvatarAsset``: ``dwg-export --run RUN`` writes it.
+
+- Canonical space is Stage I's (A-pose, pelvis at the origin): the skeleton's bind transforms are the
+  canonical joint transforms (the inverses of H3GA's ``bind_inverse``), rest joints the zero-pose ones.
+- Free Gaussians: the trained canonical positions, unit orientations and scales, the smoothed LBS
+  weights (the model keeps FREE_INFLUENCES per Gaussian, so the top-K cut changes nothing).
+- Mesh-bound Gaussians: on the part meshes' canonical vertices (the hands with the learnt hand betas),
+  at their learnt barycentrics, flat, with their learnt in-plane scales; the part meshes keep their
+  exact LBS weights, the expression and shape blend shapes and no pose correctives (H3GA skins its
+  part vertices without them). The whole canonical body mesh rides along as the ``Body`` part, and
+  each free Gaussian is bound to its nearest Body triangle, so shape editing moves it with the surface.
+- Colours and opacities of both kinds are baked: the field's colour head (sigmoid) at each Gaussian's
+  canonical position, computed by the torch module (``H3GA.appearance``), stored as degree-0 SH; any USD
+  or PLY viewer shows the trained appearance.
+- Graphs: ``skinning`` (``dwg.export.skinning``), ``nrdeform`` and ``field`` (``dwg.export.trained_graphs``).
+- The 89 non-kinematic SMPL-X outputs ride along as keypoints skinned like their nearest canonical vertex.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dwg.runtime.rotations import quat_from_rotmat, triangle_frames
+from dwg.runtime.smplx_tables import SMPLX_JOINT_NAMES, SMPLX_PARENTS
+from dwg.train.avatar.nearest import nearest_triangles
+from dwg.usd import BODY_PART, FREE_INFLUENCES, AvatarAsset, BoundGaussians, FreeGaussians, Skeleton
+
+from .template_avatar import PART_PRIMS, _expression_names, part_mesh, rgb_to_sh0, top_k
+
+
+@torch.no_grad()
+def baked_appearance(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(canonical positions (G, 3), colours (G, 3), opacities (G,)) of free then bound Gaussians."""
+    _, canon = model.canonical_part_vertices(torch.zeros(1, model.body.num_expression))
+    pos = torch.cat([model.free_positions, model.bound.canonical_positions(canon)])
+    opacity, colour = model.appearance(pos)
+    return pos.numpy().astype(np.float32), colour.numpy().astype(np.float32), opacity.numpy().astype(np.float32)
+
+
+@torch.no_grad()
+def trained_avatar(model, prompt: str = "", half_field: bool = False, graphs: dict | None = None) -> AvatarAsset:
+    """The AvatarAsset of a trained H3GA ``model`` (eval mode, on the CPU; its body attached)."""
+    body = model.body
+    N = model.num_free
+    _, canon_parts = model.canonical_part_vertices(torch.zeros(1, model.body.num_expression))
+    canon_parts = canon_parts.double().numpy()
+    pos, colour, opacity = baked_appearance(model)
+
+    W = model.free_weights.double().numpy()
+    fidx, fw = top_k(W, FREE_INFLUENCES)
+    q = model.free_quats / model.free_quats.norm(dim=-1, keepdim=True)
+
+    # Skeleton pose of the canonical space and the canonical body mesh (the Body part, the free
+    # Gaussians' binding points); keypoints at their canonical places.
+    out = body(body_pose=model.canonical_pose[None], transl=model.canonical_transl[None])
+    verts = out.vertices[0].double().numpy()
+
+    # Part meshes, in H3GA's part order (its bound triangles index their concatenation), then the Body.
+    # H3GA skins its part vertices without pose correctives (see H3GA.part_vertices), so none are stored.
+    faces = body.faces.numpy().astype(np.int64)
+    Wb = body.lbs_weights.double().numpy()
+    exprdirs = body.exprdirs.double().numpy()
+    shapedirs = body.shapedirs.double().numpy()  # (V, 3, S)
+    no_correctives = np.zeros((body.num_vertices, 3, 1), np.float32)
+    parts, offset = [], 0
+    body_points = verts.copy()
+    for name in model.parts:
+        vid = np.asarray(body.parts.vertex_ids[name], np.int64)
+        body_points[vid] = canon_parts[offset:offset + len(vid)]  # the hands with the learnt hand betas
+        parts.append(part_mesh(PART_PRIMS[name], body_points, faces, Wb, exprdirs, shapedirs, no_correctives, vid,
+                               np.asarray(body.parts.face_ids[name], np.int64)))
+        offset += len(vid)
+    parts.append(part_mesh(BODY_PART, body_points, faces, Wb, exprdirs, shapedirs, no_correctives,
+                           np.arange(len(verts)), np.arange(len(faces))))
+    near_free = nearest_triangles(body_points, faces, pos[:N])
+    b = model.bound
+    tris = canon_parts[b.triangles.numpy()]  # (T, 3, 3)
+    bound_q = quat_from_rotmat(triangle_frames(tris))[b.triangle_index.numpy()]
+    bound_scales = b.scales(torch.as_tensor(canon_parts)).numpy()
+
+    # Skeleton: canonical bind transforms; keypoints at their canonical places.
+    bind = np.linalg.inv(model.bind_inverse.double().numpy())
+    kp = out.joints[0, len(SMPLX_JOINT_NAMES):].double().numpy()
+    near = np.argmin(((kp[:, None, :] - verts[None]) ** 2).sum(-1), axis=1)
+    kidx, kw = top_k(Wb[near], FREE_INFLUENCES)
+    E = exprdirs.shape[2]
+    meta = dict(body.meta)
+    M = model.num_bound
+    asset = AvatarAsset(
+        skeleton=Skeleton(joint_names=SMPLX_JOINT_NAMES, parents=SMPLX_PARENTS.astype(np.int32),
+                          rest_joints=model.rest_joints.numpy().astype(np.float32), bind_transforms=bind,
+                          keypoints=kp.astype(np.float32), keypoint_joint_indices=kidx, keypoint_joint_weights=kw,
+                          joint_shapedirs=np.einsum("jv,vcs->jcs", body.J_regressor.double().numpy(),
+                                                    shapedirs).astype(np.float32)),
+        free=FreeGaussians(positions=pos[:N], orientations=q.numpy().astype(np.float32),
+                           scales=model.free_log_scales.exp().numpy().astype(np.float32), opacities=opacity[:N],
+                           sh=rgb_to_sh0(colour[:N]), joint_indices=fidx, joint_weights=fw,
+                           body_triangles=near_free.triangle.astype(np.int32),
+                           body_barycentrics=near_free.barycentrics.astype(np.float32)),
+        bound=BoundGaussians(positions=pos[N:], orientations=bound_q.astype(np.float32),
+                             scales=bound_scales.astype(np.float32), opacities=opacity[N:], sh=rgb_to_sh0(colour[N:]),
+                             triangles=b.triangle_index.numpy().astype(np.int32),
+                             barycentrics=b.barycentrics().numpy().astype(np.float32)),
+        parts=tuple(parts), expression_names=_expression_names(meta, E), graphs=graphs or {},
+        sh_degree=0, prompt=prompt, body_model=str(meta.get("name", "")),
+        body_model_is_free=not bool(meta.get("is_smplx", False)), body_source=str(meta.get("source", "")),
+        betas=np.zeros(0, np.float32), shape_names=tuple(f"shape{s:03d}" for s in range(shapedirs.shape[2])))
+    assert M == len(asset.bound)
+    if not graphs:
+        from dwg.export.skinning import export_skinning
+        from dwg.export.trained_graphs import export_field, export_nrdeform
+        from dwg.runtime.graphs import GRAPH_INTERFACES
+        from dwg.usd import GraphRecord
+
+        onnx = {"skinning": export_skinning(), "nrdeform": export_nrdeform(model.nrdeform),
+                "field": export_field(model, half=half_field)}
+        asset.graphs = {name: GraphRecord(b, GRAPH_INTERFACES[name]) for name, b in onnx.items()}
+    return asset
+
+
+def export_run(run, body=None, half_field: bool = False) -> AvatarAsset:
+    """The asset of a Stage II run directory (``body``: default the model field.pt records)."""
+    from dwg.train.avatar.io import load_avatar, read_avatar_file
+
+    if body is None:
+        from dwg.train.body import load_body_model
+
+        body = load_body_model(read_avatar_file(run)["body"].get("path") or None)
+    model, data = load_avatar(run, body)
+    return trained_avatar(model, str(data["config"].get("prompt", "")), half_field)
