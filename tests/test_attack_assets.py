@@ -88,17 +88,17 @@ def _foreign_graphs():
     from onnx import TensorProto as T, helper
 
     F_ = T.FLOAT
-    pos, pose = ("positions", F_, ["N", 3]), ("body_pose", F_, ["F", 63])
+    pos, pose = ("deform_features", F_, ["N", 3]), ("body_pose", F_, ["F", 63])
     ident = lambda o, i: helper.make_node("Identity", [i], [o])  # noqa: E731
     return {
-        "two_outputs": _graph([pos, pose], [("a", F_, ["N", 3]), ("b", F_, ["N", 3])], [ident("a", "positions"), ident("b", "positions")]),
-        "wrong_shapes": _graph([pos, pose], [(n, F_, ["N", 3]) for n in "abc"], [ident(n, "positions") for n in "abc"]),
+        "two_outputs": _graph([pos, pose], [("a", F_, ["N", 3]), ("b", F_, ["N", 3])], [ident("a", "deform_features"), ident("b", "deform_features")]),
+        "wrong_shapes": _graph([pos, pose], [(n, F_, ["N", 3]) for n in "abc"], [ident(n, "deform_features") for n in "abc"]),
         "int_input": _graph([pos, ("body_pose", T.INT64, ["F", 63])], [(n, F_, ["N", 3]) for n in "abc"],
-                            [ident(n, "positions") for n in "abc"]),
+                            [ident(n, "deform_features") for n in "abc"]),
         "rank3_input": _graph([pos, ("body_pose", F_, ["F", 63, 1])], [(n, F_, ["N", 3]) for n in "abc"],
-                              [ident(n, "positions") for n in "abc"]),
+                              [ident(n, "deform_features") for n in "abc"]),
         "int_outputs": _graph([pos, pose], [(n, T.INT64, ["N", 3]) for n in "abc"],
-                              [helper.make_node("Cast", ["positions"], [n], to=T.INT64) for n in "abc"]),
+                              [helper.make_node("Cast", ["deform_features"], [n], to=T.INT64) for n in "abc"]),
     }
 
 

@@ -41,7 +41,7 @@ def check_graphs(model, asset, rng):
     """field and nrdeform graphs vs their torch modules, at the avatar's own and at random inputs."""
     from dwg.train.avatar.graph_modules import FieldGraph, NRDeformGraph
 
-    field, nrd = _session(asset.graphs["field"]), _session(asset.graphs["nrdeform"])
+    field, nrd = _session(asset.graphs["field"].onnx), _session(asset.graphs["nrdeform"].onnx)
     own = np.concatenate([asset.free.positions, asset.bound.positions])
     rand = (own[rng.integers(0, len(own), 300)] + 0.05 * rng.standard_normal((300, 3))).astype(np.float32)
     for x in (own, rand):
@@ -129,6 +129,8 @@ def test_smoke_train_export_play(smoke_run, tmp_path, capsys):
     assert ply.stat().st_size > 0
     asset = read_avatar(usdz)
     assert set(asset.graphs) == {"skinning", "nrdeform", "field"}
+    from dwg.runtime.graphs import GRAPH_INTERFACES
+    assert {n: g.interface_version for n, g in asset.graphs.items()} == {n: GRAPH_INTERFACES[n] for n in asset.graphs}
     model, _ = load_avatar(smoke_run, load_body_model())
     assert float(model.nrdeform.heads.weight.abs().max()) > 0  # Stage II trained NRDeform
     check_graphs(model, asset, np.random.default_rng(1))
