@@ -196,7 +196,7 @@ def test_bad_runs_fail_with_one_line(smoke_run, tmp_path, capsys):
     ck = other / "checkpoints" / "stage2_last.pt"
     with open(ck, "wb") as f:
         pickle.dump({"format": "dwg.train.checkpoint", "x": Evil()}, f)
-    with pytest.raises(CheckpointError, match="not a dwg-train checkpoint"):
+    with pytest.raises(CheckpointError, match="needs code to load"):
         load_checkpoint(ck)
     assert not marker.exists()
     data["body"] = torch.load(smoke_run / "field.pt", weights_only=True)["body"]
