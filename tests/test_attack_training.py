@@ -50,10 +50,12 @@ def _checkpoints(root, pwned):
     run("zip_not_torch", lambda p: zipfile.ZipFile(p, "w").writestr("a.txt", "hello"))
     run("foreign_tensor", lambda p: torch.save(torch.zeros(3), p))
     run("foreign_list", lambda p: torch.save([1, 2, 3], p))
-    run("missing_keys", lambda p: torch.save({"step": 3}, p))
-    run("wrong_shapes", lambda p: torch.save({k: {} if k in ("field", "grid", "optim") else torch.zeros(1)
-                                              for k in ("step", "bad_steps", "consecutive_bad", "field", "grid",
-                                                        "optim", "gen", "rng", "torch_rng")}, p))
+    from dwg.train.run import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
+    tag = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "stage": "stage 1"}
+    run("missing_keys", lambda p: torch.save({**tag, "step": 3}, p))
+    run("wrong_shapes", lambda p: torch.save({**tag, **{k: torch.zeros(1) for k in ("step", "bad_steps", "consecutive_bad",
+                                                                                       "torch_rng")},
+                                              "system": {k: {} for k in ("field", "grid", "optim", "gen", "rng")}}, p))
 
     def truncated(p):
         torch.save({"field": {"w": torch.zeros(1000)}, "step": 1}, p)

@@ -75,7 +75,7 @@ def load_checkpoint(path, stage: str | None = None, device="cpu") -> dict:
                                  "resume it with the stage that wrote it")
     for key in ("step", "bad_steps", "consecutive_bad", "system", "torch_rng"):
         if key not in ck:
-            raise CheckpointError.at(p, f"checkpoint {key}", "missing (truncated file?)", fix)
+            raise CheckpointError.at(p, f"checkpoint {key}", "missing from the checkpoint (truncated file?)", fix)
     return ck
 
 
