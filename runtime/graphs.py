@@ -14,8 +14,16 @@ load time (``dwg.runtime.avatar.static_feeds``) and fed on every call.
   shape coefficients ``betas`` (F, S) added to the avatar's own shape, the deformed free Gaussians
   (F, N, 3) / (F, N, 4), then ``STATIC_INPUTS``; it returns the posed free and mesh-bound
   Gaussians, the 144 SMPL-X output joints (F, 144, 3) and the posed template body vertices (F, Vb, 3).
-- ``nrdeform`` (``NRDEFORM_INPUTS`` -> ``NRDEFORM_OUTPUTS``): canonical free positions (N, 3) and
-  ``body_pose`` (F, 63) -> per-frame position, scale and rotation offsets of the free Gaussians.
+- ``nrdeform`` (``NRDEFORM_INPUTS`` -> ``NRDEFORM_OUTPUTS``; interface 2): per-Gaussian static features
+  ``deform_features`` (N, D) and ``body_pose`` (F, 63) -> per-frame position, scale and rotation
+  offsets of the free Gaussians. A trained NRDeform takes as features its first layer's position share
+  (encoding times weights, plus bias), which the ``field`` graph computes once at load; each frame adds
+  the pose share and runs the hidden layers. Without a ``field`` graph (template avatars) the features
+  are the canonical positions (N, 3) and the template's graph returns zero offsets.
+- ``field`` (optional; ``FIELD_INPUTS`` -> ``FIELD_OUTPUTS``): canonical positions (N, 3) -> NRDeform's
+  static features (N, H), colour (N, 3) in [0, 1] and opacity (N,) of the trained field (Stage I's hash
+  grid and colour/density head, as Stage II left them). The asset's Gaussians carry the colours and
+  opacities it gives at their canonical positions, baked at export.
 """
 from __future__ import annotations
 
@@ -34,14 +42,17 @@ STATIC_INPUTS = ("free_weights", "free_shapedirs", "rest_joints", "joint_shapedi
 SKINNING_INPUTS = PARAM_INPUTS + ("betas", "free_positions", "free_rotations") + STATIC_INPUTS
 SKINNING_OUTPUTS = ("posed_free_positions", "posed_free_rotations", "posed_bound_positions",
                     "posed_bound_rotations", "joints", "posed_body_vertices")
-NRDEFORM_INPUTS = ("positions", "body_pose")
+NRDEFORM_INPUTS = ("deform_features", "body_pose")
 NRDEFORM_OUTPUTS = ("position_offsets", "scale_offsets", "rotation_offsets")
+FIELD_INPUTS = ("positions",)
+FIELD_OUTPUTS = ("deform_features", "colours", "opacities")
 # Inputs each graph must take, by the name the package stores it under (/Avatar/Graphs/<name>).
-GRAPH_INPUTS = {"skinning": SKINNING_INPUTS, "nrdeform": NRDEFORM_INPUTS}
-GRAPH_OUTPUTS = {"skinning": SKINNING_OUTPUTS, "nrdeform": NRDEFORM_OUTPUTS}
+GRAPH_INPUTS = {"skinning": SKINNING_INPUTS, "nrdeform": NRDEFORM_INPUTS, "field": FIELD_INPUTS}
+GRAPH_OUTPUTS = {"skinning": SKINNING_OUTPUTS, "nrdeform": NRDEFORM_OUTPUTS, "field": FIELD_OUTPUTS}
 # The registry: graph name -> the interface version this dwg reads (and its exporter writes).
-GRAPH_INTERFACES = {"skinning": 2, "nrdeform": 1}
-# Graphs every avatar carries; the others in GRAPH_INTERFACES are optional.
+# nrdeform 2: its static input is "deform_features" (was the canonical "positions").
+GRAPH_INTERFACES = {"skinning": 2, "nrdeform": 2, "field": 1}
+# Graphs every avatar carries; the others in GRAPH_INTERFACES are optional ("field": trained avatars).
 REQUIRED_GRAPHS = ("skinning", "nrdeform")
 
 

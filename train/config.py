@@ -103,7 +103,8 @@ class GeometryConfig:
     """Local geometry loss on the hands and face (paper, Stage I; settings from the authors' code), on raw density."""
 
     enabled: bool = True
-    parts: tuple[str, ...] = ("left_hand", "right_hand", "face")
+    # Hands by default, as the authors; dwg-train --stage all adds "face" when Stage II trains expressions.
+    parts: tuple[str, ...] = ("left_hand", "right_hand")
     num_points: int = 5000
     normal_offset: float = 0.025
     min_distance: float = 0.005
@@ -341,16 +342,21 @@ def parse_set(items) -> dict:
     return out
 
 
-def build_stage1_config(preset: str = "paper", yaml_path=None, overrides: dict | None = None) -> Stage1Config:
-    """Preset, then the YAML file, then dotted overrides; validated."""
-    if preset not in PRESETS:
-        raise ConfigError(f"preset {preset!r}: choose one of {', '.join(PRESETS)}")
-    cfg = apply_overrides(Stage1Config(), PRESETS[preset], f"preset {preset}")
+def build_config(cfg, presets: dict, preset: str = "paper", yaml_path=None, overrides: dict | None = None):
+    """A default config ``cfg``, then the preset's overrides, the YAML file, dotted overrides; validated."""
+    if preset not in presets:
+        raise ConfigError(f"preset {preset!r}: choose one of {', '.join(presets)}")
+    cfg = apply_overrides(cfg, presets[preset], f"preset {preset}")
     if yaml_path:
         cfg = apply_overrides(cfg, load_yaml(yaml_path), str(yaml_path))
     if overrides:
         cfg = apply_overrides(cfg, overrides, "--set")
     return cfg.validate()
+
+
+def build_stage1_config(preset: str = "paper", yaml_path=None, overrides: dict | None = None) -> Stage1Config:
+    """Preset, then the YAML file, then dotted overrides; validated."""
+    return build_config(Stage1Config(), PRESETS, preset, yaml_path, overrides)
 
 
 def save_yaml(cfg, path) -> None:

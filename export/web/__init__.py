@@ -60,7 +60,7 @@ def web_arrays(asset: AvatarAsset) -> tuple[dict, dict, dict]:
 
     Returns (arrays, meta, graphs): arrays name -> numpy array in its stored dtype; meta small JSON
     values; graphs name -> ONNX bytes the page may run (``nrdeform``: canonical free positions
-    (N, 3) + body_pose (1, 63) -> offsets, ``dwg.runtime.graphs.NRDEFORM_INPUTS``).
+    (N, 3) as ``deform_features`` + body_pose (1, 63) -> offsets, ``dwg.runtime.graphs.NRDEFORM_INPUTS``).
     Colours are stored as the SH coefficients (N, (degree + 1)^2, 3), DC first; the page evaluates
     them every frame towards the camera centre with dwg.runtime's max(0, 0.5 + SH).
     """
@@ -168,6 +168,9 @@ def export_web(out_dir, avatar_path, motion_paths=(), fps: float = PAGE_FPS, mot
     asset = read_avatar(avatar_path)
     arrays, meta, graphs = web_arrays(asset)
     if nrdeform:
+        if "field" in asset.graphs:  # the page feeds positions as features: true of template avatars only
+            raise AssetError(f"{avatar_path}: dwg:graphs:field: the web page cannot run a trained avatar's "
+                             f"NRDeform (its features come from the field graph); export without --nrdeform")
         _check_page_graph(avatar_path, graphs["nrdeform"])
     motions, rows, taken = [], [], set()
     for p in motion_paths:

@@ -356,7 +356,9 @@ async function makeDeform(meta) {
   const N = meta.num_free, pose = new Float32Array(63);
   return async (positions, bodyPose) => {
     pose.set(bodyPose);
-    const r = await session.run({ positions: new ort.Tensor("float32", positions.slice(), [N, 3]),
+    // A template avatar (no field graph, the only kind the page deforms) takes its canonical
+    // positions as deform_features (dwg.runtime.graphs).
+    const r = await session.run({ deform_features: new ort.Tensor("float32", positions.slice(), [N, 3]),
       body_pose: new ort.Tensor("float32", pose, [1, 63]) });
     return { position_offsets: r.position_offsets.data, scale_offsets: r.scale_offsets.data,
       rotation_offsets: r.rotation_offsets.data };
