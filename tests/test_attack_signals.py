@@ -127,3 +127,29 @@ def test_numpy_rng_state_survives_a_weights_only_round_trip(tmp_path):
     fresh = np.random.default_rng(0)
     set_numpy_rng_state(fresh, safe_torch_load(tmp_path / "r.pt")["rng"])
     assert np.array_equal(fresh.random(5), expected)
+
+
+def test_a_signal_surfacing_as_systemerror_inside_numba_still_exits_128_plus_signal():
+    """A signal handled while a numba function calls back into Python reaches us as
+    ``SystemError: ... returned a result with an exception set`` caused by our Interrupted (seen
+    in this module's subprocess runs): still the interrupt's one line and status; any other
+    SystemError stays a bug with its traceback."""
+    import io
+
+    from dwg.usd.cli import Interrupted, run_cli
+
+    def interrupted_in_numba(argv):
+        try:
+            raise Interrupted(15)
+        except Interrupted as e:
+            raise SystemError("CPUDispatcher(<function _bin_tiles>) returned a result with an exception set") from e
+
+    err = io.StringIO()
+    assert run_cli("dwg-play", interrupted_in_numba, [], err=err) == 143
+    assert err.getvalue() == "dwg-play: interrupted (SIGTERM); no output written\n"
+
+    def plain_bug(argv):
+        raise SystemError("a real bug")
+
+    with pytest.raises(SystemError, match="a real bug"):
+        run_cli("dwg-play", plain_bug, [], err=io.StringIO())

@@ -77,11 +77,31 @@ def run_cli(prog: str, fn: Callable[[Sequence[str] | None], int | None], argv=No
     except DwgError as e:
         print(f"{prog}: error: {one_line(e)}", file=err or sys.stderr)
         return 2
-    except Interrupted as e:
-        name = signal.Signals(e.signum).name
-        print(f"{prog}: interrupted ({name}); no output written", file=err or sys.stderr)
-        return 128 + e.signum
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted; no output written", file=err or sys.stderr)
-        return 128 + signal.SIGINT
+    except KeyboardInterrupt as e:  # Interrupted included
+        return _interrupted(prog, e, err)
+    except SystemError as e:
+        # A signal that arrives while a compiled (numba) function calls back into Python surfaces as
+        # "SystemError: ... returned a result with an exception set", caused by our Interrupted.
+        cause = _interrupt_cause(e)
+        if cause is None:
+            raise
+        return _interrupted(prog, cause, err)
     return 0 if status is None else int(status)
+
+
+def _interrupt_cause(e: BaseException) -> KeyboardInterrupt | None:
+    """The KeyboardInterrupt (or Interrupted) in ``e``'s chain of causes, if any."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
+
+
+def _interrupted(prog: str, e: KeyboardInterrupt, err) -> int:
+    signum = getattr(e, "signum", signal.SIGINT)
+    suffix = f" ({signal.Signals(signum).name})" if isinstance(e, Interrupted) else ""
+    print(f"{prog}: interrupted{suffix}; no output written", file=err or sys.stderr)
+    return 128 + int(signum)
