@@ -381,6 +381,86 @@ def test_tram_masks_file_as_a_boolean_array(tmp_path):
         list(read_rle_masks(p, 4, 3))
 
 
+def _coco_rle_bytes(mask):
+    """pycocotools' encode + rleToString, written out: column-major runs from 0s, each count after the
+    third minus the one two before, 5-bit groups least significant first, 0x20 = more, + 48."""
+    flat = np.asarray(mask, bool).ravel(order="F")
+    edges = np.flatnonzero(np.diff(flat.astype(np.int8))) + 1
+    runs = np.diff(np.r_[0, edges, flat.size]).tolist()
+    if flat.size and flat[0]:
+        runs = [0] + runs
+    out = bytearray()
+    for i, x in enumerate(runs):
+        x = x - runs[i - 2] if i > 2 else x
+        more = True
+        while more:
+            c = x & 0x1F
+            x >>= 5
+            more = x != -1 if c & 0x10 else x != 0
+            out.append((c | (0x20 if more else 0)) + 48)
+    return bytes(out)
+
+
+def test_tram_masks_file_as_tram_saves_it(tmp_path):
+    # TRAM's estimate_camera.py: np.save(masks.npy, np.array([pycocotools RLE dict per frame], dtype=object))
+    rng = np.random.default_rng(3)
+    h, w = 37, 50
+    masks = np.zeros((4, h, w), bool)
+    masks[0, 5:30, 10:41] = True  # runs of 25 and 12: one and two 5-bit groups, negative differences
+    masks[1] = rng.random((h, w)) < 0.5
+    masks[3] = True  # starts with ones: a zero-length first run
+    rles = [{"size": [h, w], "counts": _coco_rle_bytes(m)} for m in masks]
+    assert rles[0]["counts"] != rles[1]["counts"] and len(rles[1]["counts"]) > 100
+    p = tmp_path / "masks.npy"
+    np.save(p, np.array(rles, dtype=object), allow_pickle=True)
+    got = list(read_rle_masks(p, w, h))
+    assert len(got) == 4
+    for g, m in zip(got, masks):
+        np.testing.assert_array_equal(g, m)
+    # counts as str (pycocotools' string after .decode()), and a frame given as a list of people, united
+    frames = np.empty(2, object)
+    frames[0] = {"size": [h, w], "counts": rles[0]["counts"].decode("ascii")}
+    frames[1] = [rles[0], {"size": [h, w], "counts": _coco_rle_bytes(masks[1])}]
+    np.save(p, frames, allow_pickle=True)
+    got = list(read_rle_masks(p, w, h))
+    np.testing.assert_array_equal(got[0], masks[0])
+    np.testing.assert_array_equal(got[1], masks[0] | masks[1])
+    # a mask of another size than the video: one line naming the file and the frame
+    from dwg.runtime.reenact import TrackError
+    with pytest.raises(TrackError, match="masks.npy") as e:
+        list(read_rle_masks(p, w + 1, h))
+    assert "\n" not in str(e.value)
+
+
+class _RunsCode:
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (exec, (f"open({self.marker!r}, 'w').close()",))
+
+
+def test_tram_masks_file_that_would_run_code_is_refused_without_running(tmp_path, capsys):
+    import pickle
+
+    from dwg.usd.errors import DwgError
+    marker = tmp_path / "ran"
+    p = tmp_path / "masks.npy"
+    frames = np.empty(2, object)
+    frames[0] = {"size": [2, 2], "counts": b"04"}
+    frames[1] = {"size": [2, 2], "counts": _RunsCode(marker)}
+    np.save(p, frames, allow_pickle=True)
+    with open(p, "rb") as f:  # the payload is live: plain pickle would run it
+        np.lib.format.read_magic(f)
+        np.lib.format.read_array_header_1_0(f)
+        pickle.loads(f.read())
+    assert marker.exists()
+    marker.unlink()
+    with pytest.raises(DwgError, match="masks.npy: pickle: .*exec.*refused without running it") as e:
+        list(read_rle_masks(p, 2, 2))
+    assert not marker.exists() and "\n" not in str(e.value)
+
+
 def test_silhouette_matches_a_brute_force_point_in_triangle_reference():
     rng = np.random.default_rng(0)
     V = rng.normal(size=(60, 3)) * [0.5, 0.6, 0.3] + [0.1, 0.0, 3.0]

@@ -9,7 +9,11 @@ CPU tensors (TRAM's tracks hold them), rebuilt as numpy arrays from the storage 
 ``pickle`` of a tensor embeds (a legacy ``torch.save`` stream of one storage) without torch. Every
 other global is refused *before* anything is called. What comes back holds dicts, lists,
 tuples, str/bytes/numbers and numeric numpy arrays only: numpy object arrays are refused, except
-the 0-d one ``np.save`` wraps a dict in, which is unwrapped.
+the 0-d one ``np.save`` wraps a dict in, which is unwrapped, and, where the caller asks for it
+(``object_arrays=True``), a top-level object array such as ``np.save`` of a list of dicts (TRAM's
+``masks.npy``: one COCO RLE dict per frame), returned as nested lists of its (checked) items.
+The array itself is rebuilt by numpy's own ``ndarray.__setstate__`` from the list the pickle
+holds, whose items the restricted unpickler has already made.
 """
 from __future__ import annotations
 
@@ -203,12 +207,15 @@ def _refusal(path, what):
             "refused without running it; pass the file the tool wrote, or re-save it with numpy arrays only")
 
 
-def loads(path, blob: bytes):
-    """Unpickle ``blob`` (read from ``path``, named in errors) into plain data, or raise MotionError."""
+def loads(path, blob: bytes, object_arrays: bool = False):
+    """Unpickle ``blob`` (read from ``path``, named in errors) into plain data, or raise MotionError;
+    ``object_arrays``: a top-level object array comes back as nested lists (module docstring)."""
     try:
         value = _Unpickler(io.BytesIO(blob), encoding="latin1").load()
         if isinstance(value, np.ndarray) and value.dtype.kind == "O" and value.shape == ():
             value = value.item()  # np.save of a dict: a 0-d object array around it
+        elif isinstance(value, np.ndarray) and value.dtype.kind == "O" and object_arrays:
+            value = value.tolist()  # np.save of a list of dicts: its items, checked below
         _check(value)
     except PickleRefused as e:
         raise PickleRefused(_refusal(path, str(e))) from None
@@ -252,11 +259,12 @@ def npy_holds_objects(path) -> bool:
         return bool(_npy_dtype(f, path).hasobject)
 
 
-def load_pickled_npy(path):
-    """The object a ``.npy`` of dtype object holds (``np.save(path, dict)``), restricted as above."""
+def load_pickled_npy(path, object_arrays: bool = False):
+    """The object a ``.npy`` of dtype object holds (``np.save(path, dict)``), restricted as above;
+    ``object_arrays``: also accept an object array (``np.save`` of a list of dicts) as nested lists."""
     with open(path, "rb") as f:
         dtype = _npy_dtype(f, path)
         offset = f.tell()
     if not dtype.hasobject:
         raise MotionError(f"{path}: file: holds a plain array, not a pickled object; pass it as an array motion")
-    return loads(path, _read_capped(path, offset))
+    return loads(path, _read_capped(path, offset), object_arrays)

@@ -7,7 +7,12 @@ count, minus the count two before it from the fourth on, in 5-bit groups, least 
 each group + 48 as one character, bit 0x20 meaning "more groups follow" and bit 0x10 of the last
 group the sign.
 
-TRAM's ``masks.npy`` holds one such RLE per video frame (all people of the frame in one mask).
+TRAM's ``masks.npy`` holds one such RLE per video frame, all people of the frame in one mask: its
+``detect_segment_track`` (lib/pipeline/tools.py) encodes each frame's summed SAM masks with
+pycocotools (``counts`` as bytes) and ``scripts/estimate_camera.py`` saves
+``np.array(masks_, dtype=object)`` with ``np.save``, i.e. a pickle of a 1-d object array of dicts
+after the ``.npy`` header. That pickle is read by the restricted unpickler
+(:func:`dwg.runtime.readers.safepickle.load_pickled_npy`), never by ``np.load(allow_pickle=True)``.
 """
 from __future__ import annotations
 
@@ -69,8 +74,8 @@ def decode_rle(rle) -> np.ndarray:
 
 
 def read_rle_masks(path, width: int, height: int):
-    """Yield (H, W) bool masks from TRAM's ``masks.npy``: one COCO RLE dict per frame (a list of
-    dicts for one frame is united), or a (T, H, W) boolean array. Read without running code."""
+    """Yield (H, W) bool masks from TRAM's ``masks.npy``: an object array of one COCO RLE dict per frame
+    (a list of dicts for one frame is united), or a (T, H, W) boolean array. Read without running code."""
     import os
 
     from dwg.runtime.readers.safepickle import load_pickled_npy, npy_holds_objects
@@ -78,7 +83,7 @@ def read_rle_masks(path, width: int, height: int):
 
     path = os.fspath(path)
     if npy_holds_objects(path):
-        data = load_pickled_npy(path)
+        data = load_pickled_npy(path, object_arrays=True)
     else:
         try:
             data = np.load(path, mmap_mode="r", allow_pickle=False)
