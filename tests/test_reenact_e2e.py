@@ -191,6 +191,55 @@ def test_every_track_format_gives_the_scene_track(tmp_path):
         assert not load_track(p).is_static_camera()
 
 
+def test_tram_pelvis_correction_keeps_the_smpl_root_in_place(avatars, tmp_path, monkeypatch):
+    """transl_x = transl_smpl + pelvis_smpl(betas) - pelvis_x: the posed avatar's pelvis lands where the
+    SMPL pelvis was (pred_trans + pelvis_smpl(pred_shape) of that frame) with the SMPL model at hand;
+    without it the SMPL root translation is the SMPL-X transl as is, said in a note."""
+    from dwg.runtime.readers.smpl import NO_SMPL_MODEL_NOTE, SMPL_MODEL_ENV
+    from dwg.runtime.reenact import read_track_npz, save_track
+    avatar = avatars[1]
+    tr = _scene_track(False, frames=[1, 2, 5])
+    T = tr.num_entries
+    rng = np.random.default_rng(5)
+    d = tmp_path / "tram"
+    _write_formats(str(tmp_path / "all"), tr)
+    os.rename(tmp_path / "all" / "tram", d)
+    hps = d / "hps" / "hps_track_0.npy"
+    from dwg.runtime.readers.safepickle import load_pickled_npy
+    h = load_pickled_npy(hps)
+    betas = rng.normal(size=(T, 10))  # a distinctive shape per frame
+    h["pred_shape"] = betas
+    np.save(hps, h, allow_pickle=True)
+    # a synthetic SMPL model in the layout $DWG_SMPL_MODEL names: the pelvis regressed from vertices 0..2
+    V = 30
+    jreg = rng.random((24, V))
+    jreg[0] = 0.0
+    jreg[0, :3] = 1 / 3
+    model = {"v_template": rng.normal(size=(V, 3)), "shapedirs": rng.normal(size=(V, 3, 10)) * 0.05, "J_regressor": jreg}
+    np.savez(tmp_path / "smpl.npz", **model)
+    pelvis = (model["v_template"][:3][None] + np.einsum("vck,tk->tvc", model["shapedirs"][:3], betas)).mean(1)
+    assert np.ptp(pelvis, 0).max() > 0.01  # the frames' pelvises differ: per-frame betas matter
+
+    def root(track):
+        posed = avatar.pose(avatar.motion_params(track_motion(track, np.arange(track.num_entries)), 0, None))
+        return posed.joints[:, 0]
+
+    monkeypatch.setenv(SMPL_MODEL_ENV, str(tmp_path / "smpl.npz"))
+    got = load_track(d)
+    assert NO_SMPL_MODEL_NOTE not in got.notes
+    np.testing.assert_allclose(got.pelvis_transform, -np.eye(3))
+    np.testing.assert_allclose(got.transl, tr.transl + pelvis, atol=1e-5)
+    np.testing.assert_allclose(root(got), tr.transl + pelvis, atol=1e-4)
+    save_track(got, tmp_path / "t.npz")  # the dwg track file keeps it
+    np.testing.assert_allclose(root(read_track_npz(tmp_path / "t.npz")), tr.transl + pelvis, atol=1e-4)
+
+    monkeypatch.delenv(SMPL_MODEL_ENV)
+    got = load_track(d)
+    assert NO_SMPL_MODEL_NOTE in got.notes and not got.pelvis_transform.any()
+    J0 = avatar.asset.skeleton.rest_joints[0]
+    np.testing.assert_allclose(root(got), tr.transl + J0, atol=1e-4)
+
+
 # --------------------------------------------------------------------------- the done-when numbers
 
 def _source_silhouette(src, tr):

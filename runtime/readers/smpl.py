@@ -31,7 +31,8 @@ def smpl_to_smplx(poses):
 
 
 def smpl_pelvis(betas):
-    """The SMPL rest pelvis for ``betas`` (3,), or None when ``$DWG_SMPL_MODEL`` is unset."""
+    """The SMPL rest pelvis (3,) for ``betas`` (B,), or (..., 3) for (..., B) betas (one per frame);
+    None when ``$DWG_SMPL_MODEL`` is unset."""
     path = os.environ.get(SMPL_MODEL_ENV)
     if not path:
         return None
@@ -44,8 +45,11 @@ def smpl_pelvis(betas):
     if v.ndim != 2 or v.shape[1] != 3 or dirs.shape[:2] != v.shape or jreg.ndim != 2 or jreg.shape[1] != v.shape[0]:
         raise MotionError(f"{path}: {SMPL_MODEL_ENV}: shapes v_template {v.shape}, shapedirs {dirs.shape}, "
                           f"J_regressor {jreg.shape} do not fit together; {fix}")
-    b = np.asarray(betas, np.float64).reshape(-1)[: dirs.shape[2]]
-    return jreg[0] @ (v + dirs[:, :, : b.size] @ b)
+    b = np.asarray(betas, np.float64)
+    b = b.reshape(-1) if b.ndim <= 1 else b
+    b = b[..., : dirs.shape[2]]
+    # the pelvis is linear in betas: its template position plus the regressed shape directions
+    return jreg[0] @ v + b @ np.einsum("v,vck->ck", jreg[0], dirs[:, :, : b.shape[-1]]).T
 
 
 def smpl_motion(path, poses, transl, betas, fps, source, up_axis=None, rotation=None, shift=None, notes=()):

@@ -20,9 +20,12 @@
   per tracked person: SMPL pred_rotmat (T, 24, 3, 3) in the camera frame, pred_shape, pred_trans,
   frame). Read as a camera-frame track (identity extrinsics, K from img_focal and img_center);
   world_cam_R/T only tell whether the real camera moved. SMPL joints 1..21 are SMPL-X body_pose,
-  the hands rest; betas are SMPL's (kept, not applied); transl is SMPL's root translation (the
-  SMPL and SMPL-X pelvises differ by a few centimetres: said in a note). Late starts and gaps stay
-  gaps. The optional ``masks.npy`` (COCO RLE per frame) is read by :mod:`dwg.runtime.reenact.rle`.
+  the hands rest; betas are SMPL's (kept, not applied). SMPL and SMPL-X pelvises differ by a few
+  centimetres, so with the SMPL model named by ``$DWG_SMPL_MODEL`` the root is kept in place:
+  transl = pred_trans + pelvis_smpl(pred_shape) per frame and ``pelvis_transform`` = -I, so the
+  avatar gets ``transl - J0`` (:func:`dwg.runtime.readers.smpl.smpl_pelvis`, as the motion
+  readers do); without it transl is SMPL's root translation as is (said in a note). Late starts
+  and gaps stay gaps. The optional ``masks.npy`` (COCO RLE per frame) is read by :mod:`dwg.runtime.reenact.rle`.
 - dwg's own track ``.npz`` (:func:`dwg.runtime.reenact.track.read_track_npz`).
 """
 from __future__ import annotations
@@ -282,6 +285,7 @@ def read_tram_track(folder, person="auto") -> Track:
     """A TRAM output folder (``camera.npy``, ``hps/hps_track_<k>.npy``) as a camera-frame track;
     ``person``: "auto" (the track with the most frames) or k."""
     from dwg.runtime.readers.safepickle import load_pickled_npy
+    from dwg.runtime.readers.smpl import NO_SMPL_MODEL_NOTE, smpl_pelvis
     from dwg.runtime.readers.tram import tram_track_arrays
     from dwg.runtime.readers.world import rotmat_to_axis_angle
 
@@ -331,13 +335,17 @@ def read_tram_track(folder, person="auto") -> Track:
         if R.ndim == 3 and t is not None and np.isfinite(R).all() and np.isfinite(t).all() and len(R):
             static = bool(np.allclose(R, R[0], atol=1e-4) and np.allclose(t, t[0], atol=1e-4))
     z = np.zeros((T, 45))
-    notes = [f"TRAM: person track {k} of {len(tracks)}, video frames {frames[0]}..{frames[-1]} ({T} fitted)",
-             "TRAM: transl is the SMPL root's; the SMPL and SMPL-X pelvises differ by a few centimetres, "
-             "which shifts the avatar that much"]
+    notes = [f"TRAM: person track {k} of {len(tracks)}, video frames {frames[0]}..{frames[-1]} ({T} fitted)"]
+    pelvis = smpl_pelvis(shape)
+    if pelvis is None:
+        notes.append(NO_SMPL_MODEL_NOTE)
+        M = np.zeros((3, 3))
+    else:  # transl_x = transl_smpl + pelvis_smpl(betas) - pelvis_x: the last term is the avatar's (M = -I)
+        trans, M = trans + pelvis, -np.eye(3)
     return Track(frame=frames, valid=np.ones(T, bool), K=K, viewmat=np.tile(np.eye(4), (T, 1, 1)),
                  global_orient=aa[:, :3], body_pose=aa[:, 3:], left_hand_pose=z, right_hand_pose=z,
                  jaw_pose=np.zeros((T, 3)), transl=trans, expression=np.zeros((T, 0)), betas=shape, hands="flat",
-                 source=os.path.join(hps, tracks[k]), notes=notes, static_camera=static)
+                 source=os.path.join(hps, tracks[k]), notes=notes, static_camera=static, pelvis_transform=M)
 
 
 def tram_masks(folder) -> str | None:

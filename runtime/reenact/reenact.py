@@ -48,12 +48,14 @@ HALF_SIZE_INPAINT = 640
 
 def track_motion(track: Track, entries) -> Motion:
     """The track's SMPL-X fits of ``entries`` as a :class:`Motion` (one frame per entry), so the
-    player's loop poses them; the avatar keeps its own shape (betas are not applied)."""
+    player's loop poses them; the avatar keeps its own shape (betas are not applied) and its root
+    is placed by the track's ``pelvis_transform`` (:meth:`Motion.params` adds it for the avatar's pelvis)."""
     p = track.params(entries)
     return Motion(global_orient=p["global_orient"], body_pose=p["body_pose"], jaw_pose=p["jaw_pose"],
                   leye_pose=p["leye_pose"], reye_pose=p["reye_pose"], left_hand_pose=p["left_hand_pose"],
                   right_hand_pose=p["right_hand_pose"], expression=p["expression"], transl=p["transl"],
-                  fps=float(track.fps or 30.0), hands=track.hands, source=track.source)
+                  fps=float(track.fps or 30.0), hands=track.hands, pelvis_transform=track.pelvis_transform,
+                  source=track.source)
 
 
 def body_silhouettes(avatar, track: Track, entries, cameras, chunk: int = 8) -> Iterator[np.ndarray]:

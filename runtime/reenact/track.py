@@ -16,6 +16,10 @@ Conventions:
   (added to the posed vertices, the root rotating about the rest pelvis): ``global_orient``
   (N, 3), ``body_pose`` (N, 63), ``left_hand_pose`` / ``right_hand_pose`` (N, 45), ``jaw_pose``
   (N, 3), ``expression`` (N, E), ``betas`` (N, B), ``transl`` (N, 3).
+- ``pelvis_transform`` (3, 3), as :class:`dwg.runtime.motion.Motion`'s: the avatar is given
+  ``transl + M @ J0`` with J0 its rest pelvis. Zero for SMPL-X fits; -I for an SMPL tracker whose
+  ``transl`` already holds the SMPL pelvis (``transl_smpl + pelvis_smpl(betas)``, TRAM with the SMPL
+  model at hand), which keeps the root in place on a body whose pelvis sits elsewhere.
 - ``hands``: "flat" when hand poses are absolute (smplx ``flat_hand_mean=True``: Motion-X,
   Motion-X ReEnact, AMASS) or "relative" when they are offsets from the body model's hand mean
   (SMPLer-X, TalkSHOW, the DreamWaltz-G authors' code). :meth:`Track.with_hands` converts.
@@ -37,6 +41,7 @@ fps                   () float       the tracked video's frame rate, 0 if unknow
 length                () int64       frames in the tracked video, 0 if unknown (optional key)
 static_camera         () int64       1: the real camera stood still, 0: it moved, -1 unknown
                                      (judged from viewmat) (optional key)
+pelvis_transform      (3, 3) f32     see above (optional key, zero when absent)
 ====================  =============  ==========================================================
 """
 from __future__ import annotations
@@ -97,6 +102,7 @@ class Track:
     source: str = "<track>"
     notes: list = field(default_factory=list)
     static_camera: bool | None = None  # what the tracker knows (TRAM's SLAM); None: judged from viewmat
+    pelvis_transform: np.ndarray = field(default_factory=lambda: np.zeros((3, 3), np.float32))
 
     def __post_init__(self):
         check_track(self)
@@ -204,6 +210,11 @@ def check_track(t: Track) -> None:
             want = f"({N}, {w if w is not None else 'n'})"
             raise TrackError.at(path, name, f"expected numbers of shape {want}, got {a.shape} {a.dtype}", "one row per entry")
         setattr(t, name, a.astype(np.float32))
+    M = np.asarray(t.pelvis_transform)
+    if M.shape != (3, 3) or M.dtype.kind not in "fiu" or not np.isfinite(M).all():
+        raise TrackError.at(path, "pelvis_transform", f"expected finite numbers of shape (3, 3), got {M.shape} "
+                            f"{M.dtype}", "store zeros for an SMPL-X track")
+    t.pelvis_transform = M.astype(np.float32)
     v = t.valid
     if not v.all():  # a tracker's placeholders (NaN, zeros) never reach the renderer
         t.K[~v] = np.eye(3)
@@ -240,6 +251,7 @@ def save_track(track: Track, path) -> None:
                      K=track.K, viewmat=track.viewmat, hands=np.str_(track.hands),
                      fps=np.float64(track.fps or 0.0), length=np.int64(track.length or 0),
                      static_camera=np.int64(-1 if track.static_camera is None else int(track.static_camera)),
+                     pelvis_transform=track.pelvis_transform,
                      **{n: getattr(track, n) for n in PARAM_NAMES})
 
 
@@ -298,6 +310,8 @@ def read_track_npz(path) -> Track:
         fps = float(read_npz_member(path, data, "fps", 1)) if "fps" in keys else 0.0
         length = int(read_npz_member(path, data, "length", 1)) if "length" in keys else 0
         static = int(read_npz_member(path, data, "static_camera", 1)) if "static_camera" in keys else -1
+        pelvis = (read_npz_member(path, data, "pelvis_transform", 9) if "pelvis_transform" in keys
+                  else np.zeros((3, 3), np.float32))
     hands = f.pop("hands")
     if hands.shape != () or hands.dtype.kind != "U":
         raise TrackError.at(path, "hands", f"expected a string, got {hands.dtype} {hands.shape}", "store 'flat' or 'relative'")
@@ -308,4 +322,4 @@ def read_track_npz(path) -> Track:
     if static not in (-1, 0, 1):
         raise TrackError.at(path, "static_camera", f"{static} is not -1, 0 or 1", "store -1 when unknown")
     return Track(**f, hands=str(hands), fps=fps or None, length=length or None, source=path,
-                 static_camera=None if static < 0 else bool(static))
+                 static_camera=None if static < 0 else bool(static), pelvis_transform=pelvis)
