@@ -14,33 +14,48 @@ import numpy as np
 from dwg.runtime.video import PngWriter, VideoError
 
 
-def over(rgba: np.ndarray, background: np.ndarray) -> np.ndarray:
+def over(rgba: np.ndarray, background: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Premultiplied ``rgba`` (H, W, 4) float in [0, 1] over ``background`` (H, W, 3) (uint8, or float
-    in [0, 1]): (H, W, 3) uint8 of C + (1 - alpha) * background."""
+    in [0, 1]): (H, W, 3) uint8 of C + (1 - alpha) * background.
+
+    ``out``: an (H, W, 3) uint8 array to write into (it may be ``background`` itself, when the caller
+    owns that frame: the composite is then done in place, no copy); default a new array."""
     rgba = np.asarray(rgba, np.float32)
     bg = np.asarray(background)
     if rgba.shape[:2] != bg.shape[:2] or rgba.shape[2:] != (4,) or bg.shape[2:] != (3,):
         raise ValueError(f"over: rgba {rgba.shape} and background {bg.shape} must be (H, W, 4) and (H, W, 3)")
-    if bg.dtype != np.uint8:  # a float background: the whole frame in float
-        return _over(rgba, bg.astype(np.float32) * 255.0)
-    bg8 = bg
-    # Only the avatar's box needs arithmetic; elsewhere alpha is 0 and the background shows as is.
-    a = rgba[..., 3]
-    rows, cols = np.flatnonzero(a.any(1)), np.flatnonzero(a.any(0))
-    out = bg8.copy()
-    if rows.size:
-        box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-        out[box] = _over(rgba[box], bg8[box])
+    if out is None:
+        out = np.empty(bg.shape, np.uint8)
+    elif out.shape != bg.shape or out.dtype != np.uint8:
+        raise ValueError(f"over: out {out.shape} {out.dtype} must be {bg.shape} uint8")
+    if bg.dtype != np.uint8:  # a float background: in 0..255 units like the uint8 one
+        bg = bg.astype(np.float32) * 255.0
+    _over_kernel(np.ascontiguousarray(rgba), np.ascontiguousarray(bg), out)
     return out
 
 
-def _over(rgba, bg):
-    # In 0..255 units, in place: three passes over the frame instead of six.
-    out = (1.0 - rgba[..., 3:4]) * bg
-    out += rgba[..., :3] * 255.0
-    out += 0.5
-    np.clip(out, 0.0, 255.0, out=out)
-    return out.astype(np.uint8)
+import numba  # noqa: E402  (kept next to the kernel it serves)
+
+
+@numba.njit(cache=True)
+def _over_kernel(rgba, bg, out):
+    """out = floor(clip(C * 255 + (1 - alpha) * bg + 0.5, 0, 255)) per pixel, in float32, one pass
+    (numpy took six passes over the frame); pixels with alpha 0 copy the background. ``out`` may be
+    ``bg`` (each pixel is read before it is written). One thread: the splatter's threads and the
+    video threads have the cores (a parallel loop measured slower here)."""
+    H, W = out.shape[0], out.shape[1]
+    for i in range(H):
+        for j in range(W):
+            a = rgba[i, j, 3]
+            if a == 0.0:
+                for c in range(3):
+                    out[i, j, c] = bg[i, j, c]
+                continue
+            t = np.float32(1.0) - a
+            for c in range(3):
+                v = rgba[i, j, c] * np.float32(255.0) + t * np.float32(bg[i, j, c]) + np.float32(0.5)
+                v = min(max(v, np.float32(0.0)), np.float32(255.0))
+                out[i, j, c] = np.uint8(v)
 
 
 def straight_rgba(rgba: np.ndarray) -> np.ndarray:

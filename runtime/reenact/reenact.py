@@ -198,11 +198,17 @@ def reenact(avatar, track: Track, frames, size, *, num_frames: int, backgrounds:
             timings["removal"] = timings.get("removal", 0.0) + time.perf_counter() - t
             yield np.asarray(frame, np.uint8), rgba, e, m
 
-    def composite(rgba, bg):
+    blank = []  # one zero layer frame, shared by every frame without a fit
+
+    def composite(rgba, bg, owned=False):
+        """The frame: ``bg`` with the avatar over it; ``owned``: ``bg`` was made here (a removal's
+        result), so the avatar goes over it in place instead of into a new frame."""
         t = time.perf_counter()
-        out = bg if rgba is None else over(rgba, bg)
+        out = bg if rgba is None else over(rgba, bg, out=bg if owned else None)
         if layer is not None:
-            layer.write(np.zeros((H, W, 4), np.float32) if rgba is None else rgba)
+            if rgba is None and not blank:
+                blank.append(np.zeros((H, W, 4), np.float32))
+            layer.write(blank[0] if rgba is None else rgba)
         timings["composite"] = timings.get("composite", 0.0) + time.perf_counter() - t
         return out
 
@@ -223,7 +229,7 @@ def reenact(avatar, track: Track, frames, size, *, num_frames: int, backgrounds:
             t = time.perf_counter()
             bg = frame if m is None else inpaint(frame, m, scale=scale)
             timings["removal"] += time.perf_counter() - t
-            yield composite(rgba, bg)
+            yield composite(rgba, bg, owned=m is not None)
         return
 
     spool = _MaskSpool()
@@ -253,7 +259,7 @@ def reenact(avatar, track: Track, frames, size, *, num_frames: int, backgrounds:
             t = time.perf_counter()
             bg = remove_person(frame, m, clean)
             timings["removal"] += time.perf_counter() - t
-            yield composite(rgba, bg)
+            yield composite(rgba, bg, owned=True)
     finally:
         spool.close()
 
