@@ -64,6 +64,15 @@ def main(argv=None):
             frames = list(r)
             t["decode"] = time.perf_counter() - t0
         n = len(frames)
+        import cv2
+        t0 = time.perf_counter()
+        grown = [dilate(m, 26) for m in masks]  # the no-body-mesh radius at 1280x720
+        t["dilate r=26 (mask box only)"] = time.perf_counter() - t0
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (53, 53))
+        t0 = time.perf_counter()
+        ref_grown = [cv2.dilate(m.astype(np.uint8), kernel) > 0 for m in masks]
+        t["reference: dilate r=26 whole frame"] = time.perf_counter() - t0
+        assert all((a == b).all() for a, b in zip(grown, ref_grown))
         masks = [dilate(m, 8) for m in masks]
 
         warm = MedianBackground(2, 2, capacity=2)  # load the compiled kernels outside the timings
@@ -80,6 +89,11 @@ def main(argv=None):
         t0 = time.perf_counter()
         restored = [remove_person(f, m, clean) for f, m in zip(frames, masks)]
         t["paste background"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for f, m in zip(frames, masks):
+            ref_paste = f.copy()
+            ref_paste[m] = clean[m]
+        t["reference: paste by boolean indexing"] = time.perf_counter() - t0
         err = np.mean([np.abs(o.astype(np.float32) - bg_true)[m].mean() for o, m in zip(restored, masks)])
 
         t0 = time.perf_counter()
@@ -106,6 +120,18 @@ def main(argv=None):
         t0 = time.perf_counter()
         comps = [over(rgba, f) for f in restored]
         t["over"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for f in restored:
+            over(rgba, f, out=f)
+        t["over, in place"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for f in restored:  # numpy: C * 255 + (1 - alpha) * bg, rounded, over the whole frame
+            ref = (1.0 - rgba[..., 3:4]) * f
+            ref += rgba[..., :3] * 255.0
+            ref += 0.5
+            np.clip(ref, 0.0, 255.0, out=ref)
+            ref = ref.astype(np.uint8)
+        t["reference: numpy over"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         with AudioMp4Writer(os.path.join(tmp, "out.mp4"), W, H, Fraction(30), audio_from=src) as w:
@@ -113,7 +139,7 @@ def main(argv=None):
                 w.write(c)
         t["encode + audio copy"] = time.perf_counter() - t0
 
-    print(f"reenact stages at {W}x{H}, {n} frames (ms per frame unless 'once')")
+    print(f"reenact stages at {W}x{H}, {n} frames (ms per frame unless 'once'), load {os.getloadavg()[0]:.2f}")
     for name, sec in t.items():
         print(f"  {name:42s} {1e3 * sec / (1 if 'once' in name else n):9.1f}")
     print(f"  static removal mean error in the mask: {err:.2f}/255; unseen pixels: {int(unseen.sum())}")

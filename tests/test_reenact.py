@@ -420,6 +420,24 @@ def test_dilate_grows_by_the_radius():
     assert d[10, 7] and d[10, 13] and d[7, 10] and not d[10, 6] and not d[6, 6]
 
 
+def test_dilate_of_the_mask_box_and_masked_paste_match_whole_frame_references():
+    import cv2
+
+    rng = np.random.default_rng(7)
+    for k in range(40):
+        h, w = (int(x) for x in rng.integers(4, 50, 2))
+        m = rng.random((h, w)) < rng.choice([0.0, 0.01, 0.1])
+        if k % 4 == 1:
+            m[0, w - 1] = m[h - 1, 0] = True  # the box reaches the frame's edges
+        r = int(rng.integers(1, 12))
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        np.testing.assert_array_equal(dilate(m, r), cv2.dilate(m.astype(np.uint8), kernel) > 0, err_msg=str((h, w, r)))
+        f, bg = (rng.integers(0, 256, (h, w, 3)).astype(np.uint8) for _ in range(2))
+        want = f.copy()
+        want[m] = bg[m]
+        np.testing.assert_array_equal(remove_person(f, m, bg), want)
+
+
 def test_masks_from_png_folder_and_video(tmp_path):
     import cv2
 
@@ -459,6 +477,12 @@ def test_over_is_premultiplied_over():
     # alpha 0 shows the background; alpha 1 shows the colour
     clear = np.zeros((5, 6, 4), np.float32)
     np.testing.assert_array_equal(over(clear, bg), bg)
+    # in place: the frame itself becomes the composite
+    frame = bg.copy()
+    assert over(rgba, frame, out=frame) is frame
+    np.testing.assert_array_equal(frame, got)
+    with pytest.raises(ValueError, match="out"):
+        over(rgba, bg, out=np.zeros((5, 6, 3), np.float32))
 
 
 def test_straight_alpha_layer_round_trips(tmp_path):

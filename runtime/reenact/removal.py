@@ -28,14 +28,25 @@ MAX_MASK_FILES = 1_000_000
 
 
 def dilate(mask: np.ndarray, radius: int) -> np.ndarray:
-    """(H, W) bool mask grown by ``radius`` pixels (an elliptical structuring element)."""
+    """(H, W) bool mask grown by ``radius`` pixels (an elliptical structuring element).
+
+    Only the mask's bounding box grown by ``radius`` is dilated (the rest stays False): a person
+    covers a fraction of the frame, and the cost grows with the area times the kernel's size."""
     import cv2
 
-    mask = np.asarray(mask, bool)
+    mask = np.ascontiguousarray(mask, bool)
     if radius <= 0:
         return mask.copy()
+    out = np.zeros(mask.shape, bool)
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    if not rows.size:
+        return out
+    box = (slice(max(rows[0] - radius, 0), rows[-1] + radius + 1), slice(max(cols[0] - radius, 0), cols[-1] + radius + 1))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
-    return cv2.dilate(mask.astype(np.uint8), kernel) > 0
+    grown = cv2.dilate(np.ascontiguousarray(mask[box]).view(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT,
+                       borderValue=0)
+    out[box] = grown.view(bool)
+    return out
 
 
 def inpaint(frame: np.ndarray, mask: np.ndarray, radius: int = 3, scale: int = 1) -> np.ndarray:
@@ -59,7 +70,7 @@ def inpaint(frame: np.ndarray, mask: np.ndarray, radius: int = 3, scale: int = 1
     fill = cv2.resize(cv2.inpaint(small, small_mask.astype(np.uint8), radius, cv2.INPAINT_TELEA), (W, H),
                       interpolation=cv2.INTER_LINEAR)
     out = frame.copy()
-    out[mask] = fill[mask]
+    cv2.copyTo(fill, mask.view(np.uint8), out)  # out[mask] = fill[mask], without the gather and scatter
     return out
 
 
@@ -159,11 +170,14 @@ def remove_person(frame: np.ndarray, mask: np.ndarray, background: np.ndarray | 
                   inpaint_radius: int = 3, inpaint_scale: int = 1) -> np.ndarray:
     """``frame`` with the masked person replaced: by ``background`` (static camera) where given,
     else by per-frame inpainting (moving camera; see :func:`inpaint`). Unmasked pixels are the frame's own."""
-    mask = np.asarray(mask, bool)
+    import cv2
+
+    mask = np.ascontiguousarray(mask, bool)
     if background is None:
         return inpaint(frame, mask, inpaint_radius, inpaint_scale)
     out = np.array(frame, np.uint8, copy=True)
-    out[mask] = np.asarray(background, np.uint8)[mask]
+    # out[mask] = background[mask]; OpenCV's masked copy does it in one pass, without boolean indexing
+    cv2.copyTo(np.ascontiguousarray(background, np.uint8), mask.view(np.uint8), out)
     return out
 
 
