@@ -1,13 +1,18 @@
 """dwg-reenact speed per stage at 1280x720 with a 100k-Gaussian avatar (CPU, no torch).
 
     .venv/bin/python benchmarks/reenact.py [--frames 16] [--size 1280x720] [--gaussians 100000]
+                                           [--baseline REV]
 
 Makes a synthetic clip (textured background, the sample avatar walking across it, AAC audio) and a
-clean plate, then runs dwg-reenact's work (dwg.runtime.reenact.cli.run) twice: with --background,
-and self-contained (static camera: two passes, the silhouette from the avatar's own Gaussians while
-the asset carries no body mesh). Prints fps and ms per frame per stage: decode, pose (deformation +
-skinning), splat, removal, composite, encode. Also writes benchmarks/figures/reenact_before_after.png
-(a frame of the e2e test's scene: source frame | reenacted).
+clean plate, then runs dwg-reenact's work (dwg.runtime.reenact.cli.run): with --background (with
+decode and encode on their own threads, and with --ahead 0, all on one thread), and self-contained
+(static camera: two passes, the silhouette from the avatar's own Gaussians while the asset carries
+no body mesh). With --baseline REV, first the same --background run with git revision REV's
+dwg (its usd/ and runtime/ exported to a temporary folder, run in a child process on the same
+files). Prints fps and ms per frame per stage: decode, pose (deformation + skinning), splat,
+removal, composite, encode; each is the seconds its thread was busy in that stage, so with threads
+the stages overlap and their sum exceeds the wall time per frame (printed beside it). Also writes
+benchmarks/figures/reenact_before_after.png (a frame of the e2e test's scene: source | reenacted).
 """
 from __future__ import annotations
 
@@ -63,12 +68,14 @@ def make_inputs(tmp, W, H, n, gaussians):
     return big
 
 
-def run(tmp, big, background):
+def run(tmp, big, background, ahead=None):
     from dwg.runtime.reenact.cli import build_parser, run as cli_run
     argv = [big, os.path.join(tmp, "video.mp4"), os.path.join(tmp, "track.npz"), "-o",
             os.path.join(tmp, f"out{int(background)}.mp4"), "--quiet"]
     if background:
         argv += ["--background", os.path.join(tmp, "clean.mp4")]
+    if ahead is not None:
+        argv += ["--ahead", str(ahead)]
     out = os.path.join(tmp, f"out{int(background)}.mp4")
     if os.path.exists(out):
         os.unlink(out)
@@ -94,11 +101,36 @@ def player_floor(tmp, big, W, H, n):
 
 def report(name, st):
     n = st["frames"]
-    ms = {"decode": st.get("decode", 0), "pose": st["deformation"] + st["skinning"], "splat": st["splat"],
-          "removal": st.get("removal", 0), "composite": st.get("composite", 0), "encode": st.get("encode", 0)}
-    other = st["wall"] - sum(ms.values())
-    cells = "  ".join(f"{k} {1e3 * v / n:7.1f}" for k, v in ms.items())
-    print(f"{name:<34} {n / st['wall']:6.2f} fps | ms/frame: {cells}  other {1e3 * other / n:6.1f}")
+    # decode_thread: the decode thread's own seconds (st["decode"] is then the loop's wait for it)
+    ms = {"decode": st.get("decode_thread", st.get("decode", 0)), "pose": st["deformation"] + st["skinning"],
+          "splat": st["splat"], "removal": st.get("removal", 0), "composite": st.get("composite", 0),
+          "encode": st.get("encode", 0)}
+    cells = "  ".join(f"{k} {1e3 * v / n:6.1f}" for k, v in ms.items())
+    print(f"{name:<40} {n / st['wall']:6.2f} fps | ms/frame: {cells} | sum {1e3 * sum(ms.values()) / n:6.1f}"
+          f"  wall {1e3 * st['wall'] / n:6.1f}", flush=True)
+
+
+def baseline(tmp, big, rev, repeat):
+    """The --background run with revision ``rev``'s dwg, in a child process on the same files."""
+    import subprocess
+    import tarfile
+    base = os.path.join(tmp, "base")
+    os.makedirs(os.path.join(base, "dwg"))  # a namespace package found before the editable install
+    blob = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "usd", "runtime"], capture_output=True,
+                          check=True).stdout
+    import io
+    with tarfile.open(fileobj=io.BytesIO(blob)) as t:
+        t.extractall(os.path.join(base, "dwg"), filter="data")
+    env = dict(os.environ, PYTHONPATH=base + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    subprocess.run([sys.executable, __file__, "--child", tmp, big, f"with --background @{rev}", str(repeat)], env=env,
+                   check=True)
+
+
+def child(tmp, big, label, repeat):
+    import dwg.runtime
+    assert not os.path.abspath(dwg.runtime.__file__).startswith(str(ROOT)), dwg.runtime.__file__
+    run(tmp, big, True)  # warm-up: numba caches, onnxruntime
+    report(label, min((run(tmp, big, True) for _ in range(int(repeat))), key=lambda st: st["wall"]))
 
 
 def figure():
@@ -127,15 +159,33 @@ def main():
     ap.add_argument("--size", default="1280x720")
     ap.add_argument("--gaussians", type=int, default=100_000)
     ap.add_argument("--no-figure", action="store_true")
+    ap.add_argument("--repeat", type=int, default=1, help="runs of each variant, interleaved; the fastest shown")
+    ap.add_argument("--baseline", default=None, metavar="REV", help="also run git revision REV's dwg first")
+    ap.add_argument("--child", nargs=4, default=None, help=_ap.SUPPRESS)
     a = ap.parse_args()
+    if a.child:
+        return child(*a.child)
     W, H = (int(x) for x in a.size.split("x"))
     with tempfile.TemporaryDirectory() as tmp:
         big = make_inputs(tmp, W, H, a.frames, a.gaussians)
+        print(f"dwg-reenact at {W}x{H}, {a.frames} frames, {a.gaussians} Gaussians, {os.cpu_count()} cores, "
+              f"load {os.getloadavg()[0]:.2f}", flush=True)
+        if a.baseline:
+            baseline(tmp, big, a.baseline, a.repeat)
         run(tmp, big, True)  # warm-up: numba caches, onnxruntime
-        print(f"dwg-reenact at {W}x{H}, {a.frames} frames, {a.gaussians} Gaussians, {os.cpu_count()} cores")
-        report("with --background", run(tmp, big, True))
-        report("self-contained (static, 2 passes)", run(tmp, big, False))
+        variants = {"with --background": lambda: run(tmp, big, True),
+                    "with --background, --ahead 0": lambda: run(tmp, big, True, ahead=0),
+                    "self-contained (static, 2 passes)": lambda: run(tmp, big, False)}
+        best = {}
+        for _ in range(a.repeat):  # interleaved, the fastest of each kept: the load drifts between runs
+            for name, fn in variants.items():
+                st = fn()
+                if name not in best or st["wall"] < best[name]["wall"]:
+                    best[name] = st
+        for name, st in best.items():
+            report(name, st)
         report("reference: player loop alone", player_floor(tmp, big, W, H, a.frames))
+        print(f"load {os.getloadavg()[0]:.2f}")
     if not a.no_figure:
         figure()
 

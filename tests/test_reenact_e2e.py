@@ -327,6 +327,18 @@ def test_cli_keeps_frame_count_rate_and_audio_and_writes_a_layer(assets, scenes,
             assert sum(1 for p in c.demux(v) if p.size) == N
             assert len(c.streams.audio) == 1
         assert len(os.listdir(layer)) == N
+    # decode and encode on their own threads (the default) write the frames one thread writes
+    one = tmp_path / "one.mp4"
+    assert reenact_main([str(avatar), str(video), str(track), "-o", str(one), "--background", str(clean), "--quiet",
+                         "--ahead", "0"]) == 0
+
+    def decoded(p):
+        with av.open(str(p)) as c:
+            return [f.to_ndarray(format="rgb24") for f in c.decode(c.streams.video[0])]
+    threaded, single = decoded(tmp_path / "out2.mp4"), decoded(one)
+    assert len(threaded) == len(single) == N
+    for a, b in zip(threaded, single):
+        np.testing.assert_array_equal(a, b)
 
 
 # --------------------------------------------------------------------------- bad input
@@ -350,6 +362,28 @@ def _bad(capsys, code, *words):
     assert code == 2 and len(err) == 1, err
     for w in words:
         assert w in err[0], err[0]
+
+
+def test_a_clean_plate_that_breaks_off_midway_is_one_line_and_leaves_nothing(cli_inputs, tmp_path, capsys):
+    """The decode thread's error reaches the command line in order: the frames before it were
+    encoded, then the output is removed."""
+    from dwg.runtime.reenact import VideoReader
+    from dwg.runtime.video import Mp4Writer
+    d, tr = cli_inputs
+    save_track(dataclasses.replace(tr, notes=[]), tmp_path / "t.npz")
+    clean = tmp_path / "clean.mp4"
+    rng = np.random.default_rng(0)
+    with Mp4Writer(clean, W, H, float(FPS)) as w:  # its index comes first: the header still says N frames
+        for _ in range(N):
+            w.write(rng.integers(0, 256, (H, W, 3)).astype(np.uint8))
+    blob = clean.read_bytes()
+    clean.write_bytes(blob[: len(blob) // 2])
+    with VideoReader(clean) as r:
+        assert r.num_frames == N and 0 < sum(1 for _ in r) < N
+    out = tmp_path / "o.mp4"
+    _bad(capsys, _cli(tmp_path, d / "new.usdz", d / "video.mp4", tmp_path / "t.npz", "-o", out, "--background", clean),
+         "clean.mp4", "--background", "decoded only")
+    assert not out.exists() and sorted(os.listdir(tmp_path)) == ["clean.mp4", "t.npz"]
 
 
 def test_bad_inputs_are_one_line_and_leave_nothing(cli_inputs, tmp_path, capsys):

@@ -8,6 +8,8 @@ output folder or a TRAM output folder (its masks.npy is used as --masks when pre
 keeps the video's frame rate and audio; an odd frame size is padded by one pixel for H.264 (said in
 a note). --start/--end: the video frames [S, E) the track covers (track frame k = video frame S + k);
 only those are written. Bad input ends with one line on stderr and exit status 2; no output is left.
+Decoding and encoding run on threads of their own (``--ahead`` frames queued each way, through
+``dwg.runtime.pipeline``), overlapping posing, splatting and compositing on the calling thread.
 This module parses and opens the inputs; ``dwg.runtime.reenact.reenact`` does the work.
 """
 from __future__ import annotations
@@ -41,6 +43,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--end", type=int, default=None, help="video frame after the last one the track covers")
     p.add_argument("--chunk", type=int, default=8, help="frames posed per graph call")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    p.add_argument("--ahead", type=int, default=2,
+                   help="frames decoded and encoded ahead, each on a thread of its own (0: one thread does all)")
     p.add_argument("--quiet", action="store_true", help="no notes")
     return p
 
@@ -77,9 +81,11 @@ def _count_frames(path, what):
 def run(args, out=sys.stderr) -> dict:
     """Run ``dwg-reenact`` for parsed ``args``; return per-stage seconds and the frame count."""
     from dwg.runtime.avatar import Avatar
+    from dwg.runtime.pipeline import prefetched
+    from dwg.runtime.player import to_sinks
     from dwg.runtime.reenact.composite import RgbaPngWriter
     from dwg.runtime.reenact.readers import load_track, tram_masks
-    from dwg.runtime.reenact.reenact import reenact
+    from dwg.runtime.reenact.reenact import _timed, reenact
     from dwg.runtime.reenact.videoio import AudioMp4Writer, VideoReader, even_size, fit_even
 
     inputs = [args.avatar, args.video, args.track, args.background, args.masks]
@@ -88,11 +94,16 @@ def run(args, out=sys.stderr) -> dict:
         check_output(args.layer, field="--layer", inputs=inputs, folder=True, error=ReenactError)
     if args.chunk <= 0:
         raise ReenactError.at("dwg-reenact", "--chunk", f"{args.chunk} is not positive", "pass a positive number")
+    if args.ahead < 0:
+        raise ReenactError.at("dwg-reenact", "--ahead", f"{args.ahead} is negative", "pass 0 or more frames")
     person = args.person if args.person == "auto" else _int(args.person, "--person")
     track = load_track(args.track, clip=args.clip, person=person)
     notes = list(track.notes)
     masks_path = args.masks
-    if masks_path is None and os.path.isdir(args.track) and tram_masks(args.track):
+    if args.background and masks_path:  # the clean plate is shown as is: no removal, no masks
+        notes.append("--masks: not read, --background shows the clean plate where the person stood")
+        masks_path = None
+    if masks_path is None and not args.background and os.path.isdir(args.track) and tram_masks(args.track):
         masks_path = tram_masks(args.track)
         notes.append(f"masks: using TRAM's {masks_path}")
     with VideoReader(args.video) as r:
@@ -120,12 +131,20 @@ def run(args, out=sys.stderr) -> dict:
     if size_note:
         notes.append(size_note)
 
-    def frames():
-        return _frames(args.video, "VIDEO", S, n)
-
-    backgrounds = _frames(args.background, "--background", S, n) if args.background else None
-    masks = _skip(_mask_source(masks_path, W, H), S) if masks_path else None
     timings = {}
+
+    def decoded(path, what):
+        """Frames [S, E) of a video, decoded on a thread of their own with --ahead (its seconds:
+        timings["decode_thread"]; timings["decode"] is then the time the loop waited for them)."""
+        if not args.ahead:
+            return _frames(path, what, S, n)
+        return prefetched(_timed(_frames(path, what, S, n), timings, "decode_thread"), args.ahead)
+
+    def frames():
+        return decoded(args.video, "VIDEO")
+
+    backgrounds = decoded(args.background, "--background") if args.background else None
+    masks = _skip(_mask_source(masks_path, W, H), S) if masks_path else None
     sinks = []
     t0 = time.perf_counter()
     try:
@@ -135,17 +154,18 @@ def run(args, out=sys.stderr) -> dict:
         layer = RgbaPngWriter(args.layer) if args.layer else None
         if layer is not None:
             sinks.append(layer)
-        count = 0
-        for frame in reenact(avatar, track, frames, (W, H), num_frames=n, backgrounds=backgrounds, masks=masks,
-                             layer=layer, chunk=args.chunk, timings=timings, notes=notes):
+
+        def composited():
+            for frame in reenact(avatar, track, frames, (W, H), num_frames=n, backgrounds=backgrounds,
+                                 masks=masks, layer=layer, chunk=args.chunk, timings=timings, notes=notes):
+                yield fit_even(frame)
+
+        # the encoder on its own thread with --ahead; the writer closed (published) at the end
+        timings["encode"], count = to_sinks(composited, [writer], encode_ahead=args.ahead)
+        if layer is not None:
             t = time.perf_counter()
-            writer.write(fit_even(frame))
-            timings["encode"] = timings.get("encode", 0.0) + time.perf_counter() - t
-            count += 1
-        t = time.perf_counter()
-        for s in sinks:
-            s.close()
-        timings["encode"] = timings.get("encode", 0.0) + time.perf_counter() - t
+            layer.close()
+            timings["encode"] += time.perf_counter() - t
     except ValueError as e:
         for s in sinks:
             s.abort()
