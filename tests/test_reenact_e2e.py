@@ -435,6 +435,36 @@ def test_bad_inputs_are_one_line_and_leave_nothing(cli_inputs, tmp_path, capsys)
     assert [n for n in os.listdir(tmp_path) if n.startswith(".tmp")] == []
 
 
+def test_bad_clean_plates_and_tram_folders_are_one_line_and_leave_nothing(cli_inputs, tmp_path, capsys):
+    from dwg.runtime.readers.safepickle import load_pickled_npy
+    from tests.test_reenact import _source_clip
+    d, tr = cli_inputs
+    av_, video = d / "new.usdz", d / "video.mp4"
+    out = tmp_path / "o.mp4"
+    save_track(dataclasses.replace(tr, notes=[]), tmp_path / "t.npz")
+    # a clean plate of another size, and one shorter than the video
+    _source_clip(tmp_path / "big.mp4", n=N, rate=FPS, size=(W + 2, H), frame=lambda i: np.zeros((H, W + 2, 3), np.uint8))
+    _bad(capsys, _cli(tmp_path, av_, video, tmp_path / "t.npz", "-o", out, "--background", tmp_path / "big.mp4"),
+         "big.mp4", "--background", "frame size")
+    _source_clip(tmp_path / "few.mp4", n=N - 4, rate=FPS, size=(W, H), frame=lambda i: _texture())
+    _bad(capsys, _cli(tmp_path, av_, video, tmp_path / "t.npz", "-o", out, "--background", tmp_path / "few.mp4"),
+         "few.mp4", "--background", f"{N - 4} frames")
+    # a TRAM folder: a track without pred_rotmat, a camera without img_focal, RLE masks of another size
+    tram = _write_formats(str(tmp_path / "fmt"), tr)["tram"]
+    hps, cam = os.path.join(tram, "hps", "hps_track_0.npy"), os.path.join(tram, "camera.npy")
+    h, c = load_pickled_npy(hps), load_pickled_npy(cam)
+    np.save(hps, {k: v for k, v in h.items() if k != "pred_rotmat"}, allow_pickle=True)
+    _bad(capsys, _cli(tmp_path, av_, video, tram, "-o", out), "hps_track_0.npy", "pred_rotmat", "missing")
+    np.save(hps, h, allow_pickle=True)
+    np.save(cam, {k: v for k, v in c.items() if k != "img_focal"}, allow_pickle=True)
+    _bad(capsys, _cli(tmp_path, av_, video, tram, "-o", out), "camera.npy", "img_focal", "missing")
+    np.save(cam, c, allow_pickle=True)
+    rle = {"size": [H, W + 1], "counts": _coco_rle_bytes(np.zeros((H, W + 1), bool))}
+    np.save(os.path.join(tram, "masks.npy"), np.array([rle] * N, dtype=object), allow_pickle=True)
+    _bad(capsys, _cli(tmp_path, av_, video, tram, "-o", out), "masks.npy", "size")
+    assert not out.exists() and [n for n in os.listdir(tmp_path) if n.startswith(".tmp")] == []
+
+
 # --------------------------------------------------------------------------- RLE and silhouettes
 
 def test_coco_rle_strings_decode_to_hand_made_masks():
