@@ -330,7 +330,14 @@ def test_cli_keeps_frame_count_rate_and_audio_and_writes_a_layer(assets, scenes,
     # decode and encode on their own threads (the default) write the frames one thread writes
     one = tmp_path / "one.mp4"
     assert reenact_main([str(avatar), str(video), str(track), "-o", str(one), "--background", str(clean), "--quiet",
-                         "--ahead", "0"]) == 0
+                         "--ahead", "0", "--layer", str(tmp_path / "layer_one")]) == 0
+    import cv2
+    names = sorted(os.listdir(tmp_path / "layer2"))
+    assert names == sorted(os.listdir(tmp_path / "layer_one")) and len(names) == N
+    for name in names:
+        a, b = (cv2.imread(str(tmp_path / f / name), cv2.IMREAD_UNCHANGED) for f in ("layer2", "layer_one"))
+        assert a.shape == (H - 1, W - 1, 4) and a[..., 3].any()  # the avatar is in every frame
+        np.testing.assert_array_equal(a, b)
 
     def decoded(p):
         with av.open(str(p)) as c:

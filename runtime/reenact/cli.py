@@ -81,7 +81,7 @@ def _count_frames(path, what):
 def run(args, out=sys.stderr) -> dict:
     """Run ``dwg-reenact`` for parsed ``args``; return per-stage seconds and the frame count."""
     from dwg.runtime.avatar import Avatar
-    from dwg.runtime.pipeline import prefetched
+    from dwg.runtime.pipeline import SinkThread, prefetched
     from dwg.runtime.player import to_sinks
     from dwg.runtime.reenact.composite import RgbaPngWriter
     from dwg.runtime.reenact.readers import load_track, tram_masks
@@ -146,6 +146,7 @@ def run(args, out=sys.stderr) -> dict:
     backgrounds = decoded(args.background, "--background") if args.background else None
     masks = _skip(_mask_source(masks_path, W, H), S) if masks_path else None
     sinks = []
+    layer_thread = None
     t0 = time.perf_counter()
     try:
         writer = AudioMp4Writer(args.output, W2, H2, fps, audio_from=args.video,
@@ -154,25 +155,34 @@ def run(args, out=sys.stderr) -> dict:
         layer = RgbaPngWriter(args.layer) if args.layer else None
         if layer is not None:
             sinks.append(layer)
+            if args.ahead:  # the layer's PNGs are written on a thread of their own too
+                layer_thread = SinkThread([layer], args.ahead)
+        layer_sink = _Queued(layer_thread) if layer_thread is not None else layer
 
         def composited():
             for frame in reenact(avatar, track, frames, (W, H), num_frames=n, backgrounds=backgrounds,
-                                 masks=masks, layer=layer, chunk=args.chunk, timings=timings, notes=notes):
+                                 masks=masks, layer=layer_sink, chunk=args.chunk, timings=timings, notes=notes):
                 yield fit_even(frame)
 
         # the encoder on its own thread with --ahead; the writer closed (published) at the end
         timings["encode"], count = to_sinks(composited, [writer], encode_ahead=args.ahead)
-        if layer is not None:
-            t = time.perf_counter()
+        t = time.perf_counter()
+        if layer_thread is not None:
+            layer_thread.finish()
+        elif layer is not None:
             layer.close()
-            timings["encode"] += time.perf_counter() - t
+        timings["layer"] = (time.perf_counter() - t) + (layer_thread.encode if layer_thread is not None else 0.0)
     except ValueError as e:
+        if layer_thread is not None:
+            layer_thread.abandon()
         for s in sinks:
             s.abort()
         if isinstance(e, DwgError):
             raise
         raise ReenactError(f"{args.video}: {e}") from None
     except BaseException:
+        if layer_thread is not None:
+            layer_thread.abandon()
         for s in sinks:
             s.abort()
         raise
@@ -182,6 +192,13 @@ def run(args, out=sys.stderr) -> dict:
     timings.update({k: avatar.timings[k] for k in ("deformation", "skinning", "splat")}, frames=count,
                    wall=time.perf_counter() - t0)
     return timings
+
+
+class _Queued:
+    """A sink whose write() queues the item for a :class:`~dwg.runtime.pipeline.SinkThread`."""
+
+    def __init__(self, thread):
+        self.write = thread.put
 
 
 def _int(value, flag):
