@@ -90,7 +90,7 @@ class _MaskSpool:
         for off, size, shape in self._spans:
             self._file.seek(off)
             bits = np.frombuffer(zlib.decompress(self._file.read(size)), np.uint8)
-            yield np.unpackbits(bits, count=shape[0] * shape[1]).reshape(shape).astype(bool)
+            yield np.unpackbits(bits, count=shape[0] * shape[1]).reshape(shape).view(bool)  # 0/1 bytes: a view
 
     def close(self):
         self._file.close()

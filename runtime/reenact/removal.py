@@ -80,7 +80,7 @@ def check_mask(mask: np.ndarray, width: int, height: int, source: str, index: in
     if mask.shape[:2] != (height, width):
         raise TrackError(f"{source}: mask of frame {index}: size {mask.shape[1]}x{mask.shape[0]} differs from the "
                          f"video's {width}x{height}; give masks of the video's size")
-    return mask.reshape(height, width, -1).any(-1) if mask.ndim == 3 else mask.astype(bool)
+    return mask.reshape(height, width, -1).any(-1) if mask.ndim == 3 else mask.astype(bool, copy=False)
 
 
 class MedianBackground:
