@@ -7,9 +7,9 @@ Makes a synthetic clip (textured background, the sample avatar walking across it
 clean plate, then runs dwg-reenact's work (dwg.runtime.reenact.cli.run): with --background (with
 decode and encode on their own threads, and with --ahead 0, all on one thread), and self-contained
 (static camera: two passes, the silhouette from the avatar's own Gaussians while the asset carries
-no body mesh). With --baseline REV, first the same --background run with git revision REV's
+no body mesh). With --baseline REV, also the same --background run with git revision REV's
 dwg (its usd/ and runtime/ exported to a temporary folder, run in a child process on the same
-files). Prints fps and ms per frame per stage: decode, pose (deformation + skinning), splat,
+files, its runs interleaved with ours). Prints fps and ms per frame per stage: decode, pose (deformation + skinning), splat,
 removal, composite, encode; each is the seconds its thread was busy in that stage, so with threads
 the stages overlap and their sum exceeds the wall time per frame (printed beside it). Also writes
 benchmarks/figures/reenact_before_after.png (a frame of the e2e test's scene: source | reenacted).
@@ -110,27 +110,48 @@ def report(name, st):
           f"  wall {1e3 * st['wall'] / n:6.1f}", flush=True)
 
 
-def baseline(tmp, big, rev, repeat):
-    """The --background run with revision ``rev``'s dwg, in a child process on the same files."""
-    import subprocess
-    import tarfile
-    base = os.path.join(tmp, "base")
-    os.makedirs(os.path.join(base, "dwg"))  # a namespace package found before the editable install
-    blob = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "usd", "runtime"], capture_output=True,
-                          check=True).stdout
-    import io
-    with tarfile.open(fileobj=io.BytesIO(blob)) as t:
-        t.extractall(os.path.join(base, "dwg"), filter="data")
-    env = dict(os.environ, PYTHONPATH=base + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    subprocess.run([sys.executable, __file__, "--child", tmp, big, f"with --background @{rev}", str(repeat)], env=env,
-                   check=True)
+class Baseline:
+    """Revision ``rev``'s dwg (its usd/ and runtime/ from ``git archive``) in a child process on the
+    same files; each call runs dwg-reenact --background there once and returns its timings, so its
+    runs interleave with ours."""
+
+    def __init__(self, tmp, big, rev):
+        import io
+        import subprocess
+        import tarfile
+        base = os.path.join(tmp, "base")
+        os.makedirs(os.path.join(base, "dwg"))  # a namespace package found before the editable install
+        blob = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "usd", "runtime"], capture_output=True,
+                              check=True).stdout
+        with tarfile.open(fileobj=io.BytesIO(blob)) as t:
+            t.extractall(os.path.join(base, "dwg"), filter="data")
+        env = dict(os.environ, PYTHONPATH=base + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        self.proc = subprocess.Popen([sys.executable, __file__, "--child", tmp, big], env=env, text=True,
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+
+    def __call__(self):
+        import json
+        self.proc.stdin.write("run\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError("the baseline's child process ended")
+        return json.loads(line)
+
+    def close(self):
+        self.proc.stdin.close()
+        self.proc.wait()
 
 
-def child(tmp, big, label, repeat):
+def child(tmp, big):
+    """The baseline's side: one --background run per line read, its timings as one JSON line."""
+    import json
+
     import dwg.runtime
     assert not os.path.abspath(dwg.runtime.__file__).startswith(str(ROOT)), dwg.runtime.__file__
     run(tmp, big, True)  # warm-up: numba caches, onnxruntime
-    report(label, min((run(tmp, big, True) for _ in range(int(repeat))), key=lambda st: st["wall"]))
+    for _ in sys.stdin:
+        print(json.dumps({k: float(v) for k, v in run(tmp, big, True).items()}), flush=True)
 
 
 def figure():
@@ -160,8 +181,8 @@ def main():
     ap.add_argument("--gaussians", type=int, default=100_000)
     ap.add_argument("--no-figure", action="store_true")
     ap.add_argument("--repeat", type=int, default=1, help="runs of each variant, interleaved; the fastest shown")
-    ap.add_argument("--baseline", default=None, metavar="REV", help="also run git revision REV's dwg first")
-    ap.add_argument("--child", nargs=4, default=None, help=_ap.SUPPRESS)
+    ap.add_argument("--baseline", default=None, metavar="REV", help="also run git revision REV's dwg (interleaved)")
+    ap.add_argument("--child", nargs=2, default=None, help=_ap.SUPPRESS)
     a = ap.parse_args()
     if a.child:
         return child(*a.child)
@@ -170,18 +191,22 @@ def main():
         big = make_inputs(tmp, W, H, a.frames, a.gaussians)
         print(f"dwg-reenact at {W}x{H}, {a.frames} frames, {a.gaussians} Gaussians, {os.cpu_count()} cores, "
               f"load {os.getloadavg()[0]:.2f}", flush=True)
+        variants = {}
         if a.baseline:
-            baseline(tmp, big, a.baseline, a.repeat)
+            base = Baseline(tmp, big, a.baseline)
+            variants[f"with --background @{a.baseline}"] = base
         run(tmp, big, True)  # warm-up: numba caches, onnxruntime
-        variants = {"with --background": lambda: run(tmp, big, True),
+        variants.update({"with --background": lambda: run(tmp, big, True),
                     "with --background, --ahead 0": lambda: run(tmp, big, True, ahead=0),
-                    "self-contained (static, 2 passes)": lambda: run(tmp, big, False)}
+                    "self-contained (static, 2 passes)": lambda: run(tmp, big, False)})
         best = {}
         for _ in range(a.repeat):  # interleaved, the fastest of each kept: the load drifts between runs
             for name, fn in variants.items():
                 st = fn()
                 if name not in best or st["wall"] < best[name]["wall"]:
                     best[name] = st
+        if a.baseline:
+            base.close()
         for name, st in best.items():
             report(name, st)
         report("reference: player loop alone", player_floor(tmp, big, W, H, a.frames))
