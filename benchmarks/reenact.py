@@ -1,18 +1,22 @@
 """dwg-reenact speed per stage at 1280x720 with a 100k-Gaussian avatar (CPU, no torch).
 
     .venv/bin/python benchmarks/reenact.py [--frames 16] [--size 1280x720] [--gaussians 100000]
-                                           [--baseline REV]
+                                           [--repeat 3] [--baseline REV]
 
 Makes a synthetic clip (textured background, the sample avatar walking across it, AAC audio) and a
 clean plate, then runs dwg-reenact's work (dwg.runtime.reenact.cli.run): with --background (with
 decode and encode on their own threads, and with --ahead 0, all on one thread), and self-contained
-(static camera: two passes, the silhouette from the avatar's own Gaussians while the asset carries
-no body mesh). With --baseline REV, also the same --background run with git revision REV's
-dwg (its usd/ and runtime/ exported to a temporary folder, run in a child process on the same
-files, its runs interleaved with ours). Prints fps and ms per frame per stage: decode, pose (deformation + skinning), splat,
-removal, composite, encode; each is the seconds its thread was busy in that stage, so with threads
-the stages overlap and their sum exceeds the wall time per frame (printed beside it). Also writes
-benchmarks/figures/reenact_before_after.png (a frame of the e2e test's scene: source | reenacted).
+(static camera: two passes, the silhouette from the template body mesh the asset carries). With
+--baseline REV, also the same --background run with git revision REV's dwg (its usd/ and runtime/
+exported to a temporary folder, run in a child process on the same files, its runs interleaved
+with ours). --repeat: rounds of all variants, the fastest run of each shown.
+
+Prints fps and ms per frame per stage: decode, pose (deformation + skinning), splat, removal,
+composite, encode; each is the seconds its thread was busy in that stage, so with threads the
+stages overlap and their sum exceeds the wall time per frame (printed beside it); cpu is the
+process's CPU time per frame, all threads (the work done, which the load changes less than the
+wall time). Also writes benchmarks/figures/reenact_before_after.png (a frame of the e2e test's
+scene: source | reenacted).
 """
 from __future__ import annotations
 
@@ -79,7 +83,10 @@ def run(tmp, big, background, ahead=None):
     out = os.path.join(tmp, f"out{int(background)}.mp4")
     if os.path.exists(out):
         os.unlink(out)
-    return cli_run(build_parser().parse_args(argv))
+    cpu = time.process_time()
+    st = cli_run(build_parser().parse_args(argv))
+    st["cpu"] = time.process_time() - cpu  # every thread of the process: the work, whatever the overlap
+    return st
 
 
 def player_floor(tmp, big, W, H, n):
@@ -106,8 +113,9 @@ def report(name, st):
           "splat": st["splat"], "removal": st.get("removal", 0), "composite": st.get("composite", 0),
           "encode": st.get("encode", 0)}
     cells = "  ".join(f"{k} {1e3 * v / n:6.1f}" for k, v in ms.items())
+    cpu = f"  cpu {1e3 * st['cpu'] / n:6.1f}" if "cpu" in st else ""
     print(f"{name:<40} {n / st['wall']:6.2f} fps | ms/frame: {cells} | sum {1e3 * sum(ms.values()) / n:6.1f}"
-          f"  wall {1e3 * st['wall'] / n:6.1f}", flush=True)
+          f"  wall {1e3 * st['wall'] / n:6.1f}{cpu}", flush=True)
 
 
 class Baseline:
