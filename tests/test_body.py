@@ -178,6 +178,74 @@ def test_parts_from_segmentation_and_flame_ids(synthetic):
         assert len(model.parts.face_ids[name]) > 50
 
 
+def _smplx_flame_files(folder, seed=0):
+    """A full FLAME correspondence (5023 SMPL-X ids, as SMPL-X__FLAME_vertex_ids.npy) and its masks (as
+    FLAME_masks.pkl: a protocol-2 pickle of a dict of numpy id arrays, the real file's layout)."""
+    import pickle
+
+    rng = np.random.default_rng(seed)
+    corr = rng.choice(np.arange(3000, 9930), 5023, replace=False).astype(np.int64)
+    np.save(folder / "SMPL-X__FLAME_vertex_ids.npy", corr)
+    masks = {"face": np.sort(rng.choice(np.arange(1400, 5023), 1700, replace=False)), "scalp": np.arange(0, 900),
+             "left_ear": np.arange(900, 1000), "neck": np.arange(1000, 1400)}
+    (folder / "FLAME_masks").mkdir(exist_ok=True)
+    with open(folder / "FLAME_masks" / "FLAME_masks.pkl", "wb") as f:
+        pickle.dump(masks, f, protocol=2)
+    return corr, masks
+
+
+def test_smplx_face_part_is_flames_face_region(tmp_path):
+    """A full FLAME correspondence is cut to FLAME_masks.pkl's 'face' region (not scalp, ears, neck)."""
+    path = write_synthetic_body(tmp_path / "SMPLX_NEUTRAL.npz", seed=2, num_vertices=9930, shape_columns=20)
+    corr, masks = _smplx_flame_files(tmp_path)
+    for given in (path, tmp_path):  # the npz named directly (mask one folder down) or the folder
+        model = load_body_model(given)
+        face = model.parts.vertex_ids["face"]
+        assert set(face.tolist()) == set(corr[masks["face"]].tolist())
+        assert len(face) == len(masks["face"]) < 5023
+        assert not set(face.tolist()) & set(corr[masks["scalp"]].tolist())
+        inside = np.isin(model.faces.numpy(), face).all(1)
+        assert np.array_equal(model.parts.face_ids["face"], np.flatnonzero(inside))
+    # Hands are untouched by the mask.
+    assert set(model.parts.vertex_ids["left_hand"].tolist()) == (set(range(*PART_RANGES["leftHand"]))
+                                                               | set(range(*PART_RANGES["leftHandIndex1"])))
+
+
+def test_missing_or_foreign_face_mask_is_one_line(tmp_path):
+    import pickle
+
+    path = write_synthetic_body(tmp_path / "SMPLX_NEUTRAL.npz", seed=2, num_vertices=9930, shape_columns=20)
+    _smplx_flame_files(tmp_path)
+    mask = tmp_path / "FLAME_masks" / "FLAME_masks.pkl"
+    mask.unlink()
+    model = load_body_model(path)  # loads; the parts say what is missing when asked for
+    assert not model.has_parts
+    with pytest.raises(BodyModelError) as e:
+        model.parts
+    msg = str(e.value)
+    assert "\n" not in msg and "SMPL-X__FLAME_vertex_ids.npy" in msg and "FLAME_masks.pkl" in msg and "5023" in msg
+
+    marker = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    cases = [({"face": Evil()}, "refers to code"), ({"scalp": np.arange(3)}, "no 'face' entry"),
+             ({"face": np.array([0, 6000])}, "FLAME has 5023"), ([1, 2], "no 'face' entry"),
+             ({"face": np.zeros((2, 2), np.int64)}, "not a list of FLAME vertex ids")]
+    for payload, match in cases:
+        with open(mask, "wb") as f:
+            pickle.dump(payload, f, protocol=2)
+        with pytest.raises(BodyModelError, match=match) as e:
+            load_body_model(path)
+        assert str(mask) in str(e.value) and "\n" not in str(e.value)
+    assert not marker.exists()  # the crafted pickle never ran
+    mask.write_bytes(b"not a pickle")
+    with pytest.raises(BodyModelError, match="not a readable pickle"):
+        load_body_model(path)
+
+
 # --- loader -----------------------------------------------------------------------------------
 
 def test_folder_layouts_env_var_and_meta(tmp_path, monkeypatch, synthetic):

@@ -236,3 +236,28 @@ def test_cli_smoke_run(tmp_path, capsys):
     assert main(["--out", str(out), "--stage", "1", "--resume", "--no-progress"]) == 0  # already finished
     assert main(["--out", str(out), "--prompt", "x", "--set", "nerf.bogus=1"]) == 2
     assert "nerf.bogus" in capsys.readouterr().err
+
+
+def test_local_geometry_parts_are_hands_unless_expressions_are_trained(tmp_path):
+    """L_geo on the hands by default (the authors' setting); hands and face when dwg-train --stage all
+    goes on to train expressions (the paper preset does; the smoke preset and stage2.expressions=false
+    do not); a parts list the user sets is kept."""
+    from dwg.train.cli import _stage1_config, build_parser, geometry_overrides
+    from dwg.train.config import parse_set
+
+    hands, both = ("left_hand", "right_hand"), ("left_hand", "right_hand", "face")
+
+    def parts(*argv):
+        args = build_parser().parse_args(["--prompt", "p", "--out", str(tmp_path / "r"), *argv])
+        over = parse_set(args.set)
+        over1 = {k: v for k, v in over.items() if not k.startswith("stage2.")}
+        over2 = {k[len("stage2."):]: v for k, v in over.items() if k.startswith("stage2.")}
+        return _stage1_config(args, tmp_path / "r", geometry_overrides(args, tmp_path / "r", over1, over2)).geometry.parts
+
+    assert build_stage1_config("paper").geometry.parts == hands
+    assert parts("--stage", "1") == hands
+    assert parts("--stage", "all") == both
+    assert parts("--stage", "all", "--set", "stage2.expressions=false") == hands
+    assert parts("--stage", "all", "--preset", "smoke") == hands
+    assert parts("--stage", "all", "--preset", "smoke", "--set", "stage2.expressions=true") == both
+    assert parts("--stage", "all", "--set", "geometry.parts=[left_hand]") == ("left_hand",)

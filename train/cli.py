@@ -72,6 +72,18 @@ def _stage2_config(args, out: Path, overrides: dict, resume: bool):
     return cfg
 
 
+def geometry_overrides(args, out: Path, over1: dict, over2: dict) -> dict:
+    """Stage I's overrides with the local geometry loss's parts: the hands (the config default, as the
+    authors), plus the face when ``--stage all`` goes on to train expressions in Stage II (the face is
+    then mesh-bound and animated, so its Stage I geometry must fit the template's). A parts list the
+    user gives (--set geometry.parts or a --config file) is kept."""
+    if args.stage != "all" or args.config is not None or "geometry.parts" in over1:
+        return over1
+    if not _stage2_config(args, out, dict(over2), False).expressions:
+        return over1
+    return dict(over1, **{"geometry.parts": ["left_hand", "right_hand", "face"]})
+
+
 def train(argv=None) -> int:
     """Parse ``argv`` and train; bad input raises a DwgError (one line, exit 2 through run_cli)."""
     from dwg.train.config import ConfigError, parse_set
@@ -88,10 +100,7 @@ def train(argv=None) -> int:
         if args.stage in ("1", "all"):
             from dwg.train.stage1 import train_stage1
 
-            face = args.stage == "all" and args.config is None and "geometry.parts" not in over1
-            if face and _stage2_config(args, out, dict(over2), False).expressions:
-                over1["geometry.parts"] = ["left_hand", "right_hand", "face"]  # L_geo on the face too
-            cfg = _stage1_config(args, out, over1)
+            cfg = _stage1_config(args, out, geometry_overrides(args, out, over1, over2))
             summary = train_stage1(cfg, out, resume=args.resume, progress=not args.no_progress)
             print(f"stage 1 done: step {summary['step']}, {summary['bad_steps']} skipped steps, "
                   f"{summary['steps_per_second']:.2f} steps/s -> {summary['out']}")

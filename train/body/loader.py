@@ -23,19 +23,21 @@ from dwg.runtime import smplx_tables
 
 from .errors import BodyModelError
 from .model import BodyModel
-from .parts import BodyParts, PartFileError
+from .parts import FLAME_MASKS_NAME, FLAME_URL, BodyParts, FaceMaskMissing, PartFileError
 
 ENV_VAR = "DWG_SMPLX_DIR"
 DATA_DIR = Path(__file__).resolve().parent / "data"
 FREEBODY_FILES = ("freebody.npz", "freebody_vert_segmentation.json", "freebody_FLAME_vertex_ids.npy")
 SMPLX_URL = "https://smpl-x.is.tue.mpg.de"
 EXPECTED = (f"expected SMPLX_NEUTRAL.npz (directly, in smplx/ or in models/smplx/) plus "
-            f"smplx_vert_segmentation.json and SMPL-X__FLAME_vertex_ids.npy for the hand and face parts; "
+            f"smplx_vert_segmentation.json and SMPL-X__FLAME_vertex_ids.npy for the hand and face parts "
+            f"(with FLAME_masks.pkl from {FLAME_URL} for the face region); "
             f"get them from {SMPLX_URL} (free registration, non-commercial licence)")
 MODEL_NAMES = ("SMPLX_NEUTRAL.npz", "freebody.npz")
 MODEL_SUBDIRS = (".", "smplx", "models/smplx", "models")
 SEGMENTATION_GLOB = "*vert_segmentation.json"
 FLAME_IDS_GLOB = "*FLAME_vertex_ids.npy"
+FLAME_MASKS_GLOB = "*" + FLAME_MASKS_NAME
 MAX_BETAS, MAX_EXPRESSION = 300, 100
 NUM_DYNAMIC_ROWS = 79
 
@@ -48,6 +50,7 @@ class BodyFiles:
     model: Path
     segmentation: Optional[Path]
     flame_ids: Optional[Path]
+    flame_masks: Optional[Path] = None
 
 
 def add_body_model_argument(parser) -> None:
@@ -76,9 +79,10 @@ def find_body_files(path) -> BodyFiles:
     """Resolve a model file and its part files.
 
     `path` is an npz, or a folder holding SMPLX_NEUTRAL.npz (or freebody.npz) directly, in smplx/,
-    models/smplx/ or models/. Part files (*vert_segmentation.json, *FLAME_vertex_ids.npy) are
-    looked for next to the model, then in the folders above it up to the one given (or two levels
-    for a file), shallowest first.
+    models/smplx/ or models/. Part files (*vert_segmentation.json, *FLAME_vertex_ids.npy,
+    *FLAME_masks.pkl) are looked for next to the model, then in the folders above it up to the one
+    given (or two levels for a file), shallowest first; FLAME_masks.pkl also one folder down from
+    those (its zip unpacks into FLAME_masks/).
     """
     path = Path(path).expanduser()
     if path.is_dir():
@@ -102,8 +106,10 @@ def find_body_files(path) -> BodyFiles:
     else:  # a file was given: its folder and the two above it
         search = [(model.parent, 0), (model.parent.parent, 0), (model.parent.parent.parent, 0)]
     found = {}
-    for key, pattern in (("segmentation", SEGMENTATION_GLOB), ("flame_ids", FLAME_IDS_GLOB)):
-        found[key] = next((p for d, depth in search for p in [_shallowest(d, pattern, depth)] if p), None)
+    for key, pattern in (("segmentation", SEGMENTATION_GLOB), ("flame_ids", FLAME_IDS_GLOB),
+                         ("flame_masks", FLAME_MASKS_GLOB)):
+        deeper = 1 if key == "flame_masks" and root is None else 0
+        found[key] = next((p for d, depth in search for p in [_shallowest(d, pattern, depth + deeper)] if p), None)
     return BodyFiles(model=model, **found)
 
 
@@ -236,7 +242,9 @@ def load_body_model(path=None, device="cpu", num_betas: int = 10, num_expression
     if files.segmentation is not None and files.flame_ids is not None:
         try:
             parts = BodyParts.from_files(files.segmentation, files.flame_ids, arrays["f"],
-                                         arrays["v_template"].shape[0])
+                                         arrays["v_template"].shape[0], files.flame_masks)
+        except FaceMaskMissing as e:  # like missing part files: told when the parts are needed
+            parts_error = str(e)
         except PartFileError as e:
             raise BodyModelError(str(e)) from None
     else:
