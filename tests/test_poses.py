@@ -169,3 +169,52 @@ def test_limit_signs_on_the_free_body():
     assert moved(name("left_elbow") - 1, 1, -1.0, "left_wrist")[2] > 0.05  # forearm forward
     assert moved(name("right_elbow") - 1, 1, 1.0, "right_wrist")[2] > 0.05
     assert moved(name("spine1") - 1, 0, 0.5, "head")[2] > 0.1  # bends forward
+
+
+def test_free_body_random_hands_use_a_derived_pca_within_limits():
+    """The free body ships identity hand PCA (12 coefficients would turn only index1..middle1): the
+    loader derives a real one; random Stage II hands move all 15 joints of each hand, stay within the
+    joint limits the PCA was fitted to, and the components are orthonormal. A body with its own PCA
+    keeps it."""
+    from dwg.train.body import load_body_model
+    from dwg.train.body.hand_pca import hand_joint_ids
+
+    body = load_body_model()
+    assert body.hand_pca is not None
+    rng = np.random.default_rng(0)
+    third = [poses.curriculum_pose(10000 + i, rng, body) for i in range(300)]
+    rest = body().joints_rest[0].double().numpy()
+    for side in ("left", "right"):
+        pca = body.hand_pca[side]
+        C = body.hands_components[side]
+        assert C.shape == (12, 45)
+        np.testing.assert_allclose(C @ C.T, np.eye(12), atol=1e-10)
+        hands = np.array([getattr(s, f"{side}_hand_pose") for s in third])
+        angles = pca.angles(hands)  # (300, 15, 3): flex, spread, twist per joint
+        lim = pca.limits
+        assert (angles[..., :2] >= lim[:, :, 0] - 1e-9).all() and (angles[..., :2] <= lim[:, :, 1] + 1e-9).all()
+        assert np.abs(angles[..., 2]).max() < 1e-9
+        turn = np.linalg.norm(hands.reshape(-1, 15, 3), axis=2)  # each joint's rotation angle
+        assert turn.std(0).min() > 0.05 and (turn.max(0) > 0.3).all(), turn.std(0)
+        # Frames follow the skeleton: each finger bone curls towards the palm (down, -y, at rest).
+        ids = hand_joint_ids(side)
+        for i in (0, 3, 6, 9):  # index, middle, pinky, ring knuckles
+            bone = rest[ids[i] + 1] - rest[ids[i]]
+            axis = pca.frames[i, 0]
+            curled = bone * np.cos(0.5) + np.cross(axis, bone) * np.sin(0.5)  # Rodrigues (axis _|_ bone)
+            assert curled[1] < bone[1] - 0.2 * np.linalg.norm(bone) * np.sin(0.5)
+    # Deterministic: a second load derives the same PCA.
+    again = load_body_model()
+    np.testing.assert_array_equal(again.hands_components["left"], body.hands_components["left"])
+
+
+def test_body_with_its_own_hand_pca_keeps_it(tmp_path):
+    from bodyfixture import write_synthetic_body
+    from dwg.train.body import load_body_model
+
+    path = write_synthetic_body(tmp_path / "SMPLX_NEUTRAL.npz", parts=False, num_vertices=9930, shape_columns=20,
+                                num_faces=100)
+    body = load_body_model(path)
+    arrays = np.load(path)
+    assert body.hand_pca is None
+    np.testing.assert_allclose(body.hands_components["left"], arrays["hands_componentsl"], atol=1e-7)

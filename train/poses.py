@@ -107,9 +107,15 @@ def random_hand_pose(rng: np.random.Generator, components: np.ndarray, mean: np.
 
 def random_hand_poses(rng: np.random.Generator, body, num_coeffs: int = 12,
                       flat_hand_mean: bool = False) -> Tuple[np.ndarray, np.ndarray]:
-    """(left, right) from a body model's `hands_components` / `hands_mean` ({"left", "right"})."""
-    return tuple(random_hand_pose(rng, body.hands_components[s], body.hands_mean[s], num_coeffs,
-                                  flat_hand_mean) for s in ("left", "right"))
+    """(left, right) from a body model's `hands_components` / `hands_mean` ({"left", "right"}); a body
+    whose hand PCA was derived (`body.hand_pca`, the free body's) has each draw clipped to that PCA's
+    joint limits (N(0, 1) on the minor components reaches past the poses they were fitted on)."""
+    derived = getattr(body, "hand_pca", None)
+    out = []
+    for s in ("left", "right"):
+        pose = random_hand_pose(rng, body.hands_components[s], body.hands_mean[s], num_coeffs, flat_hand_mean)
+        out.append(pose if derived is None or flat_hand_mean else derived[s].clip(pose))
+    return tuple(out)
 
 
 def random_expression(rng: np.random.Generator, num_expression: int) -> np.ndarray:

@@ -27,6 +27,7 @@ from dwg.runtime import smplx_tables
 from dwg.runtime.graphs import PARAM_SIZES
 
 from .errors import BodyModelError
+from .hand_pca import derive_hand_pca, has_identity_pca
 
 __all__ = [
     "BodyModel", "BodyOutput", "batch_rodrigues", "kinematic_chain", "skin_points",
@@ -189,7 +190,9 @@ class BodyModel(nn.Module):
     (V,3,num_betas), exprdirs (V,3,num_expression), posedirs (V,3,486), J_regressor (J,V),
     lbs_weights (V,J), parents (J,) long. `meta` (name, source, is_smplx, ...), `parts`
     (`BodyParts`; raises if the model was loaded without part files), `hands_components` /
-    `hands_mean` ({"left", "right"} numpy, for the pose samplers).
+    `hands_mean` ({"left", "right"} numpy, for the pose samplers), `hand_pca` ({"left", "right"}
+    `hand_pca.HandPCA` when the file has no hand PCA and one was derived, whose limits the samplers
+    keep; else None).
     """
 
     def __init__(self, arrays: Dict[str, np.ndarray], num_betas: int, num_expression: int,
@@ -222,6 +225,12 @@ class BodyModel(nn.Module):
                                  "right": np.asarray(arrays["hands_componentsr"], dtype=np.float64)}
         self.hands_mean = {"left": np.asarray(arrays["hands_meanl"], dtype=np.float64).reshape(45),
                            "right": np.asarray(arrays["hands_meanr"], dtype=np.float64).reshape(45)}
+        self.hand_pca = None
+        if all(has_identity_pca(self.hands_components[s], self.hands_mean[s]) for s in ("left", "right")):
+            rest = np.asarray(arrays["J_regressor"], np.float64) @ np.asarray(arrays["v_template"], np.float64)
+            self.hand_pca = {s: derive_hand_pca(rest, s) for s in ("left", "right")}
+            self.hands_components = {s: h.components for s, h in self.hand_pca.items()}
+            self.hands_mean = {s: h.mean for s, h in self.hand_pca.items()}
         self.meta = dict(meta or {})
         self._parts = parts
         self._parts_error = parts_error
