@@ -6,12 +6,17 @@
   weights (the model keeps FREE_INFLUENCES per Gaussian, so the top-K cut changes nothing).
 - Mesh-bound Gaussians: on the part meshes' canonical vertices (the hands with the learnt hand betas),
   at their learnt barycentrics, flat, with their learnt in-plane scales; the part meshes keep their
-  exact LBS weights, the expression and shape blend shapes and no pose correctives (H3GA skins its
-  part vertices without them). The whole canonical body mesh rides along as the ``Body`` part, and
-  each free Gaussian is bound to its nearest Body triangle, so shape editing moves it with the surface.
+  exact LBS weights and the body model's expression, shape and pose-corrective blend shapes turned
+  into canonical space (``dwg.train.avatar.h3ga.canonical_directions``); their points are the
+  canonical vertices less the canonical pose's own correctives, so the skinning graph, which adds
+  posedirs @ f(pose), poses them as H3GA does (``H3GA.part_correctives``). The whole canonical body
+  mesh rides along as the ``Body`` part (same treatment), and each free Gaussian is bound to its
+  nearest Body triangle, so shape editing moves it with the surface.
 - Colours and opacities of both kinds are baked: the field's colour head (sigmoid) at each Gaussian's
   canonical position, computed by the torch module (``H3GA.appearance``), stored as degree-0 SH; any USD
-  or PLY viewer shows the trained appearance.
+  or PLY viewer shows the trained appearance. Bound Gaussians are stored on the part meshes' points:
+  on a body with pose correctives these sit the canonical pose's correctives away from where
+  H3GA queried their colours; posed, the graph puts them back.
 - Graphs: ``skinning`` (``dwg.export.skinning``), ``nrdeform`` and ``field`` (``dwg.export.trained_graphs``).
 - The 89 non-kinematic SMPL-X outputs ride along as keypoints skinned like their nearest canonical vertex.
 """
@@ -22,6 +27,7 @@ import torch
 
 from dwg.runtime.rotations import quat_from_rotmat, triangle_frames
 from dwg.runtime.smplx_tables import SMPLX_JOINT_NAMES, SMPLX_PARENTS
+from dwg.train.avatar.h3ga import canonical_directions
 from dwg.train.avatar.nearest import nearest_triangles
 from dwg.usd import BODY_PART, FREE_INFLUENCES, AvatarAsset, BoundGaussians, FreeGaussians, Skeleton
 
@@ -56,26 +62,33 @@ def trained_avatar(model, prompt: str = "", half_field: bool = False, graphs: di
     verts = out.vertices[0].double().numpy()
 
     # Part meshes, in H3GA's part order (its bound triangles index their concatenation), then the Body.
-    # H3GA skins its part vertices without pose correctives (see H3GA.part_vertices), so none are stored.
+    # Blend shapes in canonical space; points without the canonical pose's correctives (module docstring).
     faces = body.faces.numpy().astype(np.int64)
     Wb = body.lbs_weights.double().numpy()
-    exprdirs = body.exprdirs.double().numpy()
-    shapedirs = body.shapedirs.double().numpy()  # (V, 3, S)
-    no_correctives = np.zeros((body.num_vertices, 3, 1), np.float32)
-    parts, offset = [], 0
-    body_points = verts.copy()
+    to_canonical = lambda dirs: canonical_directions(body.lbs_weights, model.bind_inverse, dirs).numpy()  # noqa: E731
+    exprdirs, shapedirs = to_canonical(body.exprdirs), to_canonical(body.shapedirs)  # (V, 3, E), (V, 3, S)
+    posedirs = to_canonical(body.posedirs)  # (V, 3, 9 (J - 1))
+    canonical_correctives = np.einsum("vrc,c->vr", posedirs, model.canonical_feature[0].double().numpy())
+    surface = verts.copy()  # the canonical surface, with the hands' learnt betas
+    offset = 0
     for name in model.parts:
         vid = np.asarray(body.parts.vertex_ids[name], np.int64)
-        body_points[vid] = canon_parts[offset:offset + len(vid)]  # the hands with the learnt hand betas
-        parts.append(part_mesh(PART_PRIMS[name], body_points, faces, Wb, exprdirs, shapedirs, no_correctives, vid,
-                               np.asarray(body.parts.face_ids[name], np.int64)))
+        surface[vid] = canon_parts[offset:offset + len(vid)]
         offset += len(vid)
-    parts.append(part_mesh(BODY_PART, body_points, faces, Wb, exprdirs, shapedirs, no_correctives,
+    body_points = surface - canonical_correctives
+    parts = [part_mesh(PART_PRIMS[name], body_points, faces, Wb, exprdirs, shapedirs, posedirs,
+                       np.asarray(body.parts.vertex_ids[name], np.int64), np.asarray(body.parts.face_ids[name], np.int64))
+             for name in model.parts]
+    parts.append(part_mesh(BODY_PART, body_points, faces, Wb, exprdirs, shapedirs, posedirs,
                            np.arange(len(verts)), np.arange(len(faces))))
-    near_free = nearest_triangles(body_points, faces, pos[:N])
+    near_free = nearest_triangles(surface, faces, pos[:N])
     b = model.bound
-    tris = canon_parts[b.triangles.numpy()]  # (T, 3, 3)
+    # On the part meshes' points (less the canonical correctives, which the skinning graph adds back
+    # at the canonical pose): the positions, and the triangle frames the graph turns them with.
+    part_points = body_points[model.part_vertex_ids.numpy()]
+    tris = part_points[b.triangles.numpy()]  # (T, 3, 3)
     bound_q = quat_from_rotmat(triangle_frames(tris))[b.triangle_index.numpy()]
+    bound_pos = np.einsum("mk,mkc->mc", b.barycentrics().double().numpy(), tris[b.triangle_index.numpy()])
     bound_scales = b.scales(torch.as_tensor(canon_parts)).numpy()
 
     # Skeleton: canonical bind transforms; keypoints at their canonical places.
@@ -91,13 +104,13 @@ def trained_avatar(model, prompt: str = "", half_field: bool = False, graphs: di
                           rest_joints=model.rest_joints.numpy().astype(np.float32), bind_transforms=bind,
                           keypoints=kp.astype(np.float32), keypoint_joint_indices=kidx, keypoint_joint_weights=kw,
                           joint_shapedirs=np.einsum("jv,vcs->jcs", body.J_regressor.double().numpy(),
-                                                    shapedirs).astype(np.float32)),
+                                                    body.shapedirs.double().numpy()).astype(np.float32)),
         free=FreeGaussians(positions=pos[:N], orientations=q.numpy().astype(np.float32),
                            scales=model.free_log_scales.exp().numpy().astype(np.float32), opacities=opacity[:N],
                            sh=rgb_to_sh0(colour[:N]), joint_indices=fidx, joint_weights=fw,
                            body_triangles=near_free.triangle.astype(np.int32),
                            body_barycentrics=near_free.barycentrics.astype(np.float32)),
-        bound=BoundGaussians(positions=pos[N:], orientations=bound_q.astype(np.float32),
+        bound=BoundGaussians(positions=bound_pos.astype(np.float32), orientations=bound_q.astype(np.float32),
                              scales=bound_scales.astype(np.float32), opacities=opacity[N:], sh=rgb_to_sh0(colour[N:]),
                              triangles=b.triangle_index.numpy().astype(np.int32),
                              barycentrics=b.barycentrics().numpy().astype(np.float32)),

@@ -23,6 +23,20 @@ def body():
     return load_body_model()
 
 
+def with_posedirs(body, scale=0.003, seed=0):
+    """The free body with random small pose correctives (it has none; a real SMPL-X has them)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        body.posedirs.copy_(scale * torch.randn(body.posedirs.shape, generator=g))
+    return body
+
+
+@pytest.fixture(scope="module", params=["free body", "posedirs"])
+def any_body(request):
+    b = load_body_model()
+    return with_posedirs(b) if request.param == "posedirs" else b
+
+
 def quat_to_matrix(q):
     w, x, y, z = (q / q.norm(dim=-1, keepdim=True)).unbind(-1)
     return torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
@@ -128,9 +142,11 @@ def random_params(body, F=2, seed=3):
     return p
 
 
-def test_bound_gaussians_stay_on_their_triangles(body):
-    """With zero hand betas the part vertices are the body model's own forward (pose, expression, jaw);
-    hand betas reshape the hands; the Gaussians sit at their barycentrics on the posed triangles."""
+def test_bound_gaussians_stay_on_their_triangles(any_body):
+    """With zero hand betas the part vertices are the body model's own forward (pose, expression, jaw,
+    pose correctives when the body has them); hand betas reshape the hands; the Gaussians sit at their
+    barycentrics on the posed triangles."""
+    body = any_body
     model = tiny_h3ga(body)
     p = random_params(body)
     vid = model.part_vertex_ids
@@ -169,7 +185,9 @@ def test_bound_gaussians_stay_on_their_triangles(body):
         q = dict(p, jaw_pose=p["jaw_pose"] + 0.3)
         moved = (model(q).means - out.means)[:, model.num_free:].norm(dim=-1)
     face = ~model.part_is_hand[tri[:, 0]]
-    assert float(moved[:, face].max()) > 1e-3 and float(moved[:, ~face].max()) < 1e-6
+    assert float(moved[:, face].max()) > 1e-3
+    if not body.posedirs.any():  # random correctives tie every joint to every vertex
+        assert float(moved[:, ~face].max()) < 1e-6
 
 
 def test_nrdeform_offsets_are_applied_in_canonical_space(body):

@@ -210,3 +210,35 @@ def test_bad_runs_fail_with_one_line(smoke_run, tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and str(ck) in err and "checkpoint" in err
     assert not marker.exists()
+
+
+def test_pose_correctives_parity(smoke_run, tmp_path):
+    """On a body with pose correctives (the free body with random small posedirs standing in for SMPL-X's)
+    the trained H3GA moves its mesh-bound Gaussians by them, and the exported asset (posedirs in canonical
+    space) poses the same Gaussians: positions within 1e-4 m, renders >= 50 dB in 5 poses."""
+    from dwg.export.trained_avatar import trained_avatar
+    from dwg.runtime import Avatar
+    from dwg.train.avatar.io import load_avatar
+    from dwg.train.body import load_body_model
+    from dwg.usd import write_avatar
+
+    plain, _ = load_avatar(smoke_run, load_body_model())
+    body = load_body_model()
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        body.posedirs.copy_(0.003 * torch.randn(body.posedirs.shape, generator=g))
+    model, _ = load_avatar(smoke_run, body)
+    path = tmp_path / "posedirs.usdz"
+    write_avatar(trained_avatar(model), path)
+    avatar = Avatar.load(path)
+    N = model.num_free
+    moved = 0.0
+    for p in _poses():
+        with torch.no_grad():
+            want = model({k: torch.as_tensor(v) for k, v in p.items()}).means[0, N:].numpy()
+            before = plain({k: torch.as_tensor(v) for k, v in p.items()}).means[0, N:].numpy()
+        got = avatar.pose(p).means[0][N:]
+        assert float(np.abs(got - want).max()) < 1e-4
+        moved = max(moved, float(np.abs(want - before).max()))
+    assert moved > 5e-3  # the correctives do move the bound Gaussians
+    check_renders(model, path)

@@ -7,8 +7,20 @@ S_j = G_j(pose) B_j^-1 with B_j the canonical joint transform (``bind_inverse``)
 map straight to posed space; NRDeform's offsets are added in canonical space first. Mesh-bound
 Gaussians ride on the part vertices: canonical ones from the body model's forward in the canonical
 pose (shape, expression; the hands with the learnable ``hand_betas``, the face with the avatar's fixed
-shape), skinned by the same transforms as the free Gaussians with the body's weights (jaw and eye
-poses included), as the exported skinning graph does; hand betas reshape the hands, not the skeleton. Colour = sigmoid(raw colour) and opacity = sigmoid(raw density) of the field at each
+shape), plus their pose correctives, skinned by the same transforms as the free Gaussians with the
+body's weights (jaw and eye poses included), as the exported skinning graph does; hand betas reshape
+the hands, not the skeleton.
+
+Pose correctives (SMPL-X posedirs P, offsets P f(pose) with f = ``posing.pose_feature``) live in the
+zero-pose space; canonical vertices already carry those of the canonical pose. In canonical space a
+vertex therefore moves by M_v P_v (f(pose) - f(canonical)), with M_v = sum_j w_vj R(B_j) the blend
+of the bind rotations (``canonical_directions``): skinned by S_j = G_j B_j^-1 this is exactly the
+body model's own forward wherever a vertex's joints share one bind rotation (every hand and face
+vertex: the canonical pose turns only shoulders and hips). The exported asset stores M_v P_v as the
+parts' posedirs and canonical points without the canonical pose's correctives, so the skinning
+graph (which adds posedirs @ f(pose) in canonical space) computes the same vertices.
+
+Colour = sigmoid(raw colour) and opacity = sigmoid(raw density) of the field at each
 Gaussian's canonical position, for both kinds (the field keeps training).
 
 Shapes: F frames, N free, M bound Gaussians (G = N + M, free first), J = 55 joints.
@@ -25,7 +37,8 @@ from dwg.runtime.graphs import PARAM_SIZES
 
 from .bound import BoundGaussians
 from .nrdeform import NRDeform
-from .posing import forward_kinematics, rodrigues, skin_gaussians, skinning_transforms
+from .posing import (forward_kinematics, pose_correctives, pose_feature, rodrigues, skin_gaussians,
+                     skinning_transforms)
 
 HAND_PARTS = ("left_hand", "right_hand")
 POSE_KEYS = tuple(n for n, _ in PARAM_SIZES)
@@ -46,6 +59,26 @@ class PosedGaussians:
 
 def _unit(q: torch.Tensor) -> torch.Tensor:
     return q / q.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+
+
+def canonical_directions(weights: torch.Tensor, bind_inverse: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+    """Zero-pose blend shapes (V, 3, K) of vertices with skin weights (V, J) -> the same offsets in canonical
+    space: M_v @ dirs_v with M_v = sum_j w_vj R(B_j), R(B_j) the bind rotations (from the bind inverses
+    (J, 4, 4)). Float64."""
+    R = bind_inverse[:, :3, :3].double().transpose(1, 2)  # R(B_j) = R(B_j^-1)^T
+    M = torch.einsum("vj,jrc->vrc", weights.double(), R)
+    return torch.einsum("vrc,vck->vrk", M, dirs.double())
+
+
+def sparse_posedirs(posedirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Posedirs (V, 3, C) -> the layout ``posing.pose_correctives`` takes: (C, 3 (n + 1)) for the n vertices
+    that have any (block 0 zero) and per vertex (V,) the block holding its correctives (0: none)."""
+    V, _, C = posedirs.shape
+    keep = torch.nonzero(posedirs.reshape(V, -1).abs().amax(1) > 0).reshape(-1)
+    index = torch.zeros(V, dtype=torch.long, device=posedirs.device)
+    index[keep] = torch.arange(1, len(keep) + 1, device=posedirs.device)
+    blocks = torch.cat([posedirs.new_zeros(1, 3, C), posedirs[keep]])  # (n + 1, 3, C)
+    return blocks.permute(2, 0, 1).reshape(C, -1), index
 
 
 class H3GA(nn.Module):
@@ -101,6 +134,14 @@ class H3GA(nn.Module):
         self.register_buffer("part_is_hand", torch.as_tensor(np.concatenate(hand), device=dev))
         self.register_buffer("part_weights", body.lbs_weights.double()[self.part_vertex_ids])
         self.bound = BoundGaussians(np.concatenate(tris)).to(dev)
+        # Derived from the body at every build (not state): pose correctives in canonical space and
+        # the canonical pose's own feature (see the module docstring).
+        canonical_dirs = canonical_directions(self.part_weights, self.bind_inverse,
+                                              body.posedirs.double()[self.part_vertex_ids])
+        part_posedirs, part_posedir_index = sparse_posedirs(canonical_dirs)
+        self.register_buffer("part_posedirs", part_posedirs, persistent=False)
+        self.register_buffer("part_posedir_index", part_posedir_index, persistent=False)
+        self.register_buffer("canonical_feature", pose_feature(rodrigues(pose)), persistent=False)
 
     @property
     def body(self):
@@ -149,16 +190,23 @@ class H3GA(nn.Module):
         v = torch.where(self.part_is_hand[None, :, None], v[:F + 1], v[F + 1:])
         return v[:F], v[F]
 
+    def part_correctives(self, p: dict, F: int) -> torch.Tensor:
+        """Canonical-space pose correctives of the part vertices (F, Vp, 3) float64: M_v P_v (f(pose) -
+        f(canonical)) (module docstring), zero at the canonical pose and for a body without posedirs."""
+        pose = torch.cat([p[n] for n in POSE_KEYS], 1).reshape(F, -1, 3).double()
+        feature = pose_feature(rodrigues(pose)) - self.canonical_feature
+        return pose_correctives(feature, self.part_posedirs, self.part_posedir_index)
+
     def part_vertices(self, p: dict, F: int, S64: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Posed part vertices (F, Vp, 3) float64 without ``transl``, and the canonical ones (Vp, 3):
-        the canonical vertices (shape, expression) skinned by the skinning transforms S64
-        (F, J, 3, 4) with the body's weights, which is what the exported skinning graph computes
-        (exactly the body model's own forward here: every part vertex is weighted to joints below
-        the ones the canonical pose turns, and the body has no pose correctives; a body model with
-        pose correctives needs them added here and in the graph alike)."""
+        the canonical vertices (shape, expression) plus their pose correctives, skinned by the skinning
+        transforms S64 (F, J, 3, 4) with the body's weights, which is what the exported skinning graph
+        computes (exactly the body model's own forward here: every part vertex is weighted to joints
+        below the ones the canonical pose turns)."""
         expr, canon = self.canonical_part_vertices(p["expression"])
+        verts = expr.double() + self.part_correctives(p, F)
         L = torch.einsum("vj,fjrc->fvrc", self.part_weights, S64)
-        posed = (L[..., :3] @ expr.double()[..., None])[..., 0] + L[..., 3]
+        posed = (L[..., :3] @ verts[..., None])[..., 0] + L[..., 3]
         return posed, canon
 
     def appearance(self, canonical_positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
