@@ -11,7 +11,7 @@ from dwg.train.poses import a_pose
 
 from dwg.runtime.cameras import spherical_camera
 from dwg.train.cameras import view_prompt
-from dwg.train.config import ConfigError, apply_overrides, build_stage1_config, parse_set
+from dwg.train.config import ConfigError, apply_overrides, build_stage1_config, parse_set, to_dict
 from dwg.train.nerf.field import NGPField
 from dwg.train.nerf.geometry import PartSurfaceSampler, local_geometry_loss
 from dwg.train.stage1 import Stage1Trainer, TrainingDiverged
@@ -169,11 +169,21 @@ def test_field_file_round_trip_and_bad_files(template, tmp_path):
     (tmp_path / "empty").mkdir()
     torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
     (tmp_path / "text.pt").write_text("not a torch file")
+    marker = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    torch.save({"format": "x", "evil": Evil()}, tmp_path / "evil.pt")
     for bad, msg in [(tmp_path / "empty", "no field.pt"), (tmp_path / "nope.pt", "no such file"),
-                     (tmp_path / "foreign.pt", "not a Stage I field"), (tmp_path / "text.pt", "not a Stage I field")]:
+                     (tmp_path / "foreign.pt", "not a Stage I field file"),
+                     (tmp_path / "text.pt", "Stage I field file: "),
+                     (tmp_path / "evil.pt", "Stage I field file: it needs code to load")]:
         with pytest.raises(FieldFileError, match=msg) as info:
             load_field(bad)
-        assert str(bad) in str(info.value)
+        assert str(bad) in str(info.value) and "\n" not in str(info.value)
+    assert not marker.exists()  # the crafted file never ran
 
 
 def test_sds_prompts_follow_the_camera(template, standin, tmp_path):
@@ -261,3 +271,22 @@ def test_local_geometry_parts_are_hands_unless_expressions_are_trained(tmp_path)
     assert parts("--stage", "all", "--preset", "smoke") == hands
     assert parts("--stage", "all", "--preset", "smoke", "--set", "stage2.expressions=true") == both
     assert parts("--stage", "all", "--set", "geometry.parts=[left_hand]") == ("left_hand",)
+
+
+def test_loop_settings_are_one_section_with_flat_keys_kept(tmp_path):
+    """Both stages hold the run loop's settings as one LoopConfig (``loop``); the documented flat keys
+    (--set log_every=..., stage2.checkpoint_every=...) and older flat config.yaml files still set it."""
+    from dwg.train.run import LoopConfig
+    from dwg.train.stage2 import build_stage2_config
+
+    flat = build_stage1_config("paper", overrides=parse_set(["log_every=3", "checkpoint_every=7"]))
+    nested = build_stage1_config("paper", overrides=parse_set(["loop.log_every=3", "loop.checkpoint_every=7"]))
+    assert flat.loop == nested.loop == LoopConfig(checkpoint_every=7, log_every=3)
+    old = tmp_path / "old.yaml"
+    old.write_text("prompt: x\nsnapshot_every: 11\nmax_consecutive_bad_steps: 4\n")
+    assert build_stage1_config("paper", old).loop == LoopConfig(snapshot_every=11, max_consecutive_bad_steps=4)
+    assert to_dict(flat)["loop"]["log_every"] == 3 and "log_every" not in to_dict(flat)
+    s2 = build_stage2_config("smoke", overrides={"checkpoint_every": 2})
+    assert isinstance(s2.loop, LoopConfig) and s2.loop.checkpoint_every == 2 and s2.loop.log_every == 1
+    with pytest.raises(ConfigError, match="log_every"):
+        build_stage1_config("paper", overrides={"log_every": 0})

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dwg.train.cameras import CameraSamplerConfig
+from dwg.train.run import LoopConfig
 from dwg.usd.errors import DwgError
 
 
@@ -125,10 +126,7 @@ class Stage1Config:
     # (first step, render resolution) pairs over the SDS steps: 64 -> 128 -> 256 over 10k, then 512.
     resolution_schedule: tuple[tuple[int, int], ...] = ((0, 64), (3333, 128), (6667, 256), (10000, 512))
     background: str = "random"  # random | white | black, behind the SDS renders
-    checkpoint_every: int = 1000
-    snapshot_every: int = 500
-    log_every: int = 10
-    max_consecutive_bad_steps: int = 20
+    loop: LoopConfig = field(default_factory=LoopConfig)  # checkpoints, snapshots, logs (flat keys work too)
     nerf: NeRFConfig = field(default_factory=NeRFConfig)
     march: MarchConfig = field(default_factory=MarchConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -149,10 +147,7 @@ class Stage1Config:
         return int(res)
 
     def validate(self) -> "Stage1Config":
-        if self.background not in ("random", "white", "black"):
-            raise ConfigError(f"background={self.background!r}: use random, white or black")
-        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise ConfigError(f"device={self.device!r}: use auto, cpu or cuda")
+        check_background_and_device(self)
         if not self.resolution_schedule or self.resolution_schedule[0][0] != 0:
             raise ConfigError("resolution_schedule: must start with a (0, resolution) pair")
         if self.march.max_steps < 1 or self.march.grid_resolution < 1:
@@ -170,11 +165,19 @@ class Stage1Config:
         return self
 
 
+def check_background_and_device(cfg) -> None:
+    """The ``background`` and ``device`` keys both stages share."""
+    if cfg.background not in ("random", "white", "black"):
+        raise ConfigError(f"background={cfg.background!r}: use random, white or black")
+    if cfg.device not in ("auto", "cpu", "cuda") and not cfg.device.startswith("cuda:"):
+        raise ConfigError(f"device={cfg.device!r}: use auto, cpu or cuda")
+
+
 # Keys whose values are bounded (inclusive): counts that are divided by or looped over must be
 # positive, sizes that are allocated are capped, learning rates are positive.
 RANGES: dict[str, tuple[float, float]] = {
-    "log_every": (1, 10**9), "checkpoint_every": (0, 10**9), "snapshot_every": (0, 10**9),
-    "sds_steps": (0, 10**8), "max_consecutive_bad_steps": (1, 10**9),
+    "loop.log_every": (1, 10**9), "loop.checkpoint_every": (0, 10**9), "loop.snapshot_every": (0, 10**9),
+    "sds_steps": (0, 10**8), "loop.max_consecutive_bad_steps": (1, 10**9),
     "nerf.num_levels": (1, 32), "nerf.features_per_level": (1, 8), "nerf.log2_table_size": (8, 24),
     "nerf.base_resolution": (1, 4096), "nerf.finest_per_bound": (1, 1e6), "nerf.bound": (1e-3, 1e3),
     "nerf.hidden_dim": (1, 4096), "nerf.num_hidden_layers": (0, 64),
@@ -189,8 +192,8 @@ RANGES: dict[str, tuple[float, float]] = {
 PRESETS: dict[str, dict] = {
     "paper": {},
     "smoke": {
-        "sds_steps": 20, "resolution_schedule": [[0, 32], [10, 48]], "checkpoint_every": 20,
-        "snapshot_every": 10, "log_every": 1,
+        "sds_steps": 20, "resolution_schedule": [[0, 32], [10, 48]], "loop.checkpoint_every": 20,
+        "loop.snapshot_every": 10, "loop.log_every": 1,
         "nerf.num_levels": 8, "nerf.log2_table_size": 14, "nerf.finest_per_bound": 128.0, "nerf.hidden_dim": 32,
         "march.grid_resolution": 32, "march.max_steps": 96, "march.warmup_steps": 20, "march.update_every": 8,
         "pretrain.steps": 30, "pretrain.resolution": 32,
@@ -232,8 +235,18 @@ def _hints(cls):
     return typing.get_type_hints(cls)
 
 
+def flat_aliases(cfg) -> dict:
+    """Top-level keys that stand for a nested section's: a config with a ``loop`` section (the run loop's
+    LoopConfig) also takes its fields flat (``log_every``, as documented and as older config.yaml files
+    hold them)."""
+    if not dataclasses.is_dataclass(cfg) or "loop" not in {f.name for f in dataclasses.fields(cfg)}:
+        return {}
+    return {f.name: f"loop.{f.name}" for f in dataclasses.fields(LoopConfig)}
+
+
 def apply_overrides(cfg, overrides: dict, source: str = "override"):
-    """Set dotted keys (or nested dicts) on a config dataclass in place; returns cfg."""
+    """Set dotted keys (or nested dicts) on a config dataclass in place; returns cfg. Keys of
+    ``flat_aliases(cfg)`` are read as the nested keys they stand for."""
     flat: dict = {}
 
     def flatten(prefix, d):
@@ -244,7 +257,9 @@ def apply_overrides(cfg, overrides: dict, source: str = "override"):
             else:
                 flat[key] = v
     flatten("", overrides)
+    aliases = flat_aliases(cfg)
     for key, value in flat.items():
+        key = aliases.get(key, key)
         obj = cfg
         parts = key.split(".")
         for p in parts[:-1]:

@@ -49,12 +49,14 @@ class TrainingDiverged(RuntimeError):
 
 @dataclass
 class LoopConfig:
-    """How often the loop writes (0 disables), and when it gives up on non-finite steps."""
+    """How often the loop writes (0 disables), and when it gives up on non-finite steps. Each stage's
+    config holds one as ``loop``; the flat keys (``--set log_every=1``, ``stage2.checkpoint_every=6``)
+    still set it (``dwg.train.config.apply_overrides`` maps them)."""
 
-    checkpoint_every: int = 1000
-    snapshot_every: int = 500
-    log_every: int = 10
-    max_consecutive_bad_steps: int = 20
+    checkpoint_every: int = 1000  # steps between checkpoints (checkpoints/last.pt, stage2_last.pt; 0: only at the end)
+    snapshot_every: int = 500  # steps between snapshots/*.png
+    log_every: int = 10  # steps between log records (log.jsonl, stage2_log.jsonl)
+    max_consecutive_bad_steps: int = 20  # non-finite steps in a row that stop the run
 
 
 def load_checkpoint(path, stage: str | None = None, device="cpu") -> dict:

@@ -7,14 +7,14 @@ resolution of ``resolution_schedule``. Every step draws one camera (dwg.train.ca
 Run directory:
     config.yaml               the resolved config
     checkpoints/last.pt       field, occupancy grid, optimiser, RNG states, counters; every
-                              checkpoint_every steps and at the end (atomic rename)
-    snapshots/step_XXXXXX.png render | opacity (| skeleton) at snapshot_every
+                              loop.checkpoint_every steps and at the end (atomic rename)
+    snapshots/step_XXXXXX.png render | opacity (| skeleton) at loop.snapshot_every
     log.jsonl                 one JSON object per logged step
     field.pt                  the final field + occupancy grid (dwg.train.nerf.load_field reads it)
 
 Resuming restores everything the next step depends on, so step k of a resumed run reproduces step k
 of an uninterrupted one. A step whose loss or gradients are not finite is skipped (no update) and
-counted; ``max_consecutive_bad_steps`` in a row stop the run with TrainingDiverged. The loop itself
+counted; ``loop.max_consecutive_bad_steps`` in a row stop the run with TrainingDiverged. The loop itself
 (checkpoints, logs, snapshots, resume) is ``dwg.train.run.RunLoop``; this module is Stage I's system.
 The template is the canonical one of ``dwg.train.canonical`` (A-pose, pelvis at the origin).
 """
@@ -101,10 +101,7 @@ class Stage1Trainer:
         self._sds = None
         self._culler = None
         self._geo = None
-        self.loop = RunLoop(self, self.out, to_dict(cfg),
-                            LoopConfig(cfg.checkpoint_every, cfg.snapshot_every, cfg.log_every,
-                                       cfg.max_consecutive_bad_steps),
-                            progress, save_config=lambda out: save_yaml(cfg, out / "config.yaml"))
+        self.loop = RunLoop(self, self.out, to_dict(cfg), cfg.loop, progress, save_config=lambda out: save_yaml(cfg, out / "config.yaml"))
 
     # ---- the loop's counters and entry points --------------------------------------------------
     step = property(lambda self: self.loop.step)

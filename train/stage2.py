@@ -24,9 +24,10 @@ from dwg.train.avatar.h3ga import H3GA
 from dwg.train.avatar.lbs import barycentric_weights, keep_strongest, smooth_weights
 from dwg.train.avatar.nrdeform import NRDeform, NRDeformConfig
 from dwg.train.cameras import CameraSamplerConfig, landmarks_from_body18, sample_camera, view_prompt
-from dwg.train.config import ConfigError, GuidanceConfig
+from dwg.train.config import ConfigError, GuidanceConfig, check_background_and_device
 from dwg.train.guidance.sds import build_sds, sds_background
 from dwg.train.poses import Curriculum, a_pose, body_pose_sampler, curriculum_pose
+from dwg.train.run import LoopConfig
 from dwg.usd import FREE_INFLUENCES
 
 
@@ -82,20 +83,16 @@ class Stage2Config:
     optim: Stage2Optim = field(default_factory=Stage2Optim)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     camera: CameraSamplerConfig = field(default_factory=CameraSamplerConfig)
-    checkpoint_every: int = 1000  # steps between checkpoints/stage2_last.pt (0: only at the end)
-    snapshot_every: int = 500  # steps between snapshots/stage2_step_XXXXXX.png (render | skeleton)
-    log_every: int = 10  # steps between stage2_log.jsonl records
-    max_consecutive_bad_steps: int = 20  # non-finite steps in a row that stop the run
+    # checkpoints/stage2_last.pt, snapshots/stage2_step_XXXXXX.png (render | skeleton), stage2_log.jsonl
+    # (flat keys work too: stage2.checkpoint_every=...)
+    loop: LoopConfig = field(default_factory=LoopConfig)
 
     @property
     def parts(self) -> tuple[str, ...]:
         return ("left_hand", "right_hand", "face") if self.expressions else ("left_hand", "right_hand")
 
     def validate(self) -> "Stage2Config":
-        if self.background not in ("random", "white", "black"):
-            raise ConfigError(f"background={self.background!r}: use random, white or black")
-        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise ConfigError(f"device={self.device!r}: use auto, cpu or cuda")
+        check_background_and_device(self)
         if self.steps < 0 or self.resolution < 1 or self.extraction.resolution < 2 or self.lbs.passes < 0:
             raise ConfigError("steps / resolution / extraction.resolution / lbs.passes: out of range")
         return self
@@ -108,7 +105,7 @@ PRESETS: dict[str, dict] = {
     "paper": {},
     # CPU in seconds: stand-in guidance, a coarse lattice, few smoothing passes, a small NRDeform.
     "smoke": {
-        "steps": 12, "resolution": 32, "checkpoint_every": 6, "snapshot_every": 6, "log_every": 1,
+        "steps": 12, "resolution": 32, "loop.checkpoint_every": 6, "loop.snapshot_every": 6, "loop.log_every": 1,
         "expressions": False, "curriculum.stage_steps": 4,
         "extraction.resolution": 24, "lbs.passes": 20, "lbs.k": 8,
         "nrdeform.num_levels": 4, "nrdeform.log2_table_size": 12, "nrdeform.finest_resolution": 64.0,
@@ -307,7 +304,7 @@ def train_stage2(cfg: Stage2Config, run_dir, resume: bool = False, body=None, gu
     from dwg.train.canonical import check_body
     from dwg.train.config import save_yaml, to_dict
     from dwg.train.nerf.io import load_field, read_field_file
-    from dwg.train.run import LoopConfig, RunLoop
+    from dwg.train.run import RunLoop
 
     run_dir = Path(run_dir)
     data = read_field_file(run_dir)
@@ -322,9 +319,7 @@ def train_stage2(cfg: Stage2Config, run_dir, resume: bool = False, body=None, gu
     field_module = load_field(data["path"]).train()
     system = Stage2System(cfg, field_module, body, guidance_models=guidance_models, standin_root=run_dir / "standin",
                           canonical=canonical, body_record=record, field_kwargs=data["kwargs"])
-    loop = RunLoop(system, run_dir, to_dict(cfg),
-                   LoopConfig(cfg.checkpoint_every, cfg.snapshot_every, cfg.log_every, cfg.max_consecutive_bad_steps),
-                   progress, save_config=lambda out: save_yaml(cfg, out / "stage2_config.yaml"), tag="stage2_")
+    loop = RunLoop(system, run_dir, to_dict(cfg), cfg.loop, progress, save_config=lambda out: save_yaml(cfg, out / "stage2_config.yaml"), tag="stage2_")
     summary = loop.run(resume, stop_at)
     summary["build"] = system.build_stats
     return summary

@@ -19,8 +19,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import torch
 
+from dwg.train.checkpoint import safe_torch_load
 from dwg.usd import DwgError
 
 FORMAT = "dwg.stage2.avatar"
@@ -54,11 +54,8 @@ def read_avatar_file(run) -> dict:
     if not p.is_file():
         raise AvatarFileError.at(p, "avatar", "no Stage II avatar here",
                                  f"train it first (dwg-train --out {Path(run)} --stage 2)")
-    try:
-        data = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 (any unpickling failure: corrupt or foreign)
-        raise AvatarFileError.at(p, "avatar", f"not a Stage II avatar file ({type(exc).__name__})",
-                                 "pass the run directory dwg-train --stage 2 wrote") from None
+    data = safe_torch_load(p, field="avatar", fix="pass the run directory dwg-train --stage 2 wrote",
+                           error=AvatarFileError)
     if not isinstance(data, dict) or data.get("format") != FORMAT or data.get("version") != VERSION:
         raise AvatarFileError.at(p, "avatar", f"not a version-{VERSION} Stage II avatar file",
                                  "re-run Stage II with this dwg")

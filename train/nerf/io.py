@@ -19,6 +19,7 @@ from pathlib import Path
 
 import torch
 
+from dwg.train.checkpoint import safe_torch_load
 from dwg.usd import DwgError, atomic_output
 
 from .encoding import TcnnHashGridEncoding
@@ -67,11 +68,8 @@ def _resolve(path) -> Path:
 def read_field_file(path) -> dict:
     """The validated payload of a field file (see the module docstring); raises FieldFileError."""
     p = _resolve(path)
-    try:
-        data = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 (any unpickling failure means "not our file")
-        raise FieldFileError(f"{p}: not a Stage I field file ({type(exc).__name__}); "
-                             f"pass the field.pt a dwg-train run wrote") from exc
+    data = safe_torch_load(p, field="Stage I field file", fix="pass the field.pt a dwg-train run wrote",
+                           error=FieldFileError)
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise FieldFileError(f"{p}: not a Stage I field file (format is "
                              f"{data.get('format') if isinstance(data, dict) else type(data).__name__!r}, "
