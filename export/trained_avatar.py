@@ -7,7 +7,8 @@
 - Mesh-bound Gaussians: on the part meshes' canonical vertices (the hands with the learnt hand betas),
   at their learnt barycentrics, flat, with their learnt in-plane scales; the part meshes keep their
   exact LBS weights and the body model's expression, shape and pose-corrective blend shapes turned
-  into canonical space (``dwg.train.avatar.h3ga.canonical_directions``); their points are the
+  into canonical space (``dwg.train.avatar.h3ga.canonical_directions``; the shape ones also make up
+  for how the graph moves turned bind frames, ``canonical_shapedirs``); their points are the
   canonical vertices less the canonical pose's own correctives, so the skinning graph, which adds
   posedirs @ f(pose), poses them as H3GA does (``H3GA.part_correctives``). The whole canonical body
   mesh rides along as the ``Body`` part (same treatment), and each free Gaussian is bound to its
@@ -32,6 +33,22 @@ from dwg.train.avatar.nearest import nearest_triangles
 from dwg.usd import BODY_PART, FREE_INFLUENCES, AvatarAsset, BoundGaussians, FreeGaussians, Skeleton
 
 from .template_avatar import PART_PRIMS, _expression_names, part_mesh, rgb_to_sh0, top_k
+
+
+def canonical_shapedirs(body, bind_inverse: torch.Tensor) -> np.ndarray:
+    """The body's shape blend shapes (V, 3, S) as canonical-space offsets for the skinning graph.
+
+    The graph reshapes the skeleton by moving each bind translation by its zero-pose joint shift dJ_j
+    (``posing.shaped_skeleton``), which in a turned bind frame B_j = [R_j | t_j] shifts a vertex's
+    joint-local coordinates by R_j^T dJ_j instead of dJ_j. A vertex offset o_v = M_v S_v + sum_j w_vj
+    (I - R_j) dJ_j per unit (M_v = ``canonical_directions``) makes that up, so a reshaped canonical
+    vertex lands where the body model's own forward puts it (exactly where a vertex's joints share one
+    bind rotation, which is the case on the hands); on a zero-pose canonical space (R = I) it is S_v."""
+    W = body.lbs_weights.double()
+    R = bind_inverse[:, :3, :3].double().transpose(1, 2)
+    dJ = torch.einsum("jv,vcs->jcs", body.J_regressor.double(), body.shapedirs.double())  # (J, 3, S)
+    lag = torch.einsum("vj,jrc,jcs->vrs", W, torch.eye(3, dtype=torch.float64) - R, dJ)
+    return (canonical_directions(W, bind_inverse, body.shapedirs) + lag).numpy()
 
 
 @torch.no_grad()
@@ -66,7 +83,7 @@ def trained_avatar(model, prompt: str = "", half_field: bool = False, graphs: di
     faces = body.faces.numpy().astype(np.int64)
     Wb = body.lbs_weights.double().numpy()
     to_canonical = lambda dirs: canonical_directions(body.lbs_weights, model.bind_inverse, dirs).numpy()  # noqa: E731
-    exprdirs, shapedirs = to_canonical(body.exprdirs), to_canonical(body.shapedirs)  # (V, 3, E), (V, 3, S)
+    exprdirs, shapedirs = to_canonical(body.exprdirs), canonical_shapedirs(body, model.bind_inverse)  # (V, 3, E|S)
     posedirs = to_canonical(body.posedirs)  # (V, 3, 9 (J - 1))
     canonical_correctives = np.einsum("vrc,c->vr", posedirs, model.canonical_feature[0].double().numpy())
     surface = verts.copy()  # the canonical surface, with the hands' learnt betas

@@ -212,7 +212,18 @@ def test_bad_runs_fail_with_one_line(smoke_run, tmp_path, capsys):
     assert not marker.exists()
 
 
-def test_pose_correctives_parity(smoke_run, tmp_path):
+@pytest.fixture(scope="module")
+def exported(smoke_run):
+    """(the smoke run's H3GA on the free body, its AvatarAsset with graphs), exported once."""
+    from dwg.export.trained_avatar import trained_avatar
+    from dwg.train.avatar.io import load_avatar
+    from dwg.train.body import load_body_model
+
+    model, _ = load_avatar(smoke_run, load_body_model())
+    return model, trained_avatar(model)
+
+
+def test_pose_correctives_parity(smoke_run, exported, tmp_path):
     """On a body with pose correctives (the free body with random small posedirs standing in for SMPL-X's)
     the trained H3GA moves its mesh-bound Gaussians by them, and the exported asset (posedirs in canonical
     space) poses the same Gaussians: positions within 1e-4 m, renders >= 50 dB in 5 poses."""
@@ -222,14 +233,14 @@ def test_pose_correctives_parity(smoke_run, tmp_path):
     from dwg.train.body import load_body_model
     from dwg.usd import write_avatar
 
-    plain, _ = load_avatar(smoke_run, load_body_model())
+    plain, asset = exported
     body = load_body_model()
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
         body.posedirs.copy_(0.003 * torch.randn(body.posedirs.shape, generator=g))
     model, _ = load_avatar(smoke_run, body)
     path = tmp_path / "posedirs.usdz"
-    write_avatar(trained_avatar(model), path)
+    write_avatar(trained_avatar(model, graphs=asset.graphs), path)  # the same trained networks
     avatar = Avatar.load(path)
     N = model.num_free
     moved = 0.0
@@ -242,3 +253,59 @@ def test_pose_correctives_parity(smoke_run, tmp_path):
         moved = max(moved, float(np.abs(want - before).max()))
     assert moved > 5e-3  # the correctives do move the bound Gaussians
     check_renders(model, path)
+
+
+def test_betas_reshape_a_trained_avatar(exported, tmp_path):
+    """Shape editing of a trained avatar in the runtime: new betas move the bound Gaussians with the
+    posed part mesh (they stay at their barycentrics on it) and the free ones with their binding points
+    on the Body mesh; the runtime's reshaped Body mesh is the body model's own forward with those betas
+    (torch): exact on the torso and head, within 1 cm (99%) elsewhere for a 27 cm reshape."""
+    from dwg.runtime import Avatar
+    from dwg.runtime.smplx_tables import SMPLX_JOINT_NAMES
+    from dwg.usd import write_avatar
+
+    model, asset = exported
+    body = model.body
+    path = tmp_path / "shape.usdz"
+    write_avatar(asset, path)
+    avatar = Avatar.load(path)
+    N = model.num_free
+    betas = np.zeros(body.num_betas, np.float32)
+    betas[:4] = [1.0, -1.0, 0.8, -0.6]
+    p = _poses()[2]
+    a, b = avatar.pose(p), avatar.pose(p, betas=betas)
+    faces = body.faces.numpy()
+    tri_ids = model.part_vertex_ids.numpy()[model.bound.triangles.numpy()[model.bound.triangle_index.numpy()]]
+    bary = asset.bound.barycentrics.astype(np.float64)
+    for posed in (a, b):
+        on_mesh = np.einsum("mk,mkc->mc", bary, posed.body_vertices[0][tri_ids])
+        assert float(np.abs(posed.means[0][N:] - on_mesh).max()) < 1e-4
+    assert float(np.abs(b.means[0][N:] - a.means[0][N:]).max()) > 5e-3  # the betas did move them
+
+    fb = asset.free.body_barycentrics
+    corners = faces[asset.free.body_triangles]
+    binding = lambda posed: np.einsum("nk,nkc->nc", fb, posed.body_vertices[0][corners])  # noqa: E731
+    d_bind = binding(b) - binding(a)
+    d_free = b.means[0][:N] - a.means[0][:N]
+    scale = np.linalg.norm(d_bind, axis=1)
+    assert np.median(scale) > 5e-3
+    rel = np.linalg.norm(d_free - d_bind, axis=1) / np.maximum(scale, 1e-6)
+    assert np.median(rel) < 0.1  # measured 0.035 (the free weights are smoothed, the Gaussians off the skin)
+
+    with torch.no_grad():
+        q = {k: torch.as_tensor(v) for k, v in p.items()}
+        want = body(betas=torch.as_tensor(betas)[None], **q).vertices[0].numpy()
+    W = body.lbs_weights.numpy()
+    torso = [SMPLX_JOINT_NAMES.index(n) for n in ("pelvis", "spine1", "spine2", "spine3", "neck", "head", "jaw",
+                                                 "left_eye", "right_eye")]
+    core = W[:, torso].sum(1) > 0.999
+    err = np.abs(b.body_vertices[0] - want).max(1)
+    hands = np.zeros(len(W), bool)
+    hands[np.concatenate([body.parts.vertex_ids[n] for n in ("left_hand", "right_hand")])] = True
+    moved = np.abs(want - np.asarray(a.body_vertices[0])).max(1)
+    assert moved.max() > 0.1 and core.sum() > 1000
+    assert err[core].max() < 5e-4  # measured 8e-5
+    # Off the torso, exact where a vertex's joints share a bind rotation; blend zones of turned and
+    # unturned joints (collar/shoulder) are off by up to ~1 cm for a 27 cm reshape (the hands carry
+    # the learnt hand betas, which the plain body model does not).
+    assert np.quantile(err[~hands], 0.99) < 1e-2 and err[~hands].max() < 3e-2
