@@ -1,14 +1,16 @@
 """The fast path of ``dwg.runtime.splat.splat``: numba projection, one depth sort, numba tile
 binning and per-tile compositing. The only module of the package that imports numba.
 
-A parallel numba per-Gaussian projection (the same float64 formulas as the reference, written as
-scalars; it also counts NaN and inf inputs), one depth sort per frame (numpy's SIMD sort of packed
-depth|index keys, equal to the stable argsort), numba tile binning (parallel over slices of the
-depth order) and per-tile compositing (each thread takes the next tile, heaviest first, from an
-atomic counter, since tile costs differ by orders of magnitude; it reads the splats' rows regrouped
+A numba per-Gaussian projection (the same float64 formulas as the reference, written as scalars;
+it also counts NaN and inf inputs), one depth sort per frame (numpy's SIMD sort of packed
+depth|index keys, equal to the stable argsort), numba tile binning (over slices of the depth
+order) and per-tile compositing (each thread takes the next tile, heaviest first, from an atomic
+counter, since tile costs differ by orders of magnitude; it reads the splats' rows regrouped
 by screen tile, not in input order, so they stay in cache; a pixel leaves its row's live bitmask
 when its transmittance is spent, so later splats skip it; JIT cached on disk, so only the first run
-on a machine pays the compile). The fast path bins a splat only into the getRect tiles that hold a
+on a machine pays the compile). The kernels are plain ``nogil`` functions over one slice of the
+work, run at once on Python threads (``_on_threads``), not numba ``parallel=True`` loops: those
+compile several times slower, for the same speed. The fast path bins a splat only into the getRect tiles that hold a
 pixel centre of its alpha >= 1/255 box: the tiles it drops are ones where every pixel would skip
 the splat, so the image is the getRect image bit for bit, with fewer (tile, splat) pairs. In a
 tile, a pixel whose quadratic form already puts alpha under 1/255 skips the exp, and a splat that
@@ -16,6 +18,8 @@ misses the rows and columns still compositing costs one test.
 """
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numba
@@ -87,9 +91,9 @@ class Prepared:
     height: int
 
 
-@numba.njit(parallel=True, cache=True)
-def _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, height,
-                    params, rects, radii, depth, drawn):
+@numba.njit(nogil=True, cache=True)
+def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, viewmat, K, width, height,
+                   params, rects, radii, depth, drawn):
     """Per-Gaussian EWA projection, the scalar twin of ``project_gaussians`` (float64 maths).
 
     The inputs may be float32 or float64 (each value is read into float64, exactly as a cast of
@@ -103,7 +107,8 @@ def _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, hei
     limy = FOV_CLAMP * height / (2 * fy)
     V = viewmat
     bad = 0
-    for g in numba.prange(means.shape[0]):
+    n = means.shape[0]
+    for g in range(n * th // n_threads, n * (th + 1) // n_threads):
         radii[g] = 0
         drawn[g] = False
         mx, my, mz = np.float64(means[g, 0]), np.float64(means[g, 1]), np.float64(means[g, 2])
@@ -202,7 +207,7 @@ def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, h
                    background=None, sh_degree=None) -> Prepared:
     """Stage 1 of ``splat``: check, project (numba, per Gaussian) and depth-sort once per frame."""
     args = (means, quats, scales, opacities, colors, viewmat, K, width, height, background, sh_degree)
-    # Shapes here; the values of the per-Gaussian arrays are checked by the parallel kernel.
+    # Shapes here; the values of the per-Gaussian arrays are checked by the projection kernel.
     (means, quats, scales, opacities, colors, viewmat, K, width, height, background,
      sh_degree) = check_inputs(*args, lazy=True)
     if colors.ndim == 3:
@@ -219,8 +224,9 @@ def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, h
     radii = np.empty(n, np.int32)
     depth = np.empty(n, np.float64)
     drawn = np.empty(n, np.bool_)
-    if _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, height,
-                       params, rects, radii, depth, drawn):
+    bad = _on_threads(_project_slice, _threads(), _c(means), _c(quats), _c(scales), _c(opacities), _c(rgb),
+                      viewmat, K, width, height, params, rects, radii, depth, drawn)
+    if sum(bad):
         check_inputs(*args)  # raises, naming the array that holds the NaN or inf
     # drawn leaves out splats whose peak alpha (their opacity) is under 1/255: skipped everywhere.
     order = _depth_order_fast(depth, drawn)
@@ -280,51 +286,59 @@ def _keys_to_order(keys, m, depths, shift):
     return order
 
 
-@numba.njit(parallel=True, cache=True)
-def _bin_tiles(rects, order, grid_x, n_tiles, n_threads):
-    """Per-tile lists of splat rows, concatenated; each list keeps the ``order`` (depth) order.
-
-    Each thread counts, then fills, the pairs of one contiguous slice of ``order``; a slice's
-    entries go after those of the slices before it in every tile, so the lists are the serial
-    ones whatever the thread count.
-    """
+@numba.njit(nogil=True, cache=True)
+def _bin_count(th, n_threads, rects, order, r, counts, grid_x):
+    """Slice ``th`` of the depth order: gather its tile ranges into r (so the fill pass reads
+    them in sequence) and count its (tile, splat) pairs per tile into counts (T,)."""
     n = order.size
-    # Tile ranges gathered once in depth order, so both passes below read them in sequence.
-    r = np.empty((n, 4), np.int32)
-    for q in numba.prange(n):
+    for q in range(n * th // n_threads, n * (th + 1) // n_threads):
         k = order[q]
         r[q, 0], r[q, 1], r[q, 2], r[q, 3] = rects[0, k], rects[1, k], rects[2, k], rects[3, k]
-    counts = np.zeros((n_threads, n_tiles), np.int64)
-    for th in numba.prange(n_threads):
-        for q in range(n * th // n_threads, n * (th + 1) // n_threads):
-            for ty in range(r[q, 2], r[q, 3]):
-                for tx in range(r[q, 0], r[q, 1]):
-                    counts[th, ty * grid_x + tx] += 1
-    offsets = np.zeros(n_tiles + 1, np.int64)
-    cursor = np.empty((n_threads, n_tiles), np.int64)
-    for t in range(n_tiles):
-        c = offsets[t]
-        for th in range(n_threads):
-            cursor[th, t] = c
-            c += counts[th, t]
-        offsets[t + 1] = c
-    ids = np.empty(offsets[n_tiles], np.int32)
-    for th in numba.prange(n_threads):
-        for q in range(n * th // n_threads, n * (th + 1) // n_threads):
-            k = order[q]
-            for ty in range(r[q, 2], r[q, 3]):
-                for tx in range(r[q, 0], r[q, 1]):
-                    t = ty * grid_x + tx
-                    ids[cursor[th, t]] = k
-                    cursor[th, t] += 1
-    return offsets, ids
+        for ty in range(r[q, 2], r[q, 3]):
+            for tx in range(r[q, 0], r[q, 1]):
+                counts[ty * grid_x + tx] += 1
+
+
+@numba.njit(nogil=True, cache=True)
+def _bin_fill(th, n_threads, r, order, cursor, ids, grid_x):
+    """Slice ``th`` of the depth order: write its splats into the tile lists from cursor (T,) on."""
+    n = order.size
+    for q in range(n * th // n_threads, n * (th + 1) // n_threads):
+        k = order[q]
+        for ty in range(r[q, 2], r[q, 3]):
+            for tx in range(r[q, 0], r[q, 1]):
+                t = ty * grid_x + tx
+                ids[cursor[t]] = k
+                cursor[t] += 1
+
+
+def _slice_cursors(counts):
+    """counts (threads, T) -> (offsets (T+1,), cursor (threads, T)): where each slice's entries of
+    each tile start, the slices of a tile one after another in slice (depth) order."""
+    ends = np.cumsum(counts.sum(0))
+    offsets = np.zeros(counts.shape[1] + 1, np.int64)
+    offsets[1:] = ends
+    cursor = offsets[:-1] + np.cumsum(counts, axis=0) - counts
+    return offsets, np.ascontiguousarray(cursor)
 
 
 def bin_splats(prep: Prepared):
-    """Stage 2 of ``splat``: (offsets (T+1,), ids (P,)) tile lists in front-to-back order."""
+    """Stage 2 of ``splat``: (offsets (T+1,), ids (P,)) tile lists in front-to-back order.
+
+    Each thread counts, then fills, the pairs of one contiguous slice of the depth order; a
+    slice's entries go after those of the slices before it in every tile, so the lists are the
+    serial ones whatever the thread count.
+    """
     gx = (prep.width + TILE - 1) // TILE
     gy = (prep.height + TILE - 1) // TILE
-    return _bin_tiles(prep.rects, prep.order, gx, gx * gy, numba.get_num_threads())
+    n_threads = _threads()
+    r = np.empty((prep.order.size, 4), np.int32)
+    counts = np.zeros((n_threads, gx * gy), np.int64)
+    _on_threads(_bin_count, n_threads, prep.rects, prep.order, r, counts, gx, per_thread=(counts,))
+    offsets, cursor = _slice_cursors(counts)
+    ids = np.empty(offsets[-1], np.int32)
+    _on_threads(_bin_fill, n_threads, r, prep.order, cursor, ids, gx, per_thread=(cursor,))
+    return offsets, ids
 
 
 @intrinsic
@@ -358,7 +372,7 @@ def _exp_neg(x):
 
 @numba.njit(cache=True)
 def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, image, depth):
-    """Composite one 16x16 tile front to back (a plain function: the parallel loop only calls it).
+    """Composite one 16x16 tile front to back.
 
     A splat is evaluated a tile row at a time: the 16 pixels of a row are one branch-free loop
     that LLVM turns into SIMD (16 float32 lanes), pixels outside the splat's box, finished or off
@@ -514,55 +528,68 @@ def _composite_row(buf, base, xs, u, dy, qa, qb, qc, op, low, cr, cg, cb_, cz, x
     return stops
 
 
-@numba.njit(parallel=True, cache=True)
-def _composite_tiles(offsets, ids, params, tiles, grid_x, width, height, background, image, depth,
-                     counter, n_threads):
-    # One loop body per thread, each taking the next tile from a shared atomic counter: numba's
-    # prange splits its range statically into one block per thread, and tile costs differ by
-    # orders of magnitude (background vs torso), so a static split leaves one core idle.
-    for _ in numba.prange(n_threads):
-        while True:
-            q = _fetch_add(counter, 0, 1)
-            if q >= tiles.size:
-                break
-            _composite_tile(tiles[q], offsets, ids, params, grid_x, width, height, background,
-                            image, depth)
+@numba.njit(nogil=True, cache=True)
+def _composite_worker(th, n_threads, offsets, ids, params, tiles, grid_x, width, height, background,
+                      image, depth, counter):
+    # Every thread takes the next tile from a shared atomic counter: tile costs differ by orders
+    # of magnitude (background vs torso), so a static split would leave one core idle.
+    while True:
+        q = _fetch_add(counter, 0, 1)
+        if q >= tiles.size:
+            break
+        _composite_tile(tiles[q], offsets, ids, params, grid_x, width, height, background, image, depth)
 
 
-@numba.njit(parallel=True, cache=True)
-def _tile_coherent(rects, order, params, ids, grid_x, n_tiles, n_threads):
+@numba.njit(nogil=True, cache=True)
+def _coherent_count(th, n_threads, rects, order, counts, grid_x):
+    """Slice ``th`` of the depth order: splats per corner tile into counts (T,)."""
+    m = order.size
+    n_tiles = counts.size
+    for q in range(m * th // n_threads, m * (th + 1) // n_threads):
+        k = order[q]
+        # A rect can be empty past the screen's edge (no list holds it): any slot will do.
+        counts[min(n_tiles - 1, rects[2, k] * grid_x + rects[0, k])] += 1
+
+
+@numba.njit(nogil=True, cache=True)
+def _coherent_fill(th, n_threads, rects, order, params, cursor, grid_x, params2, slot):
+    """Slice ``th`` of the depth order: copy its rows to their regrouped places, slot[k] = place."""
+    m = order.size
+    n_tiles = cursor.size
+    for q in range(m * th // n_threads, m * (th + 1) // n_threads):
+        k = order[q]
+        t = min(n_tiles - 1, rects[2, k] * grid_x + rects[0, k])
+        j = cursor[t]
+        cursor[t] = j + 1
+        slot[k] = j
+        for f in range(params.shape[1]):
+            params2[j, f] = params[k, f]
+
+
+@numba.njit(nogil=True, cache=True)
+def _remap_slice(th, n_threads, ids, slot, ids2):
+    n = ids.size
+    for s in range(n * th // n_threads, n * (th + 1) // n_threads):
+        ids2[s] = slot[ids[s]]
+
+
+def _tile_coherent(prep: Prepared, ids, grid_x, n_tiles, n_threads):
     """(params2, ids2): the drawn rows regrouped by the tile of their rect's corner, ids remapped.
 
     The tile lists visit splats spread over the whole input order, so the compositor's reads of
     their rows would miss the cache; regrouped, one tile's splats sit in a few compact blocks.
     Only storage moves: each list keeps its splats and their depth order, so the image is the same.
+    A counting sort by corner tile, stable in depth order, per thread slice as in ``bin_splats``.
     """
-    m = order.size
-    slot = np.empty(params.shape[0], np.int32)
-    # A counting sort by corner tile, stable in depth order, per thread slice as in _bin_tiles.
     counts = np.zeros((n_threads, n_tiles), np.int64)
-    for th in numba.prange(n_threads):
-        for q in range(m * th // n_threads, m * (th + 1) // n_threads):
-            k = order[q]
-            # A rect can be empty past the screen's edge (no list holds it): any slot will do.
-            counts[th, min(n_tiles - 1, rects[2, k] * grid_x + rects[0, k])] += 1
-    c = 0
-    for t in range(n_tiles):
-        for th in range(n_threads):
-            c, counts[th, t] = c + counts[th, t], c
-    params2 = np.empty((m, params.shape[1]), params.dtype)
-    for th in numba.prange(n_threads):
-        for q in range(m * th // n_threads, m * (th + 1) // n_threads):
-            k = order[q]
-            t = min(n_tiles - 1, rects[2, k] * grid_x + rects[0, k])
-            j = counts[th, t]
-            counts[th, t] = j + 1
-            slot[k] = j
-            for f in range(params.shape[1]):
-                params2[j, f] = params[k, f]
+    _on_threads(_coherent_count, n_threads, prep.rects, prep.order, counts, grid_x, per_thread=(counts,))
+    _, cursor = _slice_cursors(counts)
+    params2 = np.empty((prep.order.size, _NPARAM), np.float32)
+    slot = np.empty(prep.params.shape[0], np.int32)
+    _on_threads(_coherent_fill, n_threads, prep.rects, prep.order, prep.params, cursor, grid_x, params2, slot,
+                per_thread=(cursor,))
     ids2 = np.empty(ids.size, np.int32)
-    for s in numba.prange(ids.size):
-        ids2[s] = slot[ids[s]]
+    _on_threads(_remap_slice, n_threads, ids, slot, ids2)
     return params2, ids2
 
 
@@ -574,8 +601,60 @@ def composite_splats(prep: Prepared, offsets, ids):
     # Heaviest tiles first (empty ones last: they only write the background), so the tile a
     # thread takes last is short and both cores finish together.
     tiles = np.argsort(-np.diff(offsets), kind="stable")
-    params, ids = _tile_coherent(prep.rects, prep.order, prep.params, ids, gx, offsets.size - 1,
-                                 numba.get_num_threads())
-    _composite_tiles(offsets, ids, params, tiles, gx, prep.width, prep.height,
-                     prep.background, image, depth, np.zeros(1, np.int64), numba.get_num_threads())
+    n_threads = _threads()
+    params, ids = _tile_coherent(prep, _c(ids, np.int32), gx, offsets.size - 1, n_threads)
+    _on_threads(_composite_worker, n_threads, _c(offsets, np.int64), ids, params, tiles, gx, prep.width,
+                prep.height, prep.background, image, depth, np.zeros(1, np.int64))
     return image, depth
+
+
+# --------------------------------------------------------------------------- threads
+
+_pool: ThreadPoolExecutor | None = None
+_pool_size = 0
+_pool_lock = threading.Lock()
+
+
+def _threads() -> int:
+    """Threads a stage runs on: numba's setting (NUMBA_NUM_THREADS, numba.set_num_threads)."""
+    return max(1, int(numba.get_num_threads()))
+
+
+def _c(a, dtype=None):
+    """``a`` C-contiguous (and of ``dtype``): one compiled signature per kernel, not one per layout."""
+    return np.ascontiguousarray(a, dtype)
+
+
+def _on_threads(kernel, n_threads, *args, per_thread=()):
+    """[kernel(th, n_threads, *args) for th in range(n_threads)], run at once: slice 0 on this
+    thread, the others on a pool of worker threads (the kernels are nogil). Arguments listed in
+    ``per_thread`` are (threads, ...) arrays: slice th gets row th.
+
+    Plain njit kernels over a slice, driven from Python threads, rather than numba's parallel=True:
+    a parfor kernel compiles several times slower (seconds each on a fresh install), for the same
+    speed once compiled.
+    """
+    def call(th):
+        a = tuple(x[th] if any(x is p for p in per_thread) else x for x in args)
+        return kernel(th, n_threads, *a)
+
+    if n_threads == 1:
+        return [call(0)]
+    pool = _worker_pool(n_threads - 1)
+    futures = [pool.submit(call, th) for th in range(1, n_threads)]
+    try:
+        first = call(0)
+    finally:
+        rest = [f.result() for f in futures]  # the workers write into our arrays: wait for them
+    return [first] + rest
+
+
+def _worker_pool(size: int) -> ThreadPoolExecutor:
+    global _pool, _pool_size
+    with _pool_lock:
+        if _pool is None or _pool_size < size:
+            if _pool is not None:
+                _pool.shutdown(wait=False)
+            _pool = ThreadPoolExecutor(max_workers=size, thread_name_prefix="dwg-splat")
+            _pool_size = size
+        return _pool
