@@ -7,14 +7,15 @@ depth|index keys, equal to the stable argsort), numba tile binning (over slices 
 order) and per-tile compositing (each thread takes the next tile, heaviest first, from an atomic
 counter, since tile costs differ by orders of magnitude; it reads the splats' rows regrouped
 by screen tile, not in input order, so they stay in cache; a pixel leaves its row's live bitmask
-when its transmittance is spent, so later splats skip it; JIT cached on disk, so only the first run
-on a machine pays the compile). The kernels are plain ``nogil`` functions over one slice of the
-work, run at once on Python threads (``_on_threads``), not numba ``parallel=True`` loops: those
-compile several times slower, for the same speed. The fast path bins a splat only into the getRect tiles that hold a
-pixel centre of its alpha >= 1/255 box: the tiles it drops are ones where every pixel would skip
-the splat, so the image is the getRect image bit for bit, with fewer (tile, splat) pairs. In a
-tile, a pixel whose quadratic form already puts alpha under 1/255 skips the exp, and a splat that
-misses the rows and columns still compositing costs one test.
+when its transmittance is spent, so later splats skip it; JIT cached on disk, so only the first
+run on a machine pays the compile). The kernels are plain ``nogil`` functions over one slice of
+the work, run at once on Python threads (``_on_threads``), not numba ``parallel=True`` loops:
+those compile several times slower, for the same speed. The fast path bins a splat only into the
+getRect tiles that hold a pixel centre of its alpha >= 1/255 box: the tiles it drops are ones
+where every pixel would skip the splat, so the image is the getRect image bit for bit, with fewer
+(tile, splat) pairs. In a tile, a splat is evaluated one tile row (16 pixels) at a time as one
+LLVM vector (``_row_pass``, written as LLVM IR), on the rows of its box that still hold a live
+pixel; a splat that misses the rows and columns still compositing costs one test.
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from llvmlite import ir
 from numba.core import cgutils, types
 from numba.cpython.unsafe.numbers import trailing_zeros
 from numba.extending import intrinsic
@@ -48,27 +50,19 @@ def _fetch_add(typingctx, counter, index, value):
 
     return types.int64(counter, types.intp, types.int64), codegen
 
-_F0 = np.float32(0.0)
 _F0_5 = np.float32(0.5)
 _F1 = np.float32(1.0)
 _FM0_5 = np.float32(-0.5)
-_ALPHA_MAX = np.float32(ALPHA_MAX)
 _ALPHA_MIN = np.float32(ALPHA_MIN)
-_T_MIN = np.float32(T_MIN)
-# Cephes' expf: exp(x) = 2^n exp(x - n ln 2), ln 2 split in two for an exact product, and a degree-7
-# polynomial on [-ln2/2, ln2/2]; below _EXP_LO the result would be a denormal (and alpha < 1/255).
-_EXP_LO = np.float32(-87.0)
-_LOG2E = np.float32(1.44269504088896341)
-_LN2_HI = np.float32(0.693359375)
-_LN2_LO = np.float32(-2.12194440e-4)
-_EXP_P0, _EXP_P1, _EXP_P2, _EXP_P3, _EXP_P4, _EXP_P5 = (np.float32(c) for c in (
-    1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1))
+# Cephes' expf (see _vector_math's exp_neg).
+_EXP_LO = -30.0
+_LOG2E = 1.44269504088896341
+_LN2_HI, _LN2_LO = 0.693359375, -2.12194440e-4
+_EXP_POLY = (1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1,
+             5.0000001201e-1)
 # Columns of the per-splat parameter rows handed to the compositor (front-to-back order).
 _U, _V, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _EX, _EY, _RE = range(13)
 _NPARAM = 13
-# Boxes narrower than this many columns in a tile are composited pixel by pixel, wider ones a
-# 16-lane row at a time (measured: the sample's mesh-bound splats are 1-3 px wide).
-_NARROW = 4
 
 
 @dataclass
@@ -341,78 +335,144 @@ def bin_splats(prep: Prepared):
     return offsets, ids
 
 
+# The pixel state of a tile: planes of TILE * TILE float32 (row-major), T first.
+_T_PLANE, _R_PLANE, _G_PLANE, _B_PLANE, _Z_PLANE = range(5)
+_PLANE = TILE * TILE
+
+
+def _vector_math(builder, module):
+    """Helpers emitting <TILE x float> LLVM IR (a tile row is one vector: one AVX-512 register,
+    or two AVX2 ones, as LLVM legalises it for the CPU)."""
+    f32 = ir.FloatType()
+    vec = ir.VectorType(f32, TILE)
+
+    def const(x):
+        return ir.Constant(vec, [ir.Constant(f32, float(np.float32(x)))] * TILE)
+
+    def splat_(x):
+        v = builder.insert_element(ir.Constant(vec, ir.Undefined), x, ir.Constant(ir.IntType(32), 0))
+        return builder.shuffle_vector(v, ir.Constant(vec, ir.Undefined),
+                                      ir.Constant(ir.VectorType(ir.IntType(32), TILE), [0] * TILE))
+
+    name = f"v{TILE}f32"
+    fma_fn = cgutils.get_or_insert_function(module, ir.FunctionType(vec, [vec] * 3), f"llvm.fma.{name}")
+    floor_fn = cgutils.get_or_insert_function(module, ir.FunctionType(vec, [vec]), f"llvm.floor.{name}")
+
+    def fma(a, b, c):
+        return builder.call(fma_fn, [a, b, c])
+
+    def vmin(a, b):
+        return builder.select(builder.fcmp_ordered("<", a, b), a, b)
+
+    def vmax(a, b):
+        return builder.select(builder.fcmp_ordered(">", a, b), a, b)
+
+    def exp_neg(x):
+        """Cephes' expf (within 2 ulp of libm) for x <= 0, lane-wise and branch-free (numba has no
+        vector exp without Intel's SVML): exp(x) = 2^n exp(x - n ln 2), ln 2 split in two for an
+        exact product, a degree-7 polynomial on [-ln2/2, ln2/2]; 2^n built in the exponent bits.
+        Below _EXP_LO the result would be a denormal (and alpha < 1/255)."""
+        x = vmax(x, const(_EXP_LO))
+        n = builder.call(floor_fn, [fma(x, const(_LOG2E), const(0.5))])
+        neg_n = builder.fneg(n)
+        x = fma(neg_n, const(_LN2_HI), x)
+        x = fma(neg_n, const(_LN2_LO), x)
+        z = builder.fmul(x, x)
+        y = const(_EXP_POLY[0])
+        for c in _EXP_POLY[1:]:
+            y = fma(y, x, const(c))
+        y = builder.fadd(fma(y, z, x), const(1.0))
+        i32v = ir.VectorType(ir.IntType(32), TILE)
+        e = builder.add(builder.fptosi(n, i32v), ir.Constant(i32v, [127] * TILE))
+        pow2 = builder.bitcast(builder.shl(e, ir.Constant(i32v, [23] * TILE)), vec)
+        return builder.fmul(y, pow2)
+
+    return vec, const, splat_, fma, vmin, exp_neg
+
+
 @intrinsic
-def _pow2(typingctx, n):
-    """2^n as float32 for a float32 ``n`` holding a whole number in [-126, 127], built in the
-    exponent bits (int32 lanes only, so a row of them stays one SIMD vector)."""
-    if n != types.float32:
+def _row_pass(typingctx, state, base, x0, lanes, u, dy, qa, qb, qc, op, low, cr, cg, cb, cz):
+    """One splat over the TILE pixels of one tile row, as one vector of TILE float32 lanes.
+
+    state: the tile's pixel planes (5 * TILE * TILE,) float32 (T, r, g, b, depth); base: the row's
+    first pixel; x0: its centre's x; lanes: bits of the pixels to composite (live and in the
+    splat's box). Per lane: power = -(a dx^2 + c dy^2) / 2 - b dx dy; alpha = min(0.99, op
+    exp(power)), 0 where power is outside [low, 0] or alpha < 1/255 (T, colour and depth then stay
+    exactly as they are); a pixel whose T would fall under 1e-4 stops before this splat. Returns
+    the bits of the pixels that stopped (int64).
+    """
+    f32 = types.float32
+    if not (isinstance(state, types.Array) and state.dtype == f32 and state.ndim == 1
+            and all(t == f32 for t in (x0, u, dy, qa, qb, qc, op, low, cr, cg, cb, cz))):
         return None
 
     def codegen(context, builder, signature, args):
-        i32 = context.get_value_type(types.int32)
-        e = builder.add(builder.fptosi(args[0], i32), i32(127))
-        return builder.bitcast(builder.shl(e, i32(23)), context.get_value_type(types.float32))
+        (st, base_, x0_, lanes_, u_, dy_, qa_, qb_, qc_, op_, low_, cr_, cg_, cb_, cz_) = args
+        vec, const, splat_, fma, vmin, exp_neg = _vector_math(builder, builder.module)
+        i64 = ir.IntType(64)
+        data = context.make_array(signature.args[0])(context, builder, st).data
+        base64 = context.cast(builder, base_, signature.args[1], types.int64)
 
-    return types.float32(types.float32), codegen
+        def plane(k):
+            ptr = builder.gep(data, [builder.add(base64, ir.Constant(i64, k * _PLANE))])
+            return builder.bitcast(ptr, vec.as_pointer())
 
+        x = builder.fadd(splat_(x0_), ir.Constant(vec, [ir.Constant(ir.FloatType(), float(c)) for c in range(TILE)]))
+        dx = builder.fsub(splat_(u_), x)
+        qdy = builder.fmul(builder.fmul(qc_, dy_), dy_)
+        bdy = builder.fmul(qb_, dy_)
+        quad = fma(builder.fmul(splat_(qa_), dx), dx, splat_(qdy))
+        power = fma(const(-0.5), quad, builder.fneg(builder.fmul(splat_(bdy), dx)))
+        zero = const(0.0)
+        alpha = vmin(const(ALPHA_MAX), builder.fmul(splat_(op_), exp_neg(vmin(power, zero))))
+        bits = builder.trunc(context.cast(builder, lanes_, signature.args[3], types.int64), ir.IntType(TILE))
+        keep = builder.and_(builder.bitcast(bits, ir.VectorType(ir.IntType(1), TILE)),
+                            builder.and_(builder.and_(builder.fcmp_ordered(">=", power, splat_(low_)),
+                                                      builder.fcmp_ordered("<=", power, zero)),
+                                         builder.fcmp_ordered(">=", alpha, const(ALPHA_MIN))))
+        alpha = builder.select(keep, alpha, zero)
+        t_ptr = plane(_T_PLANE)
+        t = builder.load(t_ptr, align=4)
+        t_next = builder.fmul(t, builder.fsub(const(1.0), alpha))
+        stop = builder.and_(keep, builder.fcmp_ordered("<", t_next, const(T_MIN)))
+        w = builder.select(stop, zero, builder.fmul(alpha, t))
+        for k, c in ((_R_PLANE, cr_), (_G_PLANE, cg_), (_B_PLANE, cb_), (_Z_PLANE, cz_)):
+            ptr = plane(k)
+            builder.store(fma(splat_(c), w, builder.load(ptr, align=4)), ptr, align=4)
+        builder.store(builder.select(stop, t, t_next), t_ptr, align=4)
+        return builder.zext(builder.bitcast(stop, ir.IntType(TILE)), i64)
 
-@numba.njit(cache=True, inline="always")
-def _exp_neg(x):
-    """exp(x) in float32 for x <= 0 (Cephes' expf: within 2 ulp of libm), branch-free so that a
-    row of pixels evaluates as one SIMD loop (numba has no vector exp without Intel's SVML)."""
-    x = max(x, _EXP_LO)
-    n = np.floor(x * _LOG2E + _F0_5)
-    x = x - n * _LN2_HI
-    x = x - n * _LN2_LO
-    z = x * x
-    y = ((((((_EXP_P0 * x + _EXP_P1) * x + _EXP_P2) * x + _EXP_P3) * x + _EXP_P4) * x + _EXP_P5) * z
-         + x + _F1)
-    return y * _pow2(n)
+    return types.int64(*([state, base, x0, lanes] + [f32] * 11)), codegen
 
 
 @numba.njit(cache=True)
 def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, image, depth):
     """Composite one 16x16 tile front to back.
 
-    A splat is evaluated a tile row at a time: the 16 pixels of a row are one branch-free loop
-    that LLVM turns into SIMD (16 float32 lanes), pixels outside the splat's box, finished or off
-    the image getting alpha 0, which leaves them exactly unchanged. Rows and whole splats that
-    miss what is still compositing are skipped with bit tests, as before.
+    A splat is evaluated a tile row at a time (``_row_pass``: the row's 16 pixels as one vector),
+    only on the rows of its box that hold a live pixel. One bit per pixel still compositing, per
+    tile row: finished pixels and rows cost nothing later, and a splat that misses the rows and
+    columns still compositing costs one test.
     """
     full = (1 << TILE) - 1
     i0 = (t // grid_x) * TILE
     j0 = (t % grid_x) * TILE
     i1 = min(i0 + TILE, height)
     j1 = min(j0 + TILE, width)
-    # Planar per-pixel state (row-major 16x16), so a row is 16 consecutive lanes of each.
-    buf = np.zeros((6, TILE * TILE), np.float32)
-    trans, acc_r, acc_g, acc_b, acc_z, live = buf[0], buf[1], buf[2], buf[3], buf[4], buf[5]
-    # One bit per pixel still compositing, per tile row: finished pixels cost nothing later.
+    state = np.zeros(5 * _PLANE, np.float32)
+    state[:_PLANE] = _F1  # T
     rows = np.zeros(TILE, np.int64)
     for i in range(i1 - i0):
         rows[i] = (1 << (j1 - j0)) - 1
-        for c in range(j1 - j0):
-            live[i * TILE + c] = _F1
-    for p in range(TILE * TILE):
-        trans[p] = _F1
-    active = (i1 - i0) * (j1 - j0)
     # Bounding bits of what is still live: rows holding a live pixel and the union of live
     # columns; a splat whose box misses them costs one test (a body's inner tiles fill up early).
     live_rows = (1 << (i1 - i0)) - 1
     live_cols = rows[0]
-    # Pixel centres' x offsets in the tile, in float32 as the scalar loop had them.
-    xs = np.empty(TILE, np.float32)
-    for c in range(TILE):
-        xs[c] = np.float32(j0 + c) + _F0_5
+    x0 = np.float32(j0) + _F0_5
     for s in range(offsets[t], offsets[t + 1]):
         k = ids[s]
-        # Scalars in locals: the stores into the pixel state could alias params for the compiler.
         u, v, op = params[k, _U], params[k, _V], params[k, _OP]
-        qa, qb, qc = params[k, _CA], params[k, _CB], params[k, _CC]
-        cr, cg, cb_, cz = params[k, _R], params[k, _G], params[k, _B], params[k, _Z]
         ex, ey = params[k, _EX], params[k, _EY]
-        # power below this gives alpha < 1/255 (with a margin): those pixels are skipped.
-        low = _FM0_5 * params[k, _RE]
         # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, within the tile.
         ra = max(i0, int(np.ceil(v - ey - _F0_5)))
         rb = min(i1 - 1, int(np.floor(v + ey - _F0_5)))
@@ -424,11 +484,11 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
         rspan = live_rows & (full >> (TILE - 1 - (rb - i0))) & ~((1 << (ra - i0)) - 1)
         if rspan == 0 or (live_cols & span) == 0:
             continue
-        # The box's columns as pixel-centre x (whole numbers + 0.5: exact in float32).
-        x_lo = np.float32(j0 + ca) + _F0_5
-        x_hi = np.float32(j0 + cb) + _F0_5
-        narrow = cb - ca < _NARROW
-        stopped = 0
+        qa, qb, qc = params[k, _CA], params[k, _CB], params[k, _CC]
+        cr, cg, cb_, cz = params[k, _R], params[k, _G], params[k, _B], params[k, _Z]
+        # power below this gives alpha < 1/255 (with a margin): those pixels are skipped.
+        low = _FM0_5 * params[k, _RE]
+        stopped = False
         while rspan != 0:
             r = trailing_zeros(rspan)
             rspan &= rspan - 1
@@ -436,96 +496,28 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
             if m == 0:
                 continue
             dy = v - (np.float32(i0 + r) + _F0_5)
-            if narrow:
-                # A box a few pixels wide (mesh-bound splats): pixel by pixel, as a row pass
-                # would spend 16 lanes on 2 or 3 of them.
-                while m != 0:
-                    c = trailing_zeros(m)
-                    m &= m - 1
-                    dx = u - xs[c]
-                    power = _FM0_5 * (qa * dx * dx + qc * dy * dy) - qb * dx * dy
-                    if power < low:
-                        continue
-                    alpha = min(_ALPHA_MAX, op * np.exp(power))
-                    alpha = alpha if (power <= 0) & (alpha >= _ALPHA_MIN) else _F0
-                    p = r * TILE + c
-                    t_next = trans[p] * (_F1 - alpha)
-                    if t_next < _T_MIN:
-                        rows[r] &= ~(1 << c)
-                        live[p] = _F0
-                        stopped += 1
-                        continue
-                    w = alpha * trans[p]
-                    acc_r[p] += cr * w
-                    acc_g[p] += cg * w
-                    acc_b[p] += cb_ * w
-                    acc_z[p] += cz * w
-                    trans[p] = t_next
-            elif _composite_row(buf, r * TILE, xs, u, dy, qa, qb, qc, op, low, cr, cg, cb_, cz, x_lo, x_hi):
-                m = 0
-                for c in range(TILE):
-                    if buf[5, r * TILE + c] != _F0:
-                        m |= 1 << c
-                    elif rows[r] & (1 << c):
-                        stopped += 1
-                rows[r] = m
+            stop = _row_pass(state, r * TILE, x0, m, u, dy, qa, qb, qc, op, low, cr, cg, cb_, cz)
+            if stop != 0:
+                rows[r] &= ~stop
+                stopped = True
         if stopped:
-            active -= stopped
-            if active == 0:
-                break
             live_rows = 0
             live_cols = 0
             for q in range(i1 - i0):
                 live_cols |= rows[q]
                 if rows[q] != 0:
                     live_rows |= 1 << q
+            if live_rows == 0:
+                break
     for i in range(i0, i1):
         for j in range(j0, j1):
             p = (i - i0) * TILE + (j - j0)
-            image[i, j, 0] = acc_r[p] + trans[p] * background[0]
-            image[i, j, 1] = acc_g[p] + trans[p] * background[1]
-            image[i, j, 2] = acc_b[p] + trans[p] * background[2]
-            image[i, j, 3] = _F1 - trans[p]
-            depth[i, j] = acc_z[p]
-
-
-@numba.njit(cache=True, inline="always", fastmath={"contract"})
-def _composite_row(buf, base, xs, u, dy, qa, qb, qc, op, low, cr, cg, cb_, cz, x_lo, x_hi):
-    """One splat over the 16 pixels of a tile row (buf[:, base:base + 16]: T, r, g, b, depth,
-    live; xs their centres' x), branch-free; returns whether it finished a pixel.
-
-    Pixels whose centre x is outside [x_lo, x_hi] are outside the splat's box. Everything is
-    float32 or a float32 comparison, so LLVM makes the loop SIMD (two 8-lane AVX registers here;
-    contract: multiply-adds fuse, each rounding once). An 8-lane pass for narrow boxes measured
-    twice slower (LLVM unrolls the short loop fully and then leaves it scalar), and so did a
-    per-row chord of the ellipse (its sqrt per row costs as much as the row's SIMD pass).
-    """
-    qdy = qc * dy * dy
-    stops = False
-    for c in range(TILE):
-        p = base + c
-        x = xs[c]
-        dx = u - x
-        power = _FM0_5 * (qa * dx * dx + qdy) - qb * dx * dy
-        alpha = min(_ALPHA_MAX, op * _exp_neg(min(power, _F0)))
-        # A pixel the splat does not reach, or one already finished, gets alpha 0: T, colour and
-        # depth stay exactly as they are.
-        keep = ((buf[5, p] != _F0) & (x >= x_lo) & (x <= x_hi) & (power >= low)
-                & (power <= _F0) & (alpha >= _ALPHA_MIN))
-        alpha = alpha if keep else _F0
-        t = buf[0, p]
-        t_next = t * (_F1 - alpha)
-        # The splat that would take T under 1e-4 is not drawn; the pixel stops before it.
-        stop = t_next < _T_MIN
-        w = _F0 if stop else alpha * t
-        buf[1, p] += cr * w
-        buf[2, p] += cg * w
-        buf[3, p] += cb_ * w
-        buf[4, p] += cz * w
-        buf[0, p] = t if stop else t_next
-        buf[5, p] = _F0 if stop else buf[5, p]
-        stops |= stop
-    return stops
+            tr = state[p]
+            image[i, j, 0] = state[_R_PLANE * _PLANE + p] + tr * background[0]
+            image[i, j, 1] = state[_G_PLANE * _PLANE + p] + tr * background[1]
+            image[i, j, 2] = state[_B_PLANE * _PLANE + p] + tr * background[2]
+            image[i, j, 3] = _F1 - tr
+            depth[i, j] = state[_Z_PLANE * _PLANE + p]
 
 
 @numba.njit(nogil=True, cache=True)
