@@ -107,20 +107,26 @@ def baseline_kernels(rev: str):
     return mod
 
 
-def box_evaluations(prep, offsets, ids) -> int:
-    """Pixel centres inside each binned splat's alpha >= 1/255 box within its tile, summed over
-    (tile, splat) pairs: the work a per-pixel compositor does before any saturation skip."""
+def box_evaluations(prep, bins) -> tuple[int, int]:
+    """(box pixels, box rows): pixel centres inside each binned splat's alpha >= 1/255 box within
+    its tile, and the tile rows those boxes cross, summed over (tile, splat) pairs: the work of a
+    per-pixel compositor, and the row passes of a row-vector one, before any saturation skip."""
     from dwg.runtime.splat import TILE
 
+    if isinstance(bins, tuple):  # an older revision's (offsets, ids) over Prepared.params
+        offsets, ids, params = bins[0], bins[1], prep.params
+    else:
+        offsets, ids, params = bins.offsets, bins.ids, bins.params
     gx = (prep.width + TILE - 1) // TILE
     tile = np.repeat(np.arange(offsets.size - 1), np.diff(offsets))
-    p = prep.params[ids]
+    p = params[ids]
     i0, j0 = (tile // gx) * TILE, (tile % gx) * TILE
     u, v, ex, ey = p[:, 0], p[:, 1], p[:, 10], p[:, 11]
     i1, j1 = np.minimum(i0 + TILE, prep.height) - 1, np.minimum(j0 + TILE, prep.width) - 1
     rows = np.minimum(i1, np.floor(v + ey - 0.5)) - np.maximum(i0, np.ceil(v - ey - 0.5)) + 1
     cols = np.minimum(j1, np.floor(u + ex - 0.5)) - np.maximum(j0, np.ceil(u - ex - 0.5)) + 1
-    return int((np.maximum(rows, 0) * np.maximum(cols, 0)).sum())
+    rows, cols = np.maximum(rows, 0), np.maximum(cols, 0)
+    return int((rows * cols).sum()), int(rows[cols > 0].sum())
 
 
 def simd_peak():
@@ -151,6 +157,11 @@ ROW_OPS_PER_STEP = 87
 VECTOR_PORTS = 2
 
 
+def _composite(kernels, prep, bins):
+    """composite_splats of a kernels module: today's takes Bins, older revisions (offsets, ids)."""
+    return kernels.composite_splats(prep, *bins) if isinstance(bins, tuple) else kernels.composite_splats(prep, bins)
+
+
 def _fast_frames(scene, viewmat, K, size, repeats, kernels=None):
     from dwg.runtime.splat import _kernels
 
@@ -162,9 +173,9 @@ def _fast_frames(scene, viewmat, K, size, repeats, kernels=None):
         t0 = time.perf_counter()
         prep = prepare_splats(*scene, viewmat, K, size, size)
         t1 = time.perf_counter()
-        offsets, ids = bin_splats(prep)
+        bins = bin_splats(prep)
         t2 = time.perf_counter()
-        composite_splats(prep, offsets, ids)
+        _composite(k, prep, bins)
         t3 = time.perf_counter()
         c3 = time.process_time()
         for k, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0, c3 - c0)):
@@ -179,8 +190,8 @@ def bench_fast(scene, viewmat, K, size, repeats, kernels=None):
 
     k = kernels or _kernels
     warm = k.prepare_splats(*scene, viewmat, K, size, size)  # JIT (or cache load) outside the timings
-    offsets, ids = k.bin_splats(warm)
-    k.composite_splats(warm, offsets, ids)
+    bins = k.bin_splats(warm)
+    _composite(k, warm, bins)
     threads = numba.get_num_threads()
     # One thread first: its CPU time per frame is the load-independent figure (others share the cores).
     numba.set_num_threads(1)
@@ -196,7 +207,7 @@ def bench_fast(scene, viewmat, K, size, repeats, kernels=None):
     # Per stage, the best wall time on one thread and on all: their ratio is the stage's scaling.
     out["scaling"] = {s: (float(np.min(one[s])), float(np.min(stages[s])))
                       for s in ("project", "bin/sort", "composite", "total")}
-    out["evals"] = box_evaluations(warm, offsets, ids)
+    out["evals"] = box_evaluations(warm, bins)
     return out
 
 

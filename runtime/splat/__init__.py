@@ -16,12 +16,12 @@ from dwg.runtime.splat._conventions import (ALPHA_MAX, ALPHA_MIN, BLUR, FOV_CLAM
 from dwg.runtime.splat._reference import splat_reference
 
 __all__ = ["splat", "splat_reference", "SplatInputError", "check_inputs", "eval_sh",
-           "prepare_splats", "bin_splats", "composite_splats",
+           "prepare_splats", "bin_splats", "composite_splats", "Prepared", "Bins",
            "TILE", "BLUR", "NEAR", "ALPHA_MAX", "ALPHA_MIN", "T_MIN", "FOV_CLAMP",
            "SH_C0", "SH_C1", "SH_C2", "SH_C3"]
 
 # The fast path's stages, importable from here; they load the numba kernels on first access.
-_KERNEL_NAMES = ("prepare_splats", "bin_splats", "composite_splats", "Prepared")
+_KERNEL_NAMES = ("prepare_splats", "bin_splats", "composite_splats", "Prepared", "Bins")
 
 
 def __getattr__(name: str):
@@ -45,6 +45,5 @@ def splat(means, quats, scales, opacities, colors, viewmat, K, width, height,
 
     prep = prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, height,
                           background, sh_degree)
-    offsets, ids = bin_splats(prep)
-    image, depth = composite_splats(prep, offsets, ids)
+    image, depth = composite_splats(prep, bin_splats(prep))
     return (image, depth) if return_depth else image

@@ -230,79 +230,80 @@ def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, h
 def _depth_order_fast(depths: np.ndarray, drawn: np.ndarray) -> np.ndarray:
     """``depth_order`` of the ``drawn`` splats, by one numpy SIMD sort of packed uint64 keys.
 
-    A key is the depth's float64 bit pattern (monotonic for positive floats) with its low
-    ``shift`` bits replaced by the Gaussian's index, so sorting the keys orders by truncated depth,
-    then by index; the rare runs of equal truncated depth are then put in full-depth order by a
-    stable insertion sort, which gives the stable float64 argsort's order exactly.
+    A key is the depth's float64 bit pattern (monotonic for positive floats: drawn depths are
+    > NEAR) with its low ``shift`` bits replaced by the Gaussian's index, so sorting the keys
+    orders by truncated depth, then by index; the rare runs of equal truncated depth are then put
+    in full-depth order, ties by index, which gives the stable float64 argsort's order exactly.
+    numpy, not numba: as fast here, and nothing to compile on a fresh install.
     """
-    shift = max(1, int(depths.size - 1).bit_length())
-    keys, m = _depth_keys(depths, drawn, np.uint64(shift))
+    shift = np.uint64(max(1, int(depths.size - 1).bit_length()))
+    index = np.flatnonzero(drawn).astype(np.uint64)
+    keys = ((depths.view(np.uint64)[index] >> shift) << shift) | index
     keys.sort()
-    return _keys_to_order(keys, m, depths, np.uint64(shift))
-
-
-@numba.njit(cache=True)
-def _depth_keys(depths, drawn, shift):
-    # Serial: one pass of shifts is memory-bound; parallel it measured 11 ms vs 0.26 ms serial for
-    # 100k on the loaded 2-core box (it waits for the busy core), and compiles 1 s slower.
-    bits = depths.view(np.uint64)
-    keys = np.empty(depths.size, np.uint64)
-    m = 0
-    for g in range(depths.size):
-        if drawn[g]:  # drawn depths are > NEAR > 0
-            keys[g] = ((bits[g] >> shift) << shift) | np.uint64(g)
-            m += 1
-        else:
-            keys[g] = np.uint64(0xFFFFFFFFFFFFFFFF)  # sorts after every drawn key
-    return keys, m
-
-
-@numba.njit(cache=True)
-def _keys_to_order(keys, m, depths, shift):
-    mask = (np.uint64(1) << shift) - np.uint64(1)
-    order = np.empty(m, np.int64)
-    for q in range(m):
-        order[q] = keys[q] & mask
-    a = 0
-    while a < m:
-        b = a + 1
-        while b < m and (keys[b] >> shift) == (keys[a] >> shift):
-            b += 1
-        for i in range(a + 1, b):  # stable insertion sort of order[a:b] by depth (runs are short)
-            x = order[i]
-            zx = depths[x]
-            j = i - 1
-            while j >= a and depths[order[j]] > zx:
-                order[j + 1] = order[j]
-                j -= 1
-            order[j + 1] = x
-        a = b
+    order = (keys & ((np.uint64(1) << shift) - np.uint64(1))).astype(np.int64)
+    truncated = keys >> shift
+    tie = truncated[1:] == truncated[:-1]
+    if tie.any():
+        tied = np.zeros(order.size, bool)
+        tied[1:] |= tie
+        tied[:-1] |= tie
+        at = np.flatnonzero(tied)
+        run = np.cumsum(np.concatenate(([True], ~tie)))[at]  # which run of equal keys
+        sub = order[at]  # index order within each run
+        order[at] = sub[np.lexsort((sub, depths[sub], run))]
     return order
 
 
+@dataclass
+class Bins:
+    """The splats of each screen tile, front to back.
+
+    offsets (T+1,) int64: tile t's list is ids[offsets[t]:offsets[t + 1]] (tiles row-major);
+    ids (P,) int32 rows of params; params (M, 13) float32: the drawn splats' Prepared.params rows,
+    regrouped by the tile of their rect's corner (stable in depth order). The lists visit splats
+    spread over the whole input order, so the compositor's reads of input-order rows would miss
+    the cache; regrouped, one tile's splats sit in a few compact blocks.
+    """
+
+    offsets: np.ndarray
+    ids: np.ndarray
+    params: np.ndarray
+
+
 @numba.njit(nogil=True, cache=True)
-def _bin_count(th, n_threads, rects, order, r, counts, grid_x):
+def _bin_count(th, n_threads, rects, order, r, counts, corners, grid_x):
     """Slice ``th`` of the depth order: gather its tile ranges into r (so the fill pass reads
-    them in sequence) and count its (tile, splat) pairs per tile into counts (T,)."""
+    them in sequence), count its (tile, splat) pairs per tile into counts (T,) and its splats per
+    corner tile into corners (T,)."""
     n = order.size
+    n_tiles = counts.size
     for q in range(n * th // n_threads, n * (th + 1) // n_threads):
         k = order[q]
         r[q, 0], r[q, 1], r[q, 2], r[q, 3] = rects[0, k], rects[1, k], rects[2, k], rects[3, k]
+        # A rect can be empty past the screen's edge (no list holds it): any corner will do.
+        corners[min(n_tiles - 1, r[q, 2] * grid_x + r[q, 0])] += 1
         for ty in range(r[q, 2], r[q, 3]):
             for tx in range(r[q, 0], r[q, 1]):
                 counts[ty * grid_x + tx] += 1
 
 
 @numba.njit(nogil=True, cache=True)
-def _bin_fill(th, n_threads, r, order, cursor, ids, grid_x):
-    """Slice ``th`` of the depth order: write its splats into the tile lists from cursor (T,) on."""
+def _bin_fill(th, n_threads, r, order, params, cursor, corner_cursor, grid_x, ids, grouped):
+    """Slice ``th`` of the depth order: copy each splat's row to its place in ``grouped`` (the
+    next of its corner tile) and write that place into the lists of its tiles from cursor on."""
     n = order.size
+    n_tiles = cursor.size
     for q in range(n * th // n_threads, n * (th + 1) // n_threads):
         k = order[q]
+        c = min(n_tiles - 1, r[q, 2] * grid_x + r[q, 0])
+        j = corner_cursor[c]
+        corner_cursor[c] = j + 1
+        for f in range(params.shape[1]):
+            grouped[j, f] = params[k, f]
         for ty in range(r[q, 2], r[q, 3]):
             for tx in range(r[q, 0], r[q, 1]):
                 t = ty * grid_x + tx
-                ids[cursor[t]] = k
+                ids[cursor[t]] = j
                 cursor[t] += 1
 
 
@@ -316,23 +317,29 @@ def _slice_cursors(counts):
     return offsets, np.ascontiguousarray(cursor)
 
 
-def bin_splats(prep: Prepared):
-    """Stage 2 of ``splat``: (offsets (T+1,), ids (P,)) tile lists in front-to-back order.
+def bin_splats(prep: Prepared) -> Bins:
+    """Stage 2 of ``splat``: the tile lists in front-to-back order, over regrouped rows.
 
     Each thread counts, then fills, the pairs of one contiguous slice of the depth order; a
-    slice's entries go after those of the slices before it in every tile, so the lists are the
-    serial ones whatever the thread count.
+    slice's entries go after those of the slices before it in every tile (and in every corner
+    group), so the lists are the serial ones whatever the thread count. Only storage moves in the
+    regrouping: each list keeps its splats and their depth order, so the image is the same.
     """
     gx = (prep.width + TILE - 1) // TILE
     gy = (prep.height + TILE - 1) // TILE
     n_threads = _threads()
     r = np.empty((prep.order.size, 4), np.int32)
     counts = np.zeros((n_threads, gx * gy), np.int64)
-    _on_threads(_bin_count, n_threads, prep.rects, prep.order, r, counts, gx, per_thread=(counts,))
+    corners = np.zeros((n_threads, gx * gy), np.int64)
+    _on_threads(_bin_count, n_threads, prep.rects, prep.order, r, counts, corners, gx,
+                per_thread=(counts, corners))
     offsets, cursor = _slice_cursors(counts)
+    _, corner_cursor = _slice_cursors(corners)
     ids = np.empty(offsets[-1], np.int32)
-    _on_threads(_bin_fill, n_threads, r, prep.order, cursor, ids, gx, per_thread=(cursor,))
-    return offsets, ids
+    grouped = np.empty((prep.order.size, _NPARAM), np.float32)
+    _on_threads(_bin_fill, n_threads, r, prep.order, prep.params, cursor, corner_cursor, gx, ids, grouped,
+                per_thread=(cursor, corner_cursor))
+    return Bins(offsets, ids, grouped)
 
 
 # The pixel state of a tile: planes of TILE * TILE float32 (row-major), T first.
@@ -532,71 +539,17 @@ def _composite_worker(th, n_threads, offsets, ids, params, tiles, grid_x, width,
         _composite_tile(tiles[q], offsets, ids, params, grid_x, width, height, background, image, depth)
 
 
-@numba.njit(nogil=True, cache=True)
-def _coherent_count(th, n_threads, rects, order, counts, grid_x):
-    """Slice ``th`` of the depth order: splats per corner tile into counts (T,)."""
-    m = order.size
-    n_tiles = counts.size
-    for q in range(m * th // n_threads, m * (th + 1) // n_threads):
-        k = order[q]
-        # A rect can be empty past the screen's edge (no list holds it): any slot will do.
-        counts[min(n_tiles - 1, rects[2, k] * grid_x + rects[0, k])] += 1
-
-
-@numba.njit(nogil=True, cache=True)
-def _coherent_fill(th, n_threads, rects, order, params, cursor, grid_x, params2, slot):
-    """Slice ``th`` of the depth order: copy its rows to their regrouped places, slot[k] = place."""
-    m = order.size
-    n_tiles = cursor.size
-    for q in range(m * th // n_threads, m * (th + 1) // n_threads):
-        k = order[q]
-        t = min(n_tiles - 1, rects[2, k] * grid_x + rects[0, k])
-        j = cursor[t]
-        cursor[t] = j + 1
-        slot[k] = j
-        for f in range(params.shape[1]):
-            params2[j, f] = params[k, f]
-
-
-@numba.njit(nogil=True, cache=True)
-def _remap_slice(th, n_threads, ids, slot, ids2):
-    n = ids.size
-    for s in range(n * th // n_threads, n * (th + 1) // n_threads):
-        ids2[s] = slot[ids[s]]
-
-
-def _tile_coherent(prep: Prepared, ids, grid_x, n_tiles, n_threads):
-    """(params2, ids2): the drawn rows regrouped by the tile of their rect's corner, ids remapped.
-
-    The tile lists visit splats spread over the whole input order, so the compositor's reads of
-    their rows would miss the cache; regrouped, one tile's splats sit in a few compact blocks.
-    Only storage moves: each list keeps its splats and their depth order, so the image is the same.
-    A counting sort by corner tile, stable in depth order, per thread slice as in ``bin_splats``.
-    """
-    counts = np.zeros((n_threads, n_tiles), np.int64)
-    _on_threads(_coherent_count, n_threads, prep.rects, prep.order, counts, grid_x, per_thread=(counts,))
-    _, cursor = _slice_cursors(counts)
-    params2 = np.empty((prep.order.size, _NPARAM), np.float32)
-    slot = np.empty(prep.params.shape[0], np.int32)
-    _on_threads(_coherent_fill, n_threads, prep.rects, prep.order, prep.params, cursor, grid_x, params2, slot,
-                per_thread=(cursor,))
-    ids2 = np.empty(ids.size, np.int32)
-    _on_threads(_remap_slice, n_threads, ids, slot, ids2)
-    return params2, ids2
-
-
-def composite_splats(prep: Prepared, offsets, ids):
+def composite_splats(prep: Prepared, bins: Bins):
     """Stage 3 of ``splat``: (rgba (H, W, 4), depth (H, W)) float32."""
     gx = (prep.width + TILE - 1) // TILE
     image = np.empty((prep.height, prep.width, 4), np.float32)
     depth = np.empty((prep.height, prep.width), np.float32)
     # Heaviest tiles first (empty ones last: they only write the background), so the tile a
     # thread takes last is short and both cores finish together.
-    tiles = np.argsort(-np.diff(offsets), kind="stable")
-    n_threads = _threads()
-    params, ids = _tile_coherent(prep, _c(ids, np.int32), gx, offsets.size - 1, n_threads)
-    _on_threads(_composite_worker, n_threads, _c(offsets, np.int64), ids, params, tiles, gx, prep.width,
-                prep.height, prep.background, image, depth, np.zeros(1, np.int64))
+    tiles = np.argsort(-np.diff(bins.offsets), kind="stable")
+    _on_threads(_composite_worker, _threads(), _c(bins.offsets, np.int64), _c(bins.ids, np.int32),
+                _c(bins.params, np.float32), tiles, gx, prep.width, prep.height, prep.background, image, depth,
+                np.zeros(1, np.int64))
     return image, depth
 
 
