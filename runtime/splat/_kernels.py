@@ -85,7 +85,7 @@ class Prepared:
     height: int
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, viewmat, K, width, height,
                    params, rects, radii, depth, drawn):
     """Per-Gaussian EWA projection, the scalar twin of ``project_gaussians`` (float64 maths).
@@ -270,7 +270,7 @@ class Bins:
     params: np.ndarray
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _bin_count(th, n_threads, rects, order, r, counts, corners, grid_x):
     """Slice ``th`` of the depth order: gather its tile ranges into r (so the fill pass reads
     them in sequence), count its (tile, splat) pairs per tile into counts (T,) and its splats per
@@ -287,7 +287,7 @@ def _bin_count(th, n_threads, rects, order, r, counts, corners, grid_x):
                 counts[ty * grid_x + tx] += 1
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _bin_fill(th, n_threads, r, order, params, cursor, corner_cursor, grid_x, ids, grouped):
     """Slice ``th`` of the depth order: copy each splat's row to its place in ``grouped`` (the
     next of its corner tile) and write that place into the lists of its tiles from cursor on."""
@@ -452,7 +452,7 @@ def _row_pass(typingctx, state, base, x0, lanes, u, dy, qa, qb, qc, op, low, cr,
     return types.int64(*([state, base, x0, lanes] + [f32] * 11)), codegen
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, image, depth):
     """Composite one 16x16 tile front to back.
 
@@ -527,7 +527,7 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
             depth[i, j] = state[_Z_PLANE * _PLANE + p]
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _composite_worker(th, n_threads, offsets, ids, params, tiles, grid_x, width, height, background,
                       image, depth, counter):
     # Every thread takes the next tile from a shared atomic counter: tile costs differ by orders
