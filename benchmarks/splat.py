@@ -13,10 +13,12 @@ ellipsoid-union body (1.9 m tall) with scales 0.005-0.02 m, seen from 2.4 m with
 
 With ``--baseline REV`` the fast path of git revision REV (its runtime/splat/_kernels.py, loaded
 from git into this process) runs next to today's, repeats interleaved, so their ratio holds on a
-machine whose speed drifts. The composite stage's throughput is printed as box-pixel evaluations
-(pixel centres inside a splat's alpha >= 1/255 box, per tile it is binned to) per second, per
-core, next to this CPU's SIMD peak (lanes x clock x vector ops per cycle / the row pass's ops per
-evaluation).
+machine whose speed drifts. The composite stage's throughput on one core is printed as box
+pixels (pixel centres inside a splat's alpha >= 1/255 box, per tile it is binned to) and row lanes
+(16 per tile row such a box crosses: what the row-vector compositor evaluates before skipping the
+rows already done) per second, next to the row pass's bound on this CPU (lanes x clock x vector
+ops per cycle / the row pass's vector ops). Today's "bin/sort" includes the rows' regrouping by
+tile, which older revisions did inside "composite"; compare totals across revisions.
 
 Slow paths (reference, torch) run only where count x pixels is below ``--slow-limit``; skipped cells
 say so in the table.
@@ -130,7 +132,7 @@ def box_evaluations(prep, bins) -> tuple[int, int]:
 
 
 def simd_peak():
-    """(lanes, GHz, what): float32 lanes of the widest vector unit numba's LLVM uses here and the
+    """(lanes, GHz, what): float32 lanes of one vector register the row pass runs in here and the
     clock /proc/cpuinfo reports (None where unknown)."""
     flags, mhz = "", None
     try:
@@ -142,18 +144,21 @@ def simd_peak():
                     mhz = float(line.split(":")[1])
     except OSError:
         pass
-    # LLVM prefers 256-bit vectors even on AVX-512 parts (prefer-256-bit), so 8 lanes is what runs.
-    lanes = 8 if " avx2" in flags else 4
-    what = "AVX-512 present, LLVM emits 256-bit" if "avx512f" in flags else ("AVX2" if lanes == 8 else "SSE")
+    # The row pass is explicit 16-lane LLVM vectors: one AVX-512 register, two AVX2 ones.
+    lanes = 16 if " avx512f" in flags else (8 if " avx2" in flags else 4)
+    what = {16: "AVX-512", 8: "AVX2"}.get(lanes, "SSE")
     return lanes, (mhz / 1000 if mhz else None), what
 
 
-# Vector instructions per 8-lane step of the row pass (_composite_row's unrolled loop in the
-# assembly numba emits on this Xeon: 87 from one step's rounding to the next, 26 of them constant
-# broadcasts and register-spill reloads) and the 2 vector ports that issue them per cycle: the
-# throughput bound of the inner loop if every lane held a box pixel (a row pass is 16 lanes
-# whatever the box's width, so the box-pixel rate stays below it by design).
-ROW_OPS_PER_STEP = 87
+# The row pass (runtime/splat/_kernels.py _row_pass: one splat over a 16-pixel tile row) as numba
+# emits it on this Xeon: 42 vector-ALU instructions per 16-lane register (the 14 loads and 5
+# stores go to other ports), of which the arithmetic is 44 flops per pixel (a multiply-add
+# counted as 2; compares, selects and integer ops not counted), 25 of them Cephes' expf. Golden
+# Cove issues 512-bit vector-ALU instructions on 2 ports a cycle: at 16 lanes that bounds the row
+# pass at 16 x 2 x GHz / 42 pixel evaluations per second per core (the 2 FMA ports would allow
+# 32 flops x 2 x GHz / 44, about twice that: the bound is instruction issue, not flops).
+ROW_VECTOR_OPS = 42
+ROW_FLOPS = 44
 VECTOR_PORTS = 2
 
 
@@ -162,53 +167,63 @@ def _composite(kernels, prep, bins):
     return kernels.composite_splats(prep, *bins) if isinstance(bins, tuple) else kernels.composite_splats(prep, bins)
 
 
-def _fast_frames(scene, viewmat, K, size, repeats, kernels=None):
-    from dwg.runtime.splat import _kernels
-
-    k = kernels or _kernels
-    prepare_splats, bin_splats, composite_splats = k.prepare_splats, k.bin_splats, k.composite_splats
-    stages = {"project": [], "bin/sort": [], "composite": [], "total": [], "cpu": []}
-    for _ in range(repeats):
-        c0 = time.process_time()
-        t0 = time.perf_counter()
-        prep = prepare_splats(*scene, viewmat, K, size, size)
-        t1 = time.perf_counter()
-        bins = bin_splats(prep)
-        t2 = time.perf_counter()
-        _composite(k, prep, bins)
-        t3 = time.perf_counter()
-        c3 = time.process_time()
-        for k, v in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t3 - t0, c3 - c0)):
-            stages[k].append(v)
-    return stages
+def _fast_frame(scene, viewmat, K, size, k, stages):
+    """One frame of kernels module ``k``: its stage times appended to ``stages``."""
+    c0 = time.process_time()
+    t0 = time.perf_counter()
+    prep = k.prepare_splats(*scene, viewmat, K, size, size)
+    t1 = time.perf_counter()
+    bins = k.bin_splats(prep)
+    t2 = time.perf_counter()
+    _composite(k, prep, bins)
+    t3 = time.perf_counter()
+    c3 = time.process_time()
+    for name, v in zip(("project", "bin/sort", "composite", "total", "cpu"), (t1 - t0, t2 - t1, t3 - t2, t3 - t0, c3 - c0)):
+        stages.setdefault(name, []).append(v)
 
 
-def bench_fast(scene, viewmat, K, size, repeats, kernels=None):
+def bench_fast(scene, viewmat, K, size, repeats, kernels=(None,)):
+    """One result per kernels module (None: today's), their frames interleaved: for each repeat,
+    one frame of each on one thread, then one of each on all threads."""
     import numba
 
     from dwg.runtime.splat import _kernels
 
-    k = kernels or _kernels
-    warm = k.prepare_splats(*scene, viewmat, K, size, size)  # JIT (or cache load) outside the timings
-    bins = k.bin_splats(warm)
-    _composite(k, warm, bins)
+    mods = [k or _kernels for k in kernels]
+    warm = []
+    for k in mods:  # JIT (or cache load) outside the timings
+        prep = k.prepare_splats(*scene, viewmat, K, size, size)
+        bins = k.bin_splats(prep)
+        _composite(k, prep, bins)
+        warm.append((prep, bins))
     threads = numba.get_num_threads()
-    # One thread first: its CPU time per frame is the load-independent figure (others share the cores).
-    numba.set_num_threads(1)
-    try:
-        one = _fast_frames(scene, viewmat, K, size, repeats, k)
-    finally:
-        numba.set_num_threads(threads)
-    stages = _fast_frames(scene, viewmat, K, size, repeats, k)
-    # Per stage, the median over repeats (the machine is shared); fps from the median total.
-    out = {k: float(np.median(v)) for k, v in stages.items()}
-    out["cpu1"] = float(np.min(one["cpu"]))
-    out["fps_mt"] = 1.0 / float(np.min(stages["total"]))
-    # Per stage, the best wall time on one thread and on all: their ratio is the stage's scaling.
-    out["scaling"] = {s: (float(np.min(one[s])), float(np.min(stages[s])))
-                      for s in ("project", "bin/sort", "composite", "total")}
-    out["evals"] = box_evaluations(warm, bins)
-    return out
+    one, every = [{} for _ in mods], [{} for _ in mods]
+    for _ in range(repeats):
+        # One thread: its CPU time per frame is the load-independent figure (others share the cores).
+        numba.set_num_threads(1)
+        try:
+            for k, st in zip(mods, one):
+                _fast_frame(scene, viewmat, K, size, k, st)
+        finally:
+            numba.set_num_threads(threads)
+        for k, st in zip(mods, every):
+            _fast_frame(scene, viewmat, K, size, k, st)
+    results = []
+    for k, (prep, bins), o, stages in zip(mods, warm, one, every):
+        # Per stage, the median over repeats (the machine is shared); fps from the median total.
+        out = {name: float(np.median(v)) for name, v in stages.items()}
+        out["cpu1"] = float(np.min(o["cpu"]))
+        out["fps_mt"] = 1.0 / float(np.min(stages["total"]))
+        # Per stage, the best wall time on one thread and on all: their ratio is the stage's scaling.
+        out["scaling"] = {s: (float(np.min(o[s])), float(np.min(stages[s])))
+                          for s in ("project", "bin/sort", "composite", "total")}
+        out["evals"] = box_evaluations(prep, bins)
+        if not isinstance(bins, tuple):  # today's compositor counts its row passes
+            st = {}
+            k.composite_splats(prep, bins, stats=st)
+            out["row_passes"] = st["row_passes"]
+        results.append(out)
+    return results
 
 
 def bench_reference(scene, viewmat, K, size, repeats):
@@ -302,9 +317,10 @@ def main(argv=None):
         for n in args.counts:
             scene = avatar_scene(n, seed=0, sh_degree=args.sh_degree)
             slow_ok = n * size * size < args.slow_limit
-            paths = [("fast", bench_fast)]
+            fast = bench_fast(scene, viewmat, K, size, args.repeats, [None] + ([base] if base is not None else []))
+            paths = [("fast", lambda *a: fast[0])]
             if base is not None:
-                paths.append((f"fast@{args.baseline}"[:10], lambda *a: bench_fast(*a, kernels=base)))
+                paths.append((f"fast@{args.baseline}"[:10], lambda *a: fast[1]))
             paths += [("reference", bench_reference), ("torch", bench_torch)]
             for name, fn in paths:
                 if not name.startswith("fast") and (not slow_ok or (name == "torch" and torch is None)):
@@ -314,7 +330,7 @@ def main(argv=None):
                     continue
                 r = fn(scene, viewmat, K, size, args.repeats if name.startswith("fast") else 1)
                 ms = {k: (f"{1e3 * v:.1f}" if v == v else ("in comp." if k == "bin/sort" else "-"))
-                      for k, v in r.items() if k not in ("scaling", "evals")}
+                      for k, v in r.items() if k not in ("scaling", "evals", "row_passes")}
                 print(f"{name:<10} {size:>5} {n:>7} {1 / r['total']:>7.2f} {ms['project']:>9} "
                       f"{ms['bin/sort']:>9} {ms['composite']:>10} {ms['total']:>9} {ms['cpu']:>8} "
                       f"{ms['cpu1']:>8} {r['fps_mt']:>7.2f}", flush=True)
@@ -324,16 +340,21 @@ def main(argv=None):
                         for k, (a, b) in r["scaling"].items()), flush=True)
                 if "evals" in r:
                     lanes, ghz, what = simd_peak()
-                    one_core = r["evals"] / r["scaling"]["composite"][0]
-                    line = (f"{'':<10} {'':>5} {'':>7} composite: {r['evals'] / 1e6:.1f} M box-pixel evaluations "
-                            f"per frame, {one_core / 1e6:.0f} M/s on one core")
-                    if ghz:
-                        peak = lanes * ghz * 1e9 * VECTOR_PORTS / ROW_OPS_PER_STEP
-                        line += (f"; SIMD peak of the row pass {peak / 1e6:.0f} M/s per core ({lanes} lanes ({what}) "
-                                 f"x {ghz:.1f} GHz x {VECTOR_PORTS} ops/cycle / {ROW_OPS_PER_STEP} ops per step): "
-                                 f"{one_core / peak:.0%} of it (box pixels skipped as saturated count as evaluated)")
+                    box, rows = r["evals"]
+                    t1 = r["scaling"]["composite"][0]
+                    line = (f"{'':<10} {'':>5} {'':>7} composite (1 thread): {box / 1e6:.1f} M box pixels a frame, "
+                            f"{box / t1 / 1e6:.0f} M/s on one core")
+                    if "row_passes" in r:
+                        lanes_s = 16 * r["row_passes"] / t1
+                        line += (f"; {r['row_passes'] / 1e6:.2f} M row passes of 16 lanes ({rows / 1e6:.2f} M box rows, "
+                                 f"the rest skipped as done): {lanes_s / 1e6:.0f} M lane evaluations/s")
+                        if ghz:
+                            # per register: a narrower unit runs the 16-lane row as 16 / lanes registers
+                            peak = lanes * ghz * 1e9 * VECTOR_PORTS / ROW_VECTOR_OPS
+                            line += (f", {lanes_s / peak:.0%} of the row pass's bound {peak / 1e6:.0f} M/s per core "
+                                     f"({lanes} lanes ({what}) x {ghz:.2f} GHz x {VECTOR_PORTS} vector ops/cycle / "
+                                     f"{ROW_VECTOR_OPS} ops a row register; {ROW_FLOPS} flops a pixel)")
                     print(line, flush=True)
-
 
 if __name__ == "__main__":
     main()

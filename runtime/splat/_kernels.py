@@ -459,9 +459,10 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
     A splat is evaluated a tile row at a time (``_row_pass``: the row's 16 pixels as one vector),
     only on the rows of its box that hold a live pixel. One bit per pixel still compositing, per
     tile row: finished pixels and rows cost nothing later, and a splat that misses the rows and
-    columns still compositing costs one test.
+    columns still compositing costs one test. Returns the row passes it made.
     """
     full = (1 << TILE) - 1
+    passes = 0
     i0 = (t // grid_x) * TILE
     j0 = (t % grid_x) * TILE
     i1 = min(i0 + TILE, height)
@@ -504,6 +505,7 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
                 continue
             dy = v - (np.float32(i0 + r) + _F0_5)
             stop = _row_pass(state, r * TILE, x0, m, u, dy, qa, qb, qc, op, low, cr, cg, cb_, cz)
+            passes += 1
             if stop != 0:
                 rows[r] &= ~stop
                 stopped = True
@@ -525,6 +527,7 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
             image[i, j, 2] = state[_B_PLANE * _PLANE + p] + tr * background[2]
             image[i, j, 3] = _F1 - tr
             depth[i, j] = state[_Z_PLANE * _PLANE + p]
+    return passes
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
@@ -532,24 +535,28 @@ def _composite_worker(th, n_threads, offsets, ids, params, tiles, grid_x, width,
                       image, depth, counter):
     # Every thread takes the next tile from a shared atomic counter: tile costs differ by orders
     # of magnitude (background vs torso), so a static split would leave one core idle.
+    passes = 0
     while True:
         q = _fetch_add(counter, 0, 1)
         if q >= tiles.size:
-            break
-        _composite_tile(tiles[q], offsets, ids, params, grid_x, width, height, background, image, depth)
+            return passes
+        passes += _composite_tile(tiles[q], offsets, ids, params, grid_x, width, height, background, image, depth)
 
 
-def composite_splats(prep: Prepared, bins: Bins):
-    """Stage 3 of ``splat``: (rgba (H, W, 4), depth (H, W)) float32."""
+def composite_splats(prep: Prepared, bins: Bins, stats: dict | None = None):
+    """Stage 3 of ``splat``: (rgba (H, W, 4), depth (H, W)) float32. ``stats`` (a dict) gets
+    "row_passes": the 16-pixel row evaluations made (benchmarks/splat.py's throughput)."""
     gx = (prep.width + TILE - 1) // TILE
     image = np.empty((prep.height, prep.width, 4), np.float32)
     depth = np.empty((prep.height, prep.width), np.float32)
     # Heaviest tiles first (empty ones last: they only write the background), so the tile a
     # thread takes last is short and both cores finish together.
     tiles = np.argsort(-np.diff(bins.offsets), kind="stable")
-    _on_threads(_composite_worker, _threads(), _c(bins.offsets, np.int64), _c(bins.ids, np.int32),
-                _c(bins.params, np.float32), tiles, gx, prep.width, prep.height, prep.background, image, depth,
-                np.zeros(1, np.int64))
+    passes = _on_threads(_composite_worker, _threads(), _c(bins.offsets, np.int64), _c(bins.ids, np.int32),
+                         _c(bins.params, np.float32), tiles, gx, prep.width, prep.height, prep.background, image,
+                         depth, np.zeros(1, np.int64))
+    if stats is not None:
+        stats["row_passes"] = int(sum(passes))
     return image, depth
 
 
