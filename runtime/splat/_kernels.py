@@ -1,25 +1,31 @@
 """The fast path of ``dwg.runtime.splat.splat``: numba projection, one depth sort, numba tile
 binning and per-tile compositing. The only module of the package that imports numba.
 
-A parallel numba per-Gaussian projection (the same float64 formulas as the reference, written as
-scalars; it also counts NaN and inf inputs), one depth sort per frame (numpy's SIMD sort of packed
-depth|index keys, equal to the stable argsort), numba tile binning (parallel over slices of the
-depth order) and per-tile compositing (each thread takes the next tile, heaviest first, from an
-atomic counter, since tile costs differ by orders of magnitude; it reads the splats' rows regrouped
+A numba per-Gaussian projection (the same float64 formulas as the reference, written as scalars;
+it also counts NaN and inf inputs), one depth sort per frame (numpy's SIMD sort of packed
+depth|index keys, equal to the stable argsort), numba tile binning (over slices of the depth
+order) and per-tile compositing (each thread takes the next tile, heaviest first, from an atomic
+counter, since tile costs differ by orders of magnitude; it reads the splats' rows regrouped
 by screen tile, not in input order, so they stay in cache; a pixel leaves its row's live bitmask
-when its transmittance is spent, so later splats skip it; JIT cached on disk, so only the first run
-on a machine pays the compile). The fast path bins a splat only into the getRect tiles that hold a
-pixel centre of its alpha >= 1/255 box: the tiles it drops are ones where every pixel would skip
-the splat, so the image is the getRect image bit for bit, with fewer (tile, splat) pairs. In a
-tile, a pixel whose quadratic form already puts alpha under 1/255 skips the exp, and a splat that
-misses the rows and columns still compositing costs one test.
+when its transmittance is spent, so later splats skip it; JIT cached on disk, so only the first
+run on a machine pays the compile). The kernels are plain ``nogil`` functions over one slice of
+the work, run at once on Python threads (``_on_threads``), not numba ``parallel=True`` loops:
+those compile several times slower, for the same speed. The fast path bins a splat only into the
+getRect tiles that hold a pixel centre of its alpha >= 1/255 box: the tiles it drops are ones
+where every pixel would skip the splat, so the image is the getRect image bit for bit, with fewer
+(tile, splat) pairs. In a tile, a splat is evaluated one tile row (16 pixels) at a time as one
+LLVM vector (``_row_pass``, written as LLVM IR), on the rows of its box that still hold a live
+pixel; a splat that misses the rows and columns still compositing costs one test.
 """
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numba
 import numpy as np
+from llvmlite import ir
 from numba.core import cgutils, types
 from numba.cpython.unsafe.numbers import trailing_zeros
 from numba.extending import intrinsic
@@ -44,27 +50,19 @@ def _fetch_add(typingctx, counter, index, value):
 
     return types.int64(counter, types.intp, types.int64), codegen
 
-_F0 = np.float32(0.0)
 _F0_5 = np.float32(0.5)
 _F1 = np.float32(1.0)
 _FM0_5 = np.float32(-0.5)
-_ALPHA_MAX = np.float32(ALPHA_MAX)
 _ALPHA_MIN = np.float32(ALPHA_MIN)
-_T_MIN = np.float32(T_MIN)
-# Cephes' expf: exp(x) = 2^n exp(x - n ln 2), ln 2 split in two for an exact product, and a degree-7
-# polynomial on [-ln2/2, ln2/2]; below _EXP_LO the result would be a denormal (and alpha < 1/255).
-_EXP_LO = np.float32(-87.0)
-_LOG2E = np.float32(1.44269504088896341)
-_LN2_HI = np.float32(0.693359375)
-_LN2_LO = np.float32(-2.12194440e-4)
-_EXP_P0, _EXP_P1, _EXP_P2, _EXP_P3, _EXP_P4, _EXP_P5 = (np.float32(c) for c in (
-    1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1))
+# Cephes' expf (see _vector_math's exp_neg).
+_EXP_LO = -30.0
+_LOG2E = 1.44269504088896341
+_LN2_HI, _LN2_LO = 0.693359375, -2.12194440e-4
+_EXP_POLY = (1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1,
+             5.0000001201e-1)
 # Columns of the per-splat parameter rows handed to the compositor (front-to-back order).
 _U, _V, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _EX, _EY, _RE = range(13)
 _NPARAM = 13
-# Boxes narrower than this many columns in a tile are composited pixel by pixel, wider ones a
-# 16-lane row at a time (measured: the sample's mesh-bound splats are 1-3 px wide).
-_NARROW = 4
 
 
 @dataclass
@@ -87,9 +85,9 @@ class Prepared:
     height: int
 
 
-@numba.njit(parallel=True, cache=True)
-def _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, height,
-                    params, rects, radii, depth, drawn):
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, viewmat, K, width, height,
+                   params, rects, radii, depth, drawn):
     """Per-Gaussian EWA projection, the scalar twin of ``project_gaussians`` (float64 maths).
 
     The inputs may be float32 or float64 (each value is read into float64, exactly as a cast of
@@ -103,7 +101,8 @@ def _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, hei
     limy = FOV_CLAMP * height / (2 * fy)
     V = viewmat
     bad = 0
-    for g in numba.prange(means.shape[0]):
+    n = means.shape[0]
+    for g in range(n * th // n_threads, n * (th + 1) // n_threads):
         radii[g] = 0
         drawn[g] = False
         mx, my, mz = np.float64(means[g, 0]), np.float64(means[g, 1]), np.float64(means[g, 2])
@@ -202,7 +201,7 @@ def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, h
                    background=None, sh_degree=None) -> Prepared:
     """Stage 1 of ``splat``: check, project (numba, per Gaussian) and depth-sort once per frame."""
     args = (means, quats, scales, opacities, colors, viewmat, K, width, height, background, sh_degree)
-    # Shapes here; the values of the per-Gaussian arrays are checked by the parallel kernel.
+    # Shapes here; the values of the per-Gaussian arrays are checked by the projection kernel.
     (means, quats, scales, opacities, colors, viewmat, K, width, height, background,
      sh_degree) = check_inputs(*args, lazy=True)
     if colors.ndim == 3:
@@ -219,8 +218,9 @@ def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, h
     radii = np.empty(n, np.int32)
     depth = np.empty(n, np.float64)
     drawn = np.empty(n, np.bool_)
-    if _project_kernel(means, quats, scales, opacities, rgb, viewmat, K, width, height,
-                       params, rects, radii, depth, drawn):
+    bad = _on_threads(_project_slice, _threads(), _c(means), _c(quats), _c(scales), _c(opacities), _c(rgb),
+                      viewmat, K, width, height, params, rects, radii, depth, drawn)
+    if sum(bad):
         check_inputs(*args)  # raises, naming the array that holds the NaN or inf
     # drawn leaves out splats whose peak alpha (their opacity) is under 1/255: skipped everywhere.
     order = _depth_order_fast(depth, drawn)
@@ -230,175 +230,257 @@ def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, h
 def _depth_order_fast(depths: np.ndarray, drawn: np.ndarray) -> np.ndarray:
     """``depth_order`` of the ``drawn`` splats, by one numpy SIMD sort of packed uint64 keys.
 
-    A key is the depth's float64 bit pattern (monotonic for positive floats) with its low
-    ``shift`` bits replaced by the Gaussian's index, so sorting the keys orders by truncated depth,
-    then by index; the rare runs of equal truncated depth are then put in full-depth order by a
-    stable insertion sort, which gives the stable float64 argsort's order exactly.
+    A key is the depth's float64 bit pattern (monotonic for positive floats: drawn depths are
+    > NEAR) with its low ``shift`` bits replaced by the Gaussian's index, so sorting the keys
+    orders by truncated depth, then by index; the rare runs of equal truncated depth are then put
+    in full-depth order, ties by index, which gives the stable float64 argsort's order exactly.
+    numpy, not numba: as fast here, and nothing to compile on a fresh install.
     """
-    shift = max(1, int(depths.size - 1).bit_length())
-    keys, m = _depth_keys(depths, drawn, np.uint64(shift))
+    shift = np.uint64(max(1, int(depths.size - 1).bit_length()))
+    index = np.flatnonzero(drawn).astype(np.uint64)
+    keys = ((depths.view(np.uint64)[index] >> shift) << shift) | index
     keys.sort()
-    return _keys_to_order(keys, m, depths, np.uint64(shift))
-
-
-@numba.njit(cache=True)
-def _depth_keys(depths, drawn, shift):
-    # Serial: one pass of shifts is memory-bound; parallel it measured 11 ms vs 0.26 ms serial for
-    # 100k on the loaded 2-core box (it waits for the busy core), and compiles 1 s slower.
-    bits = depths.view(np.uint64)
-    keys = np.empty(depths.size, np.uint64)
-    m = 0
-    for g in range(depths.size):
-        if drawn[g]:  # drawn depths are > NEAR > 0
-            keys[g] = ((bits[g] >> shift) << shift) | np.uint64(g)
-            m += 1
-        else:
-            keys[g] = np.uint64(0xFFFFFFFFFFFFFFFF)  # sorts after every drawn key
-    return keys, m
-
-
-@numba.njit(cache=True)
-def _keys_to_order(keys, m, depths, shift):
-    mask = (np.uint64(1) << shift) - np.uint64(1)
-    order = np.empty(m, np.int64)
-    for q in range(m):
-        order[q] = keys[q] & mask
-    a = 0
-    while a < m:
-        b = a + 1
-        while b < m and (keys[b] >> shift) == (keys[a] >> shift):
-            b += 1
-        for i in range(a + 1, b):  # stable insertion sort of order[a:b] by depth (runs are short)
-            x = order[i]
-            zx = depths[x]
-            j = i - 1
-            while j >= a and depths[order[j]] > zx:
-                order[j + 1] = order[j]
-                j -= 1
-            order[j + 1] = x
-        a = b
+    order = (keys & ((np.uint64(1) << shift) - np.uint64(1))).astype(np.int64)
+    truncated = keys >> shift
+    tie = truncated[1:] == truncated[:-1]
+    if tie.any():
+        tied = np.zeros(order.size, bool)
+        tied[1:] |= tie
+        tied[:-1] |= tie
+        at = np.flatnonzero(tied)
+        run = np.cumsum(np.concatenate(([True], ~tie)))[at]  # which run of equal keys
+        sub = order[at]  # index order within each run
+        order[at] = sub[np.lexsort((sub, depths[sub], run))]
     return order
 
 
-@numba.njit(parallel=True, cache=True)
-def _bin_tiles(rects, order, grid_x, n_tiles, n_threads):
-    """Per-tile lists of splat rows, concatenated; each list keeps the ``order`` (depth) order.
+@dataclass
+class Bins:
+    """The splats of each screen tile, front to back.
 
-    Each thread counts, then fills, the pairs of one contiguous slice of ``order``; a slice's
-    entries go after those of the slices before it in every tile, so the lists are the serial
-    ones whatever the thread count.
+    offsets (T+1,) int64: tile t's list is ids[offsets[t]:offsets[t + 1]] (tiles row-major);
+    ids (P,) int32 rows of params; params (M, 13) float32: the drawn splats' Prepared.params rows,
+    regrouped by the tile of their rect's corner (stable in depth order). The lists visit splats
+    spread over the whole input order, so the compositor's reads of input-order rows would miss
+    the cache; regrouped, one tile's splats sit in a few compact blocks.
     """
+
+    offsets: np.ndarray
+    ids: np.ndarray
+    params: np.ndarray
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _bin_count(th, n_threads, rects, order, r, counts, corners, grid_x):
+    """Slice ``th`` of the depth order: gather its tile ranges into r (so the fill pass reads
+    them in sequence), count its (tile, splat) pairs per tile into counts (T,) and its splats per
+    corner tile into corners (T,)."""
     n = order.size
-    # Tile ranges gathered once in depth order, so both passes below read them in sequence.
-    r = np.empty((n, 4), np.int32)
-    for q in numba.prange(n):
+    n_tiles = counts.size
+    for q in range(n * th // n_threads, n * (th + 1) // n_threads):
         k = order[q]
         r[q, 0], r[q, 1], r[q, 2], r[q, 3] = rects[0, k], rects[1, k], rects[2, k], rects[3, k]
-    counts = np.zeros((n_threads, n_tiles), np.int64)
-    for th in numba.prange(n_threads):
-        for q in range(n * th // n_threads, n * (th + 1) // n_threads):
-            for ty in range(r[q, 2], r[q, 3]):
-                for tx in range(r[q, 0], r[q, 1]):
-                    counts[th, ty * grid_x + tx] += 1
-    offsets = np.zeros(n_tiles + 1, np.int64)
-    cursor = np.empty((n_threads, n_tiles), np.int64)
-    for t in range(n_tiles):
-        c = offsets[t]
-        for th in range(n_threads):
-            cursor[th, t] = c
-            c += counts[th, t]
-        offsets[t + 1] = c
-    ids = np.empty(offsets[n_tiles], np.int32)
-    for th in numba.prange(n_threads):
-        for q in range(n * th // n_threads, n * (th + 1) // n_threads):
-            k = order[q]
-            for ty in range(r[q, 2], r[q, 3]):
-                for tx in range(r[q, 0], r[q, 1]):
-                    t = ty * grid_x + tx
-                    ids[cursor[th, t]] = k
-                    cursor[th, t] += 1
-    return offsets, ids
+        # A rect can be empty past the screen's edge (no list holds it): any corner will do.
+        corners[min(n_tiles - 1, r[q, 2] * grid_x + r[q, 0])] += 1
+        for ty in range(r[q, 2], r[q, 3]):
+            for tx in range(r[q, 0], r[q, 1]):
+                counts[ty * grid_x + tx] += 1
 
 
-def bin_splats(prep: Prepared):
-    """Stage 2 of ``splat``: (offsets (T+1,), ids (P,)) tile lists in front-to-back order."""
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _bin_fill(th, n_threads, r, order, params, cursor, corner_cursor, grid_x, ids, grouped):
+    """Slice ``th`` of the depth order: copy each splat's row to its place in ``grouped`` (the
+    next of its corner tile) and write that place into the lists of its tiles from cursor on."""
+    n = order.size
+    n_tiles = cursor.size
+    for q in range(n * th // n_threads, n * (th + 1) // n_threads):
+        k = order[q]
+        c = min(n_tiles - 1, r[q, 2] * grid_x + r[q, 0])
+        j = corner_cursor[c]
+        corner_cursor[c] = j + 1
+        for f in range(params.shape[1]):
+            grouped[j, f] = params[k, f]
+        for ty in range(r[q, 2], r[q, 3]):
+            for tx in range(r[q, 0], r[q, 1]):
+                t = ty * grid_x + tx
+                ids[cursor[t]] = j
+                cursor[t] += 1
+
+
+def _slice_cursors(counts):
+    """counts (threads, T) -> (offsets (T+1,), cursor (threads, T)): where each slice's entries of
+    each tile start, the slices of a tile one after another in slice (depth) order."""
+    ends = np.cumsum(counts.sum(0))
+    offsets = np.zeros(counts.shape[1] + 1, np.int64)
+    offsets[1:] = ends
+    cursor = offsets[:-1] + np.cumsum(counts, axis=0) - counts
+    return offsets, np.ascontiguousarray(cursor)
+
+
+def bin_splats(prep: Prepared) -> Bins:
+    """Stage 2 of ``splat``: the tile lists in front-to-back order, over regrouped rows.
+
+    Each thread counts, then fills, the pairs of one contiguous slice of the depth order; a
+    slice's entries go after those of the slices before it in every tile (and in every corner
+    group), so the lists are the serial ones whatever the thread count. Only storage moves in the
+    regrouping: each list keeps its splats and their depth order, so the image is the same.
+    """
     gx = (prep.width + TILE - 1) // TILE
     gy = (prep.height + TILE - 1) // TILE
-    return _bin_tiles(prep.rects, prep.order, gx, gx * gy, numba.get_num_threads())
+    n_threads = _threads()
+    r = np.empty((prep.order.size, 4), np.int32)
+    counts = np.zeros((n_threads, gx * gy), np.int64)
+    corners = np.zeros((n_threads, gx * gy), np.int64)
+    _on_threads(_bin_count, n_threads, prep.rects, prep.order, r, counts, corners, gx,
+                per_thread=(counts, corners))
+    offsets, cursor = _slice_cursors(counts)
+    _, corner_cursor = _slice_cursors(corners)
+    ids = np.empty(offsets[-1], np.int32)
+    grouped = np.empty((prep.order.size, _NPARAM), np.float32)
+    _on_threads(_bin_fill, n_threads, r, prep.order, prep.params, cursor, corner_cursor, gx, ids, grouped,
+                per_thread=(cursor, corner_cursor))
+    return Bins(offsets, ids, grouped)
+
+
+# The pixel state of a tile: planes of TILE * TILE float32 (row-major), T first.
+_T_PLANE, _R_PLANE, _G_PLANE, _B_PLANE, _Z_PLANE = range(5)
+_PLANE = TILE * TILE
+
+
+def _vector_math(builder, module):
+    """Helpers emitting <TILE x float> LLVM IR (a tile row is one vector: one AVX-512 register,
+    or two AVX2 ones, as LLVM legalises it for the CPU)."""
+    f32 = ir.FloatType()
+    vec = ir.VectorType(f32, TILE)
+
+    def const(x):
+        return ir.Constant(vec, [ir.Constant(f32, float(np.float32(x)))] * TILE)
+
+    def splat_(x):
+        v = builder.insert_element(ir.Constant(vec, ir.Undefined), x, ir.Constant(ir.IntType(32), 0))
+        return builder.shuffle_vector(v, ir.Constant(vec, ir.Undefined),
+                                      ir.Constant(ir.VectorType(ir.IntType(32), TILE), [0] * TILE))
+
+    name = f"v{TILE}f32"
+    fma_fn = cgutils.get_or_insert_function(module, ir.FunctionType(vec, [vec] * 3), f"llvm.fma.{name}")
+    floor_fn = cgutils.get_or_insert_function(module, ir.FunctionType(vec, [vec]), f"llvm.floor.{name}")
+
+    def fma(a, b, c):
+        return builder.call(fma_fn, [a, b, c])
+
+    def vmin(a, b):
+        return builder.select(builder.fcmp_ordered("<", a, b), a, b)
+
+    def vmax(a, b):
+        return builder.select(builder.fcmp_ordered(">", a, b), a, b)
+
+    def exp_neg(x):
+        """Cephes' expf (within 2 ulp of libm) for x <= 0, lane-wise and branch-free (numba has no
+        vector exp without Intel's SVML): exp(x) = 2^n exp(x - n ln 2), ln 2 split in two for an
+        exact product, a degree-7 polynomial on [-ln2/2, ln2/2]; 2^n built in the exponent bits.
+        Below _EXP_LO the result would be a denormal (and alpha < 1/255)."""
+        x = vmax(x, const(_EXP_LO))
+        n = builder.call(floor_fn, [fma(x, const(_LOG2E), const(0.5))])
+        neg_n = builder.fneg(n)
+        x = fma(neg_n, const(_LN2_HI), x)
+        x = fma(neg_n, const(_LN2_LO), x)
+        z = builder.fmul(x, x)
+        y = const(_EXP_POLY[0])
+        for c in _EXP_POLY[1:]:
+            y = fma(y, x, const(c))
+        y = builder.fadd(fma(y, z, x), const(1.0))
+        i32v = ir.VectorType(ir.IntType(32), TILE)
+        e = builder.add(builder.fptosi(n, i32v), ir.Constant(i32v, [127] * TILE))
+        pow2 = builder.bitcast(builder.shl(e, ir.Constant(i32v, [23] * TILE)), vec)
+        return builder.fmul(y, pow2)
+
+    return vec, const, splat_, fma, vmin, exp_neg
 
 
 @intrinsic
-def _pow2(typingctx, n):
-    """2^n as float32 for a float32 ``n`` holding a whole number in [-126, 127], built in the
-    exponent bits (int32 lanes only, so a row of them stays one SIMD vector)."""
-    if n != types.float32:
+def _row_pass(typingctx, state, base, x0, lanes, u, dy, qa, qb, qc, op, low, cr, cg, cb, cz):
+    """One splat over the TILE pixels of one tile row, as one vector of TILE float32 lanes.
+
+    state: the tile's pixel planes (5 * TILE * TILE,) float32 (T, r, g, b, depth); base: the row's
+    first pixel; x0: its centre's x; lanes: bits of the pixels to composite (live and in the
+    splat's box). Per lane: power = -(a dx^2 + c dy^2) / 2 - b dx dy; alpha = min(0.99, op
+    exp(power)), 0 where power is outside [low, 0] or alpha < 1/255 (T, colour and depth then stay
+    exactly as they are); a pixel whose T would fall under 1e-4 stops before this splat. Returns
+    the bits of the pixels that stopped (int64).
+    """
+    f32 = types.float32
+    if not (isinstance(state, types.Array) and state.dtype == f32 and state.ndim == 1
+            and all(t == f32 for t in (x0, u, dy, qa, qb, qc, op, low, cr, cg, cb, cz))):
         return None
 
     def codegen(context, builder, signature, args):
-        i32 = context.get_value_type(types.int32)
-        e = builder.add(builder.fptosi(args[0], i32), i32(127))
-        return builder.bitcast(builder.shl(e, i32(23)), context.get_value_type(types.float32))
+        (st, base_, x0_, lanes_, u_, dy_, qa_, qb_, qc_, op_, low_, cr_, cg_, cb_, cz_) = args
+        vec, const, splat_, fma, vmin, exp_neg = _vector_math(builder, builder.module)
+        i64 = ir.IntType(64)
+        data = context.make_array(signature.args[0])(context, builder, st).data
+        base64 = context.cast(builder, base_, signature.args[1], types.int64)
 
-    return types.float32(types.float32), codegen
+        def plane(k):
+            ptr = builder.gep(data, [builder.add(base64, ir.Constant(i64, k * _PLANE))])
+            return builder.bitcast(ptr, vec.as_pointer())
+
+        x = builder.fadd(splat_(x0_), ir.Constant(vec, [ir.Constant(ir.FloatType(), float(c)) for c in range(TILE)]))
+        dx = builder.fsub(splat_(u_), x)
+        qdy = builder.fmul(builder.fmul(qc_, dy_), dy_)
+        bdy = builder.fmul(qb_, dy_)
+        quad = fma(builder.fmul(splat_(qa_), dx), dx, splat_(qdy))
+        power = fma(const(-0.5), quad, builder.fneg(builder.fmul(splat_(bdy), dx)))
+        zero = const(0.0)
+        alpha = vmin(const(ALPHA_MAX), builder.fmul(splat_(op_), exp_neg(vmin(power, zero))))
+        bits = builder.trunc(context.cast(builder, lanes_, signature.args[3], types.int64), ir.IntType(TILE))
+        keep = builder.and_(builder.bitcast(bits, ir.VectorType(ir.IntType(1), TILE)),
+                            builder.and_(builder.and_(builder.fcmp_ordered(">=", power, splat_(low_)),
+                                                      builder.fcmp_ordered("<=", power, zero)),
+                                         builder.fcmp_ordered(">=", alpha, const(ALPHA_MIN))))
+        alpha = builder.select(keep, alpha, zero)
+        t_ptr = plane(_T_PLANE)
+        t = builder.load(t_ptr, align=4)
+        t_next = builder.fmul(t, builder.fsub(const(1.0), alpha))
+        stop = builder.and_(keep, builder.fcmp_ordered("<", t_next, const(T_MIN)))
+        w = builder.select(stop, zero, builder.fmul(alpha, t))
+        for k, c in ((_R_PLANE, cr_), (_G_PLANE, cg_), (_B_PLANE, cb_), (_Z_PLANE, cz_)):
+            ptr = plane(k)
+            builder.store(fma(splat_(c), w, builder.load(ptr, align=4)), ptr, align=4)
+        builder.store(builder.select(stop, t, t_next), t_ptr, align=4)
+        return builder.zext(builder.bitcast(stop, ir.IntType(TILE)), i64)
+
+    return types.int64(*([state, base, x0, lanes] + [f32] * 11)), codegen
 
 
-@numba.njit(cache=True, inline="always")
-def _exp_neg(x):
-    """exp(x) in float32 for x <= 0 (Cephes' expf: within 2 ulp of libm), branch-free so that a
-    row of pixels evaluates as one SIMD loop (numba has no vector exp without Intel's SVML)."""
-    x = max(x, _EXP_LO)
-    n = np.floor(x * _LOG2E + _F0_5)
-    x = x - n * _LN2_HI
-    x = x - n * _LN2_LO
-    z = x * x
-    y = ((((((_EXP_P0 * x + _EXP_P1) * x + _EXP_P2) * x + _EXP_P3) * x + _EXP_P4) * x + _EXP_P5) * z
-         + x + _F1)
-    return y * _pow2(n)
-
-
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, image, depth):
-    """Composite one 16x16 tile front to back (a plain function: the parallel loop only calls it).
+    """Composite one 16x16 tile front to back.
 
-    A splat is evaluated a tile row at a time: the 16 pixels of a row are one branch-free loop
-    that LLVM turns into SIMD (16 float32 lanes), pixels outside the splat's box, finished or off
-    the image getting alpha 0, which leaves them exactly unchanged. Rows and whole splats that
-    miss what is still compositing are skipped with bit tests, as before.
+    A splat is evaluated a tile row at a time (``_row_pass``: the row's 16 pixels as one vector),
+    only on the rows of its box that hold a live pixel. One bit per pixel still compositing, per
+    tile row: finished pixels and rows cost nothing later, and a splat that misses the rows and
+    columns still compositing costs one test. Returns the row passes it made.
     """
     full = (1 << TILE) - 1
+    passes = 0
     i0 = (t // grid_x) * TILE
     j0 = (t % grid_x) * TILE
     i1 = min(i0 + TILE, height)
     j1 = min(j0 + TILE, width)
-    # Planar per-pixel state (row-major 16x16), so a row is 16 consecutive lanes of each.
-    buf = np.zeros((6, TILE * TILE), np.float32)
-    trans, acc_r, acc_g, acc_b, acc_z, live = buf[0], buf[1], buf[2], buf[3], buf[4], buf[5]
-    # One bit per pixel still compositing, per tile row: finished pixels cost nothing later.
+    state = np.zeros(5 * _PLANE, np.float32)
+    state[:_PLANE] = _F1  # T
     rows = np.zeros(TILE, np.int64)
     for i in range(i1 - i0):
         rows[i] = (1 << (j1 - j0)) - 1
-        for c in range(j1 - j0):
-            live[i * TILE + c] = _F1
-    for p in range(TILE * TILE):
-        trans[p] = _F1
-    active = (i1 - i0) * (j1 - j0)
     # Bounding bits of what is still live: rows holding a live pixel and the union of live
     # columns; a splat whose box misses them costs one test (a body's inner tiles fill up early).
     live_rows = (1 << (i1 - i0)) - 1
     live_cols = rows[0]
-    # Pixel centres' x offsets in the tile, in float32 as the scalar loop had them.
-    xs = np.empty(TILE, np.float32)
-    for c in range(TILE):
-        xs[c] = np.float32(j0 + c) + _F0_5
+    x0 = np.float32(j0) + _F0_5
     for s in range(offsets[t], offsets[t + 1]):
         k = ids[s]
-        # Scalars in locals: the stores into the pixel state could alias params for the compiler.
         u, v, op = params[k, _U], params[k, _V], params[k, _OP]
-        qa, qb, qc = params[k, _CA], params[k, _CB], params[k, _CC]
-        cr, cg, cb_, cz = params[k, _R], params[k, _G], params[k, _B], params[k, _Z]
         ex, ey = params[k, _EX], params[k, _EY]
-        # power below this gives alpha < 1/255 (with a margin): those pixels are skipped.
-        low = _FM0_5 * params[k, _RE]
         # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, within the tile.
         ra = max(i0, int(np.ceil(v - ey - _F0_5)))
         rb = min(i1 - 1, int(np.floor(v + ey - _F0_5)))
@@ -410,11 +492,11 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
         rspan = live_rows & (full >> (TILE - 1 - (rb - i0))) & ~((1 << (ra - i0)) - 1)
         if rspan == 0 or (live_cols & span) == 0:
             continue
-        # The box's columns as pixel-centre x (whole numbers + 0.5: exact in float32).
-        x_lo = np.float32(j0 + ca) + _F0_5
-        x_hi = np.float32(j0 + cb) + _F0_5
-        narrow = cb - ca < _NARROW
-        stopped = 0
+        qa, qb, qc = params[k, _CA], params[k, _CB], params[k, _CC]
+        cr, cg, cb_, cz = params[k, _R], params[k, _G], params[k, _B], params[k, _Z]
+        # power below this gives alpha < 1/255 (with a margin): those pixels are skipped.
+        low = _FM0_5 * params[k, _RE]
+        stopped = False
         while rspan != 0:
             r = trailing_zeros(rspan)
             rspan &= rspan - 1
@@ -422,160 +504,109 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
             if m == 0:
                 continue
             dy = v - (np.float32(i0 + r) + _F0_5)
-            if narrow:
-                # A box a few pixels wide (mesh-bound splats): pixel by pixel, as a row pass
-                # would spend 16 lanes on 2 or 3 of them.
-                while m != 0:
-                    c = trailing_zeros(m)
-                    m &= m - 1
-                    dx = u - xs[c]
-                    power = _FM0_5 * (qa * dx * dx + qc * dy * dy) - qb * dx * dy
-                    if power < low:
-                        continue
-                    alpha = min(_ALPHA_MAX, op * np.exp(power))
-                    alpha = alpha if (power <= 0) & (alpha >= _ALPHA_MIN) else _F0
-                    p = r * TILE + c
-                    t_next = trans[p] * (_F1 - alpha)
-                    if t_next < _T_MIN:
-                        rows[r] &= ~(1 << c)
-                        live[p] = _F0
-                        stopped += 1
-                        continue
-                    w = alpha * trans[p]
-                    acc_r[p] += cr * w
-                    acc_g[p] += cg * w
-                    acc_b[p] += cb_ * w
-                    acc_z[p] += cz * w
-                    trans[p] = t_next
-            elif _composite_row(buf, r * TILE, xs, u, dy, qa, qb, qc, op, low, cr, cg, cb_, cz, x_lo, x_hi):
-                m = 0
-                for c in range(TILE):
-                    if buf[5, r * TILE + c] != _F0:
-                        m |= 1 << c
-                    elif rows[r] & (1 << c):
-                        stopped += 1
-                rows[r] = m
+            stop = _row_pass(state, r * TILE, x0, m, u, dy, qa, qb, qc, op, low, cr, cg, cb_, cz)
+            passes += 1
+            if stop != 0:
+                rows[r] &= ~stop
+                stopped = True
         if stopped:
-            active -= stopped
-            if active == 0:
-                break
             live_rows = 0
             live_cols = 0
             for q in range(i1 - i0):
                 live_cols |= rows[q]
                 if rows[q] != 0:
                     live_rows |= 1 << q
+            if live_rows == 0:
+                break
     for i in range(i0, i1):
         for j in range(j0, j1):
             p = (i - i0) * TILE + (j - j0)
-            image[i, j, 0] = acc_r[p] + trans[p] * background[0]
-            image[i, j, 1] = acc_g[p] + trans[p] * background[1]
-            image[i, j, 2] = acc_b[p] + trans[p] * background[2]
-            image[i, j, 3] = _F1 - trans[p]
-            depth[i, j] = acc_z[p]
+            tr = state[p]
+            image[i, j, 0] = state[_R_PLANE * _PLANE + p] + tr * background[0]
+            image[i, j, 1] = state[_G_PLANE * _PLANE + p] + tr * background[1]
+            image[i, j, 2] = state[_B_PLANE * _PLANE + p] + tr * background[2]
+            image[i, j, 3] = _F1 - tr
+            depth[i, j] = state[_Z_PLANE * _PLANE + p]
+    return passes
 
 
-@numba.njit(cache=True, inline="always", fastmath={"contract"})
-def _composite_row(buf, base, xs, u, dy, qa, qb, qc, op, low, cr, cg, cb_, cz, x_lo, x_hi):
-    """One splat over the 16 pixels of a tile row (buf[:, base:base + 16]: T, r, g, b, depth,
-    live; xs their centres' x), branch-free; returns whether it finished a pixel.
-
-    Pixels whose centre x is outside [x_lo, x_hi] are outside the splat's box. Everything is
-    float32 or a float32 comparison, so LLVM makes the loop SIMD (two 8-lane AVX registers here;
-    contract: multiply-adds fuse, each rounding once). An 8-lane pass for narrow boxes measured
-    twice slower (LLVM unrolls the short loop fully and then leaves it scalar), and so did a
-    per-row chord of the ellipse (its sqrt per row costs as much as the row's SIMD pass).
-    """
-    qdy = qc * dy * dy
-    stops = False
-    for c in range(TILE):
-        p = base + c
-        x = xs[c]
-        dx = u - x
-        power = _FM0_5 * (qa * dx * dx + qdy) - qb * dx * dy
-        alpha = min(_ALPHA_MAX, op * _exp_neg(min(power, _F0)))
-        # A pixel the splat does not reach, or one already finished, gets alpha 0: T, colour and
-        # depth stay exactly as they are.
-        keep = ((buf[5, p] != _F0) & (x >= x_lo) & (x <= x_hi) & (power >= low)
-                & (power <= _F0) & (alpha >= _ALPHA_MIN))
-        alpha = alpha if keep else _F0
-        t = buf[0, p]
-        t_next = t * (_F1 - alpha)
-        # The splat that would take T under 1e-4 is not drawn; the pixel stops before it.
-        stop = t_next < _T_MIN
-        w = _F0 if stop else alpha * t
-        buf[1, p] += cr * w
-        buf[2, p] += cg * w
-        buf[3, p] += cb_ * w
-        buf[4, p] += cz * w
-        buf[0, p] = t if stop else t_next
-        buf[5, p] = _F0 if stop else buf[5, p]
-        stops |= stop
-    return stops
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _composite_worker(th, n_threads, offsets, ids, params, tiles, grid_x, width, height, background,
+                      image, depth, counter):
+    # Every thread takes the next tile from a shared atomic counter: tile costs differ by orders
+    # of magnitude (background vs torso), so a static split would leave one core idle.
+    passes = 0
+    while True:
+        q = _fetch_add(counter, 0, 1)
+        if q >= tiles.size:
+            return passes
+        passes += _composite_tile(tiles[q], offsets, ids, params, grid_x, width, height, background, image, depth)
 
 
-@numba.njit(parallel=True, cache=True)
-def _composite_tiles(offsets, ids, params, tiles, grid_x, width, height, background, image, depth,
-                     counter, n_threads):
-    # One loop body per thread, each taking the next tile from a shared atomic counter: numba's
-    # prange splits its range statically into one block per thread, and tile costs differ by
-    # orders of magnitude (background vs torso), so a static split leaves one core idle.
-    for _ in numba.prange(n_threads):
-        while True:
-            q = _fetch_add(counter, 0, 1)
-            if q >= tiles.size:
-                break
-            _composite_tile(tiles[q], offsets, ids, params, grid_x, width, height, background,
-                            image, depth)
-
-
-@numba.njit(parallel=True, cache=True)
-def _tile_coherent(rects, order, params, ids, grid_x, n_tiles, n_threads):
-    """(params2, ids2): the drawn rows regrouped by the tile of their rect's corner, ids remapped.
-
-    The tile lists visit splats spread over the whole input order, so the compositor's reads of
-    their rows would miss the cache; regrouped, one tile's splats sit in a few compact blocks.
-    Only storage moves: each list keeps its splats and their depth order, so the image is the same.
-    """
-    m = order.size
-    slot = np.empty(params.shape[0], np.int32)
-    # A counting sort by corner tile, stable in depth order, per thread slice as in _bin_tiles.
-    counts = np.zeros((n_threads, n_tiles), np.int64)
-    for th in numba.prange(n_threads):
-        for q in range(m * th // n_threads, m * (th + 1) // n_threads):
-            k = order[q]
-            # A rect can be empty past the screen's edge (no list holds it): any slot will do.
-            counts[th, min(n_tiles - 1, rects[2, k] * grid_x + rects[0, k])] += 1
-    c = 0
-    for t in range(n_tiles):
-        for th in range(n_threads):
-            c, counts[th, t] = c + counts[th, t], c
-    params2 = np.empty((m, params.shape[1]), params.dtype)
-    for th in numba.prange(n_threads):
-        for q in range(m * th // n_threads, m * (th + 1) // n_threads):
-            k = order[q]
-            t = min(n_tiles - 1, rects[2, k] * grid_x + rects[0, k])
-            j = counts[th, t]
-            counts[th, t] = j + 1
-            slot[k] = j
-            for f in range(params.shape[1]):
-                params2[j, f] = params[k, f]
-    ids2 = np.empty(ids.size, np.int32)
-    for s in numba.prange(ids.size):
-        ids2[s] = slot[ids[s]]
-    return params2, ids2
-
-
-def composite_splats(prep: Prepared, offsets, ids):
-    """Stage 3 of ``splat``: (rgba (H, W, 4), depth (H, W)) float32."""
+def composite_splats(prep: Prepared, bins: Bins, stats: dict | None = None):
+    """Stage 3 of ``splat``: (rgba (H, W, 4), depth (H, W)) float32. ``stats`` (a dict) gets
+    "row_passes": the 16-pixel row evaluations made (benchmarks/splat.py's throughput)."""
     gx = (prep.width + TILE - 1) // TILE
     image = np.empty((prep.height, prep.width, 4), np.float32)
     depth = np.empty((prep.height, prep.width), np.float32)
     # Heaviest tiles first (empty ones last: they only write the background), so the tile a
     # thread takes last is short and both cores finish together.
-    tiles = np.argsort(-np.diff(offsets), kind="stable")
-    params, ids = _tile_coherent(prep.rects, prep.order, prep.params, ids, gx, offsets.size - 1,
-                                 numba.get_num_threads())
-    _composite_tiles(offsets, ids, params, tiles, gx, prep.width, prep.height,
-                     prep.background, image, depth, np.zeros(1, np.int64), numba.get_num_threads())
+    tiles = np.argsort(-np.diff(bins.offsets), kind="stable")
+    passes = _on_threads(_composite_worker, _threads(), _c(bins.offsets, np.int64), _c(bins.ids, np.int32),
+                         _c(bins.params, np.float32), tiles, gx, prep.width, prep.height, prep.background, image,
+                         depth, np.zeros(1, np.int64))
+    if stats is not None:
+        stats["row_passes"] = int(sum(passes))
     return image, depth
+
+
+# --------------------------------------------------------------------------- threads
+
+_pool: ThreadPoolExecutor | None = None
+_pool_size = 0
+_pool_lock = threading.Lock()
+
+
+def _threads() -> int:
+    """Threads a stage runs on: numba's setting (NUMBA_NUM_THREADS, numba.set_num_threads)."""
+    return max(1, int(numba.get_num_threads()))
+
+
+def _c(a, dtype=None):
+    """``a`` C-contiguous (and of ``dtype``): one compiled signature per kernel, not one per layout."""
+    return np.ascontiguousarray(a, dtype)
+
+
+def _on_threads(kernel, n_threads, *args, per_thread=()):
+    """[kernel(th, n_threads, *args) for th in range(n_threads)], run at once: slice 0 on this
+    thread, the others on a pool of worker threads (the kernels are nogil). Arguments listed in
+    ``per_thread`` are (threads, ...) arrays: slice th gets row th.
+
+    Plain njit kernels over a slice, driven from Python threads, rather than numba's parallel=True:
+    a parfor kernel compiles several times slower (seconds each on a fresh install), for the same
+    speed once compiled.
+    """
+    def call(th):
+        a = tuple(x[th] if any(x is p for p in per_thread) else x for x in args)
+        return kernel(th, n_threads, *a)
+
+    if n_threads == 1:
+        return [call(0)]
+    pool = _worker_pool(n_threads - 1)
+    futures = [pool.submit(call, th) for th in range(1, n_threads)]
+    try:
+        first = call(0)
+    finally:
+        rest = [f.result() for f in futures]  # the workers write into our arrays: wait for them
+    return [first] + rest
+
+
+def _worker_pool(size: int) -> ThreadPoolExecutor:
+    global _pool, _pool_size
+    with _pool_lock:
+        if _pool is None or _pool_size < size:
+            if _pool is not None:
+                _pool.shutdown(wait=False)
+            _pool = ThreadPoolExecutor(max_workers=size, thread_name_prefix="dwg-splat")
+            _pool_size = size
+        return _pool
