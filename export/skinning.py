@@ -113,8 +113,14 @@ def export_skinning(parents: tuple = tuple(int(p) for p in SMPLX_PARENTS)) -> by
     """ONNX bytes of :class:`Skinning`, dynamic in frames and in every count (N, M, Vp, Vb, E, S, P).
 
     The graph holds no per-avatar data, so one export serves every avatar with this skeleton."""
+    return skinning_graph(Skinning(parents), len(parents))
+
+
+def skinning_graph(module: torch.nn.Module, num_joints: int = len(SMPLX_PARENTS)) -> bytes:
+    """ONNX bytes of any module with the skinning interface (``export_skinning``'s module, or another
+    revision's for a benchmark to compare), exported as ``export_skinning`` does."""
     from torch.export import Dim
-    args = _example_inputs(J=len(parents))
+    args = _example_inputs(J=num_joints)
     f, n, m, e, sh, p = (Dim("frames", min=1), Dim("free", min=2), Dim("bound", min=2), Dim("expressions", min=1),
                          Dim("shapes", min=1), Dim("keypoints", min=1))
     frame_only = {0: f}
@@ -129,7 +135,7 @@ def export_skinning(parents: tuple = tuple(int(p) for p in SMPLX_PARENTS)) -> by
                     f"{prefix}_shapedirs": {0: sh, 1: v}, f"{prefix}_posedirs": {1: 3 * c},
                     f"{prefix}_posedir_index": {0: v}})
     dyn = tuple(dyn[name] for name in SKINNING_INPUTS)
-    return _export(Skinning(parents), args, SKINNING_INPUTS, SKINNING_OUTPUTS, dyn)
+    return _export(module, args, SKINNING_INPUTS, SKINNING_OUTPUTS, dyn)
 
 
 @functools.lru_cache(maxsize=None)

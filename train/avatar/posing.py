@@ -19,15 +19,23 @@ Gaussians, posed mesh-bound Gaussians, 144 joints, posed template body vertices.
   the skinning transform of joint j is S_j = G_j B_j^-1 with G_j the posed joint-to-world
   transform and B_j the bind (canonical) one, so canonical points map straight to posed space.
   ``transl`` is added last.
-- Free Gaussians: linear blend skinning with weights W (N, 55), one matrix product with the
-  flattened skinning transforms (measured faster in onnxruntime than gathering the top-K: see
-  benchmarks/skinning.py), positions and quaternions from elementwise products (onnxruntime runs
-  (N, 3, 3) batched products one tiny matrix at a time). The orientation is rotated by
+- Free Gaussians: linear blend skinning with weights W (N, 55), one matrix product (12 F, 55) x (55, N)
+  of the flattened skinning transforms with the transposed weights for all F frames (measured faster
+  in onnxruntime than gathering the top-K: see benchmarks/skinning.py). The orientation is rotated by
   the blended linear part L, turned into the nearest-rotation quaternion by Shepperd's construction
   on L (the branch with the largest diagonal term) and normalised; exact when L is a rotation, a
   close and continuous stand-in for the polar factor where weights mix joints.
+- Layout: every per-Gaussian quantity is computed per component, as (F, N) rows (structure of
+  arrays): the product above yields one contiguous row per transform entry, (F, N, C) inputs are
+  split into C rows once, and each output is interleaved once at the end. onnxruntime runs an
+  elementwise op on contiguous same-shape rows at memory speed; on the (F, N, 3, 4) layout, slicing
+  an entry, broadcasting an (N, 1) factor, or selecting with Where took 10 to 40 times longer per
+  element (the same graph measured 42 ms per frame in that layout, see benchmarks/skinning.py
+  ``--baseline``). Shepperd's branch is therefore chosen by 0/1 factors, not Where.
 - Mesh-bound Gaussians: a Gaussian sits at its barycentrics on its triangle and turns with the
   triangle's frame (e1 along edge v0->v1, e3 the normal, e2 = e3 x e1) times its local rotation.
+  The frame's quaternion is taken once per triangle, then the triangle's quaternion and corners are
+  gathered per Gaussian as one 13-float record.
 - Joints: the 55 posed joints (on the reshaped skeleton), then the P extra keypoints skinned like
   free Gaussians from their canonical positions (they do not take the shape displacement).
 
@@ -50,34 +58,68 @@ from torch import nn
 
 from dwg.runtime.smplx_tables import SMPLX_PARENTS
 
+def components(x: torch.Tensor) -> tuple:
+    """The last axis of ``x`` (..., C) as C contiguous tensors (...): moved to the front, then split
+    (onnxruntime splits or slices along a last axis of 3 or 4 element by element, several times slower).
+    The flattening in between keeps onnxruntime's layout optimiser from moving the transpose past the
+    split, which would bring back the slow split."""
+    return tuple(c.reshape(x.shape[:-1]) for c in x.movedim(-1, 0).reshape(x.shape[-1], 1, -1).unbind(0))
+
+
+def interleave(rows) -> torch.Tensor:
+    """Inverse of ``components``: C same-shape tensors (...) -> (..., C), stacked in front, then moved last
+    (onnxruntime concatenates along a new last axis element by element)."""
+    return torch.stack(tuple(rows), 0).movedim(0, -1)
+
+
+def quat_mul_rows(a, b) -> tuple:
+    """Hamilton product of wxyz quaternions given as their four components (same-shape tensors each)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw)
+
+
 def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Hamilton product of wxyz quaternions (..., 4)."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([aw * bw - ax * bx - ay * by - az * bz,
-                        aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx,
-                        aw * bz + ax * by - ay * bx + az * bw], -1)
+    return interleave(quat_mul_rows(components(a), components(b)))
+
+
+def quat_rows_from_matrix(m) -> tuple[tuple, torch.Tensor]:
+    """Rotation-like matrices given as their nine entries m00, m01, .., m22 (row-major, same-shape tensors)
+    -> (the wxyz quaternion's four components, not yet of unit length; 1 / their norm), by Shepperd's
+    branch on the largest diagonal term.
+
+    Each branch's candidate is the quaternion times 4 q_i for its own i (row i of the symmetric matrix
+    K = 4 q q^T): only the scale differs. The branch is chosen as argmax would (the first largest t),
+    as one-hot 0/1 factors rather than selects: onnxruntime's Where is tens of times slower than a
+    product on the same rows, and multiplying by exactly 1 and 0 and adding zeros changes no value."""
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m
+    s, d = m00 + m11, m00 - m11
+    t0, t1, t2, t3 = 1 + s + m22, 1 + d - m22, 1 - d - m22, 1 - s + m22
+    a, b, c = m21 - m12, m02 - m20, m10 - m01
+    d, e, f = m10 + m01, m02 + m20, m21 + m12
+    max23 = torch.maximum(t2, t3)
+    use0 = (t0 >= torch.maximum(t1, max23)).to(t0.dtype)
+    use1, use2 = (t1 >= max23).to(t0.dtype), (t2 >= t3).to(t0.dtype)
+    not0 = 1 - use0
+    c1 = not0 * use1
+    not01 = not0 - c1
+    c2 = not01 * use2
+    c3 = not01 - c2
+    q = (use0 * t0 + c1 * a + c2 * b + c3 * c,
+         use0 * a + c1 * t1 + c2 * d + c3 * e,
+         use0 * b + c1 * d + c2 * t2 + c3 * f,
+         use0 * c + c1 * e + c2 * f + c3 * t3)
+    return q, 1 / torch.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).clamp(min=1e-20)
 
 
 def quat_from_matrix(m: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) -> unit wxyz quaternions (..., 4), Shepperd's branch on the largest diagonal term."""
-    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
-    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
-    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    # Each candidate is the quaternion times 4 q_i for its own i: only the scale differs. Built one
-    # by one (not stacked, then split) and chosen by comparisons as argmax would (the first
-    # largest t): the same values in fewer graph ops over all Gaussians.
-    t0, t1, t2, t3 = 1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22
-    a, b, c = m21 - m12, m02 - m20, m10 - m01
-    d, e, f = m10 + m01, m02 + m20, m21 + m12
-    use0 = ((t0 >= t1) & (t0 >= t2) & (t0 >= t3))[..., None]
-    use1 = ((t1 >= t2) & (t1 >= t3))[..., None]
-    use2 = (t2 >= t3)[..., None]
-    q = torch.where(use0, torch.stack([t0, a, b, c], -1), torch.where(
-        use1, torch.stack([a, t1, d, e], -1), torch.where(
-            use2, torch.stack([b, d, t2, f], -1), torch.stack([c, e, f, t3], -1))))
-    return q / torch.sqrt((q * q).sum(-1, keepdim=True)).clamp(min=1e-20)
+    q, inv = quat_rows_from_matrix(components(m.flatten(-2)))
+    return interleave(c * inv for c in q)
 
 
 def rodrigues(v: torch.Tensor) -> torch.Tensor:
@@ -94,14 +136,29 @@ def rodrigues(v: torch.Tensor) -> torch.Tensor:
     return torch.eye(3, dtype=v.dtype) + s * K + (1.0 - c) * (K @ K)
 
 
+def _cross_rows(a, b) -> tuple:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _unit_rows(a) -> tuple:
+    inv = 1 / torch.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).clamp(min=1e-20)
+    return tuple(x * inv for x in a)
+
+
+def triangle_frame_rows(v0, v1, v2) -> tuple:
+    """Triangle corners as xyz components (three tensors each) -> the frame's nine entries, row-major,
+    of the matrix with columns e1, e2, normal."""
+    a = tuple(p - o for p, o in zip(v1, v0))
+    b = tuple(p - o for p, o in zip(v2, v0))
+    e1, n = _unit_rows(a), _unit_rows(_cross_rows(a, b))
+    e2 = _cross_rows(n, e1)
+    return tuple(col[r] for r in range(3) for col in (e1, e2, n))
+
+
 def triangle_frames(v: torch.Tensor) -> torch.Tensor:
     """Triangle corners (..., 3, 3) (corner, xyz) -> frames (..., 3, 3) with columns e1, e2, normal."""
-    a, b = v[..., 1, :] - v[..., 0, :], v[..., 2, :] - v[..., 0, :]
-    e1 = a / torch.sqrt((a * a).sum(-1, keepdim=True)).clamp(min=1e-20)
-    n = torch.linalg.cross(a, b)
-    n = n / torch.sqrt((n * n).sum(-1, keepdim=True)).clamp(min=1e-20)
-    e2 = torch.linalg.cross(n, e1)
-    return torch.stack([e1, e2, n], -1)
+    c = components(v.flatten(-2))
+    return interleave(triangle_frame_rows(c[0:3], c[3:6], c[6:9])).reshape(v.shape)
 
 
 def kinematic_levels(parents) -> list:
@@ -144,13 +201,37 @@ def skinning_transforms(pose: torch.Tensor, rest_joints: torch.Tensor, bind_inve
     return G, (G @ bind_inverse.to(d)[None])[:, :, :3, :]
 
 
+def blended_rows(weights: torch.Tensor, S: torch.Tensor) -> tuple:
+    """Skin weights (N, J) and transforms S (F, J, 3, 4) -> the blended transforms' twelve entries,
+    row-major, (F, N) each: one matrix product (12 F, J) x (J, N), so that each entry is a contiguous
+    block and the weights (the largest array) are read once for all F frames (onnxruntime reads the
+    transposed weights in the product's own stride)."""
+    F, J = S.shape[:2]
+    rows = torch.matmul(S.reshape(F, J, 12).permute(2, 0, 1).reshape(12 * F, J), weights.transpose(0, 1))
+    return rows.reshape(12, F, -1).unbind(0)
+
+
+def transform_rows(m, points, transl=None) -> tuple:
+    """Transforms given as their twelve entries (row-major) applied to points given as x, y, z; plus
+    ``transl`` (x, y, z) if given. Any shapes that broadcast, e.g. (F, N) entries with (N,) points."""
+    out = []
+    for r in range(3):
+        shift = m[4 * r + 3] if transl is None else m[4 * r + 3] + transl[r]
+        out.append(m[4 * r] * points[0] + m[4 * r + 1] * points[1] + m[4 * r + 2] * points[2] + shift)
+    return tuple(out)
+
+
 def skin_gaussians(weights: torch.Tensor, S: torch.Tensor, positions: torch.Tensor, rotations: torch.Tensor,
                    transl: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Linear blend skinning of canonical Gaussians: weights (N, J), S (F, J, 3, 4) float32, positions (F, N, 3),
-    rotations (F, N, 4) wxyz, transl (F, 1, 3) -> posed positions (F, N, 3) and rotations (F, N, 4)."""
-    L = torch.einsum("nj,fjrc->fnrc", weights, S)  # (F, N, 3, 4)
-    pos = (L[..., :3] @ positions[..., None])[..., 0] + L[..., 3] + transl
-    return pos, quat_mul(quat_from_matrix(L[..., :3]), rotations)
+    rotations (F, N, 4) wxyz, transl (F, 1, 3) -> posed positions (F, N, 3) and rotations (F, N, 4).
+
+    Computed per component on (F, N) rows (see the module docstring), stacked once at the end."""
+    m = blended_rows(weights, S)
+    pos = transform_rows(m, components(positions), components(transl))
+    q, inv = quat_rows_from_matrix(m[0:3] + m[4:7] + m[8:11])
+    rot = quat_mul_rows(q, components(rotations))  # |q r| = |q| for unit r: normalised after the product
+    return interleave(pos), interleave(c * inv for c in rot)
 
 
 def pose_feature(rot: torch.Tensor) -> torch.Tensor:
@@ -187,21 +268,6 @@ def pose_correctives(feature: torch.Tensor, posedirs: torch.Tensor, posedir_inde
     return torch.index_select(corr, 1, posedir_index)
 
 
-def blended_transforms(weights: torch.Tensor, S: torch.Tensor) -> torch.Tensor:
-    """Skin weights (N, J) and transforms S (F, J, 3, 4) -> blended transforms (F, N, 3, 4): one matrix
-    product of (N, J) with (F, J, 12)."""
-    F, J = S.shape[:2]
-    return torch.matmul(weights, S.reshape(F, J, 12)).reshape(F, -1, 3, 4)
-
-
-def transform_points(L: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """Transforms (F, N, 3, 4) applied to points (F, N, 3) or (N, 3), elementwise (no tiny matrix products;
-    the columns split off in one op, not gathered one by one)."""
-    c0, c1, c2, c3 = L.unbind(-1)
-    x, y, z = points.unbind(-1)
-    return c0 * x[..., None] + c1 * y[..., None] + c2 * z[..., None] + c3
-
-
 def triangle_gaussians(verts: torch.Tensor, triangles: torch.Tensor, triangle_index: torch.Tensor,
                        barycentrics: torch.Tensor, local_rotations: torch.Tensor,
                        transl: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -209,15 +275,16 @@ def triangle_gaussians(verts: torch.Tensor, triangles: torch.Tensor, triangle_in
     per-Gaussian triangle ids (M,), barycentrics (M, 3), local rotations (M, 4), transl (F, 1, 3) ->
     positions (F, M, 3) and rotations (F, M, 4), float32."""
     F = verts.shape[0]
-    # One frame per triangle (6 Gaussians share it), then gathered per Gaussian.
-    tri = torch.index_select(verts, 1, triangles.reshape(-1)).reshape(F, -1, 3, 3)
-    q_tri = quat_from_matrix(triangle_frames(tri)).to(torch.float32)  # (F, T, 4)
-    rot = quat_mul(torch.index_select(q_tri, 1, triangle_index), local_rotations)
-    ids = triangles[triangle_index]  # (M, 3) corner vertex ids
-    v32 = verts.to(torch.float32)
-    # Three gathers and multiply-adds: onnxruntime's ReduceSum over a middle axis is slow.
-    pos = transl + sum(barycentrics[:, k:k + 1] * torch.index_select(v32, 1, ids[:, k]) for k in range(3))
-    return pos, rot
+    # One frame per triangle (6 Gaussians share it), from its corners as nine (F, T) rows.
+    rows = components(torch.index_select(verts, 1, triangles.reshape(-1)).reshape(F, -1, 9))
+    q, inv = quat_rows_from_matrix(triangle_frame_rows(rows[0:3], rows[3:6], rows[6:9]))
+    # Per triangle its unit quaternion and corners (F, T, 13) float32, gathered per Gaussian in one go
+    # (one gather of 52-byte records costs about what a gather of 4-byte ones does).
+    table = interleave([c * inv for c in q] + list(rows)).to(torch.float32)
+    g = components(torch.index_select(table, 1, triangle_index))
+    b, t = components(barycentrics), components(transl)
+    pos = tuple(t[c] + b[0] * g[4 + c] + b[1] * g[7 + c] + b[2] * g[10 + c] for c in range(3))
+    return interleave(pos), interleave(quat_mul_rows(g[:4], components(local_rotations)))
 
 
 class Skinning(nn.Module):
@@ -247,22 +314,21 @@ class Skinning(nn.Module):
         # The body mesh in float32 (no frames are taken from it).
         body = (body_points + blend_offsets(betas, body_shapedirs) + blend_offsets(expression, body_exprdirs)
                 + pose_correctives(feature, body_posedirs, body_posedir_index))
-        body = transform_points(blended_transforms(body_weights, S), body) + t
+        tr = components(t)
+        body = interleave(transform_rows(blended_rows(body_weights, S), components(body), tr))
 
         # free_shapedirs: the body's shapedirs blended at each Gaussian's binding point (one product
         # here instead of three gathers per Gaussian per frame).
         free = free_positions + blend_offsets(betas, free_shapedirs)
-        L = blended_transforms(free_weights, S)
-        free_pos = transform_points(L, free) + t
-        free_rot = quat_mul(quat_from_matrix(L[..., :3]), free_rotations)
+        free_pos, free_rot = skin_gaussians(free_weights, S, free, free_rotations, t)
 
-        Lk = blended_transforms(keypoint_weights, S)
-        joints = torch.cat([G[:, :, :3, 3].to(torch.float32) + t, transform_points(Lk, keypoints) + t], 1)
+        keys = interleave(transform_rows(blended_rows(keypoint_weights, S), components(keypoints), tr))
+        joints = torch.cat([G[:, :, :3, 3].to(torch.float32) + t, keys], 1)
 
         offsets = (blend_offsets(expression, part_exprdirs) + blend_offsets(betas, part_shapedirs)
                    + pose_correctives(feature, part_posedirs, part_posedir_index))
-        verts = part_points.to(d) + offsets.to(d)
-        verts = transform_points(blended_transforms(part_weights.to(d), S64), verts)  # (F, Vp, 3), transl last
+        verts = components(part_points.to(d) + offsets.to(d))
+        verts = interleave(transform_rows(blended_rows(part_weights.to(d), S64), verts))  # (F, Vp, 3), transl last
         bound_pos, bound_rot = triangle_gaussians(verts, bound_triangles, bound_triangle_index, bound_barycentrics,
                                                   bound_local_rotations, t)
         return free_pos, free_rot, bound_pos, bound_rot, joints, body
