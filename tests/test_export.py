@@ -147,3 +147,34 @@ def test_cli_bad_paths_exit_2_and_leave_nothing(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(l.startswith("dwg-export: error:") for l in err)
     assert os.listdir(tmp_path) == []
+
+
+def test_quaternions_from_matrices_take_the_first_largest_branch():
+    """The graph's Shepperd construction (0/1 branch factors on per-component rows) against the numpy
+    twin's argmax over stacked candidates: general matrices and the ties of exact half-turns."""
+    from dwg.runtime.rotations import quat_from_rotmat
+    from dwg.train.avatar.posing import quat_from_matrix
+    rng = np.random.default_rng(4)
+    half_turns = [2 * np.outer(a, a) / np.dot(a, a) - np.eye(3) for a in
+                  ([1, 0, 0], [0, 1, 0], [0, 0, 1], [1, -1, 0], [0, 1, -1], [-1, 0, 1], [1, -1, 1])]
+    m = np.concatenate([rng.normal(size=(2000, 3, 3)), np.eye(3)[None], np.stack(half_turns)])
+    got = quat_from_matrix(torch.as_tensor(m)).numpy()
+    assert np.abs(got - quat_from_rotmat(m)).max() < 1e-12  # the same candidate, so the same sign
+
+
+def test_skinned_gaussians_match_the_plain_blend():
+    """Per-component skinning of free Gaussians against the (N, 3, 4) blend written out directly."""
+    from dwg.runtime.gaussians import quat_multiply
+    from dwg.runtime.rotations import quat_from_rotmat
+    from dwg.train.avatar.posing import skin_gaussians
+    rng = np.random.default_rng(5)
+    F, N, J = 3, 50, 55
+    w = rng.random((N, J)) ** 8
+    w /= w.sum(1, keepdims=True)
+    S = rng.normal(size=(F, J, 3, 4))
+    pos, rot, t = rng.normal(size=(F, N, 3)), rng.normal(size=(F, N, 4)), rng.normal(size=(F, 1, 3))
+    rot /= np.linalg.norm(rot, axis=-1, keepdims=True)
+    L = np.einsum("nj,fjrc->fnrc", w, S)
+    got_p, got_q = (a.numpy() for a in skin_gaussians(*(torch.as_tensor(a) for a in (w, S, pos, rot, t))))
+    assert np.abs(got_p - (np.einsum("fnrc,fnc->fnr", L[..., :3], pos) + L[..., 3] + t)).max() < 1e-12
+    assert np.abs(got_q - quat_multiply(quat_from_rotmat(L[..., :3]), rot)).max() < 1e-12
