@@ -30,8 +30,10 @@ Gaussians, posed mesh-bound Gaussians, 144 joints, posed template body vertices.
   split into C rows once, and each output is interleaved once at the end. onnxruntime runs an
   elementwise op on contiguous same-shape rows at memory speed; on the (F, N, 3, 4) layout, slicing
   an entry, broadcasting an (N, 1) factor, or selecting with Where took 10 to 40 times longer per
-  element (the same graph measured 42 ms per frame in that layout, see benchmarks/skinning.py
-  ``--baseline``). Shepperd's branch is therefore chosen by 0/1 factors, not Where.
+  element (for 100k free + 61k bound Gaussians on one onnxruntime thread the whole graph measured
+  44 ms per frame in that layout, 16 ms in this one: benchmarks/skinning.py ``--baseline``; of the
+  16, the weight product reads 22 MB of dense weights, ~4 ms). Shepperd's branch is therefore
+  chosen by 0/1 factors, not Where.
 - Mesh-bound Gaussians: a Gaussian sits at its barycentrics on its triangle and turns with the
   triangle's frame (e1 along edge v0->v1, e3 the normal, e2 = e3 x e1) times its local rotation.
   The frame's quaternion is taken once per triangle, then the triangle's quaternion and corners are
