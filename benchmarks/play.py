@@ -107,6 +107,13 @@ def splat_kernels(module):
         yield
         return
     import dwg.runtime.splat._kernels  # noqa: F401
+    if not hasattr(module, "Bins"):
+        # Revisions before the regrouping binning: bin_splats returned (offsets, ids), which their
+        # composite_splats took as two arguments; today's splat() passes the one result on.
+        import types
+        old = module
+        module = types.SimpleNamespace(**vars(old))
+        module.composite_splats = lambda prep, bins: old.composite_splats(prep, *bins)
     saved = sys.modules[key]
     sys.modules[key] = module
     try:
