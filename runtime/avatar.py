@@ -167,6 +167,10 @@ class Avatar:
         if threads:
             opts.intra_op_num_threads = int(threads)
         opts.log_severity_level = 3
+        # onnxruntime's pool threads spin after each run by default: on a 2-core machine they took
+        # the core the splatter's threads (and the encoder) needed next. benchmarks/play.py-style
+        # runs, spinning vs not interleaved in one process: 7 of 8 pairs faster without, up to 1.4x.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.sessions = {}
         check_graphs(asset.graphs, path)
         for name in GRAPH_INPUTS:
