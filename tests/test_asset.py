@@ -137,6 +137,22 @@ def test_graph_registry_refuses_other_interfaces(written):
         check_graphs({"skinning": current["skinning"]}, "a.usdz")
 
 
+def test_graph_bytes_have_their_own_bound(written, tmp_path, monkeypatch):
+    """A graph is bounded in bytes, not by the per-array element bound: a trained avatar's field
+    graph with the paper's hash tables (~100 MB) is larger than any array of 16M Gaussians."""
+    import dwg.usd.read as reader
+    asset, _ = written
+    blob = bytes(range(256)) * 40  # 10240 bytes, more values than any other array of this asset
+    asset = dataclasses.replace(asset, graphs=dict(asset.graphs, skinning=GraphRecord(blob, 2)))
+    write_avatar(asset, tmp_path / "big_graph.usdz")
+    monkeypatch.setattr(reader, "MAX_VALUES", len(blob) - 1)
+    assert read_avatar(tmp_path / "big_graph.usdz").graphs["skinning"].onnx == blob
+    monkeypatch.setattr(reader, "MAX_GRAPH_BYTES", len(blob) - 1)
+    with pytest.raises(AssetError, match=r"Graphs/skinning\.dwg:onnx: 10240 values, more than 10239") as e:
+        read_avatar(tmp_path / "big_graph.usdz")
+    assert "\n" not in str(e.value)
+
+
 def test_package_layout_and_stage_metadata(written):
     from pxr import Usd, UsdGeom, UsdSkel, UsdVol
     asset, path = written

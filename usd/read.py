@@ -38,6 +38,9 @@ MAX_PACKAGE_BYTES = 4 << 30
 MAX_ENTRIES = 64
 MAX_SPECS = 20_000
 MAX_VALUES = 64_000_000  # elements of one array attribute (16M Gaussians' positions)
+# Bytes of one graph: a trained avatar's field graph with the paper's hash tables (16 levels x 2^19
+# entries x 2 features, float32) is ~100 MB; protobuf caps an ONNX model at 2 GB.
+MAX_GRAPH_BYTES = 1 << 30
 _EOCD = b"PK\x05\x06"
 
 
@@ -234,9 +237,10 @@ class _StageReader:
             raise AssetError.at(self.path, fld or f"{pr.GetPath()}.{name}", "attribute is missing", FIX)
         return v
 
-    def array(self, v, dtype, fld):
-        if v is not None and hasattr(v, "__len__") and len(v) > MAX_VALUES:
-            raise AssetError.at(self.path, fld, f"{len(v)} values, more than {MAX_VALUES}", FIX)
+    def array(self, v, dtype, fld, limit: int | None = None):
+        limit = MAX_VALUES if limit is None else limit
+        if v is not None and hasattr(v, "__len__") and len(v) > limit:
+            raise AssetError.at(self.path, fld, f"{len(v)} values, more than {limit}", FIX)
         try:
             return np.array(v, dtype=dtype)
         except (TypeError, ValueError) as e:
@@ -288,7 +292,7 @@ def _read_graphs(r: _StageReader) -> dict:
         version = r.get(gp, "dwg:interfaceVersion", f"{label}.dwg:interfaceVersion")
         if not isinstance(version, int):
             raise AssetError.at(r.path, f"{label}.dwg:interfaceVersion", f"expected an int, got {version!r}", FIX)
-        graphs[gp.GetName()] = GraphRecord(r.array(blob, np.uint8, f"{label}.dwg:onnx").tobytes(), version)
+        graphs[gp.GetName()] = GraphRecord(r.array(blob, np.uint8, f"{label}.dwg:onnx", MAX_GRAPH_BYTES).tobytes(), version)
     return graphs
 
 
