@@ -27,6 +27,11 @@ import numba
 import numpy as np
 from llvmlite import ir
 from numba.core import cgutils, types
+# The intrinsics behind numba's min(), max() and int(): called directly, they lower to the same
+# instructions, without compiling one overload function per argument type on a fresh install.
+from numba.cpython.builtins import cast_int as _int
+from numba.cpython.builtins import max_vararg as _max
+from numba.cpython.builtins import min_vararg as _min
 from numba.cpython.unsafe.numbers import trailing_zeros
 from numba.extending import intrinsic
 
@@ -125,8 +130,8 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, viewmat,
             continue
         u = fx * px / pz + cx
         v = fy * py / pz + cy
-        tx = min(limx, max(-limx, px / pz))
-        ty = min(limy, max(-limy, py / pz))
+        tx = _min((limx, _max((-limx, px / pz))))
+        ty = _min((limy, _max((-limy, py / pz))))
         qn = np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         if qn > 0:
             qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
@@ -156,18 +161,18 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, viewmat,
         if not det > 0:
             continue
         mid = 0.5 * (cxx + cyy)
-        lam = mid + np.sqrt(max(0.1, mid * mid - det))
+        lam = mid + np.sqrt(_max((0.1, mid * mid - det)))
         rad = np.ceil(3.0 * np.sqrt(lam))
-        x0 = min(gx, max(0, int(np.floor((u - 0.5 - rad) / TILE))))
-        x1 = min(gx, max(0, int(np.floor((u - 0.5 + rad + TILE - 1) / TILE))))
-        y0 = min(gy, max(0, int(np.floor((v - 0.5 - rad) / TILE))))
-        y1 = min(gy, max(0, int(np.floor((v - 0.5 + rad + TILE - 1) / TILE))))
+        x0 = _min((gx, _max((0, _int(np.floor((u - 0.5 - rad) / TILE))))))
+        x1 = _min((gx, _max((0, _int(np.floor((u - 0.5 + rad + TILE - 1) / TILE))))))
+        y0 = _min((gy, _max((0, _int(np.floor((v - 0.5 - rad) / TILE))))))
+        y1 = _min((gy, _max((0, _int(np.floor((v - 0.5 + rad + TILE - 1) / TILE))))))
         if x1 <= x0 or y1 <= y0:
             continue
-        radii[g] = int(rad)
+        radii[g] = _int(rad)
         drawn[g] = np.float32(o) >= _ALPHA_MIN
         # Outside this ellipse o exp(power) < 1/255; the margins keep rounding from dropping a pixel.
-        reach = 2.0 * (np.log(255.0 * max(o, ALPHA_MIN)) + 1e-3)
+        reach = 2.0 * (np.log(255.0 * _max((o, ALPHA_MIN))) + 1e-3)
         params[g, _U] = u
         params[g, _V] = v
         params[g, _CA] = cyy / det
@@ -186,14 +191,14 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, viewmat,
         # ones it would skip anyway, so the image is unchanged and the tile lists get shorter.
         u32, v32 = params[g, _U], params[g, _V]
         ex32, ey32 = params[g, _EX], params[g, _EY]
-        ra = int(np.ceil(v32 - ey32 - _F0_5))
-        rb = int(np.floor(v32 + ey32 - _F0_5))
-        ca = int(np.ceil(u32 - ex32 - _F0_5))
-        cb = int(np.floor(u32 + ex32 - _F0_5))
-        rects[0, g] = max(x0, ca // TILE)
-        rects[1, g] = max(rects[0, g], min(x1, cb // TILE + 1))
-        rects[2, g] = max(y0, ra // TILE)
-        rects[3, g] = max(rects[2, g], min(y1, rb // TILE + 1))
+        ra = _int(np.ceil(v32 - ey32 - _F0_5))
+        rb = _int(np.floor(v32 + ey32 - _F0_5))
+        ca = _int(np.ceil(u32 - ex32 - _F0_5))
+        cb = _int(np.floor(u32 + ex32 - _F0_5))
+        rects[0, g] = _max((x0, ca // TILE))
+        rects[1, g] = _max((rects[0, g], _min((x1, cb // TILE + 1))))
+        rects[2, g] = _max((y0, ra // TILE))
+        rects[3, g] = _max((rects[2, g], _min((y1, rb // TILE + 1))))
     return bad
 
 
@@ -281,7 +286,7 @@ def _bin_count(th, n_threads, rects, order, r, counts, corners, grid_x):
         k = order[q]
         r[q, 0], r[q, 1], r[q, 2], r[q, 3] = rects[0, k], rects[1, k], rects[2, k], rects[3, k]
         # A rect can be empty past the screen's edge (no list holds it): any corner will do.
-        corners[min(n_tiles - 1, r[q, 2] * grid_x + r[q, 0])] += 1
+        corners[_min((n_tiles - 1, r[q, 2] * grid_x + r[q, 0]))] += 1
         for ty in range(r[q, 2], r[q, 3]):
             for tx in range(r[q, 0], r[q, 1]):
                 counts[ty * grid_x + tx] += 1
@@ -295,7 +300,7 @@ def _bin_fill(th, n_threads, r, order, params, cursor, corner_cursor, grid_x, id
     n_tiles = cursor.size
     for q in range(n * th // n_threads, n * (th + 1) // n_threads):
         k = order[q]
-        c = min(n_tiles - 1, r[q, 2] * grid_x + r[q, 0])
+        c = _min((n_tiles - 1, r[q, 2] * grid_x + r[q, 0]))
         j = corner_cursor[c]
         corner_cursor[c] = j + 1
         for f in range(params.shape[1]):
@@ -453,25 +458,29 @@ def _row_pass(typingctx, state, base, x0, lanes, u, dy, qa, qb, qc, op, low, cr,
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, image, depth):
+def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, image, depth, state, rows):
     """Composite one 16x16 tile front to back.
 
     A splat is evaluated a tile row at a time (``_row_pass``: the row's 16 pixels as one vector),
     only on the rows of its box that hold a live pixel. One bit per pixel still compositing, per
     tile row: finished pixels and rows cost nothing later, and a splat that misses the rows and
-    columns still compositing costs one test. Returns the row passes it made.
+    columns still compositing costs one test. Returns the row passes it made. state (5 * 256,)
+    float32 and rows (TILE,) int64 are the calling thread's scratch, overwritten.
     """
     full = (1 << TILE) - 1
     passes = 0
     i0 = (t // grid_x) * TILE
     j0 = (t % grid_x) * TILE
-    i1 = min(i0 + TILE, height)
-    j1 = min(j0 + TILE, width)
-    state = np.zeros(5 * _PLANE, np.float32)
-    state[:_PLANE] = _F1  # T
-    rows = np.zeros(TILE, np.int64)
-    for i in range(i1 - i0):
-        rows[i] = (1 << (j1 - j0)) - 1
+    i1 = _min((i0 + TILE, height))
+    j1 = _min((j0 + TILE, width))
+    # Scratch from the caller, reset by loops: np.zeros and slice assignment would each compile
+    # numba's generic allocation and fill code, a good part of a fresh install's first frame.
+    for p in range(_PLANE):
+        state[p] = _F1  # T
+    for p in range(_PLANE, 5 * _PLANE):
+        state[p] = 0
+    for i in range(TILE):
+        rows[i] = (1 << (j1 - j0)) - 1 if i < i1 - i0 else 0
     # Bounding bits of what is still live: rows holding a live pixel and the union of live
     # columns; a splat whose box misses them costs one test (a body's inner tiles fill up early).
     live_rows = (1 << (i1 - i0)) - 1
@@ -482,10 +491,10 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
         u, v, op = params[k, _U], params[k, _V], params[k, _OP]
         ex, ey = params[k, _EX], params[k, _EY]
         # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, within the tile.
-        ra = max(i0, int(np.ceil(v - ey - _F0_5)))
-        rb = min(i1 - 1, int(np.floor(v + ey - _F0_5)))
-        ca = max(j0, int(np.ceil(u - ex - _F0_5))) - j0
-        cb = min(j1 - 1, int(np.floor(u + ex - _F0_5))) - j0
+        ra = _max((i0, _int(np.ceil(v - ey - _F0_5))))
+        rb = _min((i1 - 1, _int(np.floor(v + ey - _F0_5))))
+        ca = _max((j0, _int(np.ceil(u - ex - _F0_5)))) - j0
+        cb = _min((j1 - 1, _int(np.floor(u + ex - _F0_5)))) - j0
         if ra > rb or ca > cb:
             continue
         span = (full >> (TILE - 1 - cb)) & ~((1 << ca) - 1)
@@ -532,7 +541,7 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
 def _composite_worker(th, n_threads, offsets, ids, params, tiles, grid_x, width, height, background,
-                      image, depth, counter):
+                      image, depth, counter, state, rows):
     # Every thread takes the next tile from a shared atomic counter: tile costs differ by orders
     # of magnitude (background vs torso), so a static split would leave one core idle.
     passes = 0
@@ -540,7 +549,8 @@ def _composite_worker(th, n_threads, offsets, ids, params, tiles, grid_x, width,
         q = _fetch_add(counter, 0, 1)
         if q >= tiles.size:
             return passes
-        passes += _composite_tile(tiles[q], offsets, ids, params, grid_x, width, height, background, image, depth)
+        passes += _composite_tile(tiles[q], offsets, ids, params, grid_x, width, height, background, image, depth,
+                                  state, rows)
 
 
 def composite_splats(prep: Prepared, bins: Bins, stats: dict | None = None):
@@ -552,9 +562,12 @@ def composite_splats(prep: Prepared, bins: Bins, stats: dict | None = None):
     # Heaviest tiles first (empty ones last: they only write the background), so the tile a
     # thread takes last is short and both cores finish together.
     tiles = np.argsort(-np.diff(bins.offsets), kind="stable")
-    passes = _on_threads(_composite_worker, _threads(), _c(bins.offsets, np.int64), _c(bins.ids, np.int32),
+    n_threads = _threads()
+    state = np.empty((n_threads, 5 * _PLANE), np.float32)
+    rows = np.empty((n_threads, TILE), np.int64)
+    passes = _on_threads(_composite_worker, n_threads, _c(bins.offsets, np.int64), _c(bins.ids, np.int32),
                          _c(bins.params, np.float32), tiles, gx, prep.width, prep.height, prep.background, image,
-                         depth, np.zeros(1, np.int64))
+                         depth, np.zeros(1, np.int64), state, rows, per_thread=(state, rows))
     if stats is not None:
         stats["row_passes"] = int(sum(passes))
     return image, depth
