@@ -19,6 +19,7 @@ pixel; a splat that misses the rows and columns still compositing costs one test
 """
 from __future__ import annotations
 
+import math
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -132,7 +133,7 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, viewmat,
         v = fy * py / pz + cy
         tx = _min((limx, _max((-limx, px / pz))))
         ty = _min((limy, _max((-limy, py / pz))))
-        qn = np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         if qn > 0:
             qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
         else:
@@ -161,18 +162,18 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, viewmat,
         if not det > 0:
             continue
         mid = 0.5 * (cxx + cyy)
-        lam = mid + np.sqrt(_max((0.1, mid * mid - det)))
-        rad = np.ceil(3.0 * np.sqrt(lam))
-        x0 = _min((gx, _max((0, _int(np.floor((u - 0.5 - rad) / TILE))))))
-        x1 = _min((gx, _max((0, _int(np.floor((u - 0.5 + rad + TILE - 1) / TILE))))))
-        y0 = _min((gy, _max((0, _int(np.floor((v - 0.5 - rad) / TILE))))))
-        y1 = _min((gy, _max((0, _int(np.floor((v - 0.5 + rad + TILE - 1) / TILE))))))
+        lam = mid + math.sqrt(_max((0.1, mid * mid - det)))
+        rad = math.ceil(3.0 * math.sqrt(lam))
+        x0 = _min((gx, _max((0, _int(math.floor((u - 0.5 - rad) / TILE))))))
+        x1 = _min((gx, _max((0, _int(math.floor((u - 0.5 + rad + TILE - 1) / TILE))))))
+        y0 = _min((gy, _max((0, _int(math.floor((v - 0.5 - rad) / TILE))))))
+        y1 = _min((gy, _max((0, _int(math.floor((v - 0.5 + rad + TILE - 1) / TILE))))))
         if x1 <= x0 or y1 <= y0:
             continue
         radii[g] = _int(rad)
         drawn[g] = np.float32(o) >= _ALPHA_MIN
         # Outside this ellipse o exp(power) < 1/255; the margins keep rounding from dropping a pixel.
-        reach = 2.0 * (np.log(255.0 * _max((o, ALPHA_MIN))) + 1e-3)
+        reach = 2.0 * (math.log(255.0 * _max((o, ALPHA_MIN))) + 1e-3)
         params[g, _U] = u
         params[g, _V] = v
         params[g, _CA] = cyy / det
@@ -183,18 +184,18 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, viewmat,
         params[g, _G] = cg
         params[g, _B] = cb
         params[g, _Z] = pz
-        params[g, _EX] = np.sqrt(reach * cxx) * (1 + 1e-4) + 1e-3
-        params[g, _EY] = np.sqrt(reach * cyy) * (1 + 1e-4) + 1e-3
+        params[g, _EX] = math.sqrt(reach * cxx) * (1 + 1e-4) + 1e-3
+        params[g, _EY] = math.sqrt(reach * cyy) * (1 + 1e-4) + 1e-3
         params[g, _RE] = reach * (1 + 1e-3)
         # Bin only the getRect tiles that hold a pixel centre of the alpha >= 1/255 box, computed
         # in float32 exactly as the compositor computes its pixel box: the tiles dropped are the
         # ones it would skip anyway, so the image is unchanged and the tile lists get shorter.
         u32, v32 = params[g, _U], params[g, _V]
         ex32, ey32 = params[g, _EX], params[g, _EY]
-        ra = _int(np.ceil(v32 - ey32 - _F0_5))
-        rb = _int(np.floor(v32 + ey32 - _F0_5))
-        ca = _int(np.ceil(u32 - ex32 - _F0_5))
-        cb = _int(np.floor(u32 + ex32 - _F0_5))
+        ra = _int(math.ceil(v32 - ey32 - _F0_5))
+        rb = _int(math.floor(v32 + ey32 - _F0_5))
+        ca = _int(math.ceil(u32 - ex32 - _F0_5))
+        cb = _int(math.floor(u32 + ex32 - _F0_5))
         rects[0, g] = _max((x0, ca // TILE))
         rects[1, g] = _max((rects[0, g], _min((x1, cb // TILE + 1))))
         rects[2, g] = _max((y0, ra // TILE))
@@ -491,10 +492,10 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
         u, v, op = params[k, _U], params[k, _V], params[k, _OP]
         ex, ey = params[k, _EX], params[k, _EY]
         # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, within the tile.
-        ra = _max((i0, _int(np.ceil(v - ey - _F0_5))))
-        rb = _min((i1 - 1, _int(np.floor(v + ey - _F0_5))))
-        ca = _max((j0, _int(np.ceil(u - ex - _F0_5)))) - j0
-        cb = _min((j1 - 1, _int(np.floor(u + ex - _F0_5)))) - j0
+        ra = _max((i0, _int(math.ceil(v - ey - _F0_5))))
+        rb = _min((i1 - 1, _int(math.floor(v + ey - _F0_5))))
+        ca = _max((j0, _int(math.ceil(u - ex - _F0_5)))) - j0
+        cb = _min((j1 - 1, _int(math.floor(u + ex - _F0_5)))) - j0
         if ra > rb or ca > cb:
             continue
         span = (full >> (TILE - 1 - cb)) & ~((1 << ca) - 1)
