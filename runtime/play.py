@@ -258,6 +258,9 @@ def betas_path(start: str | None, end: str | None, num_frames: int, limit: int):
 
 def play(args, out=sys.stderr) -> dict:
     """Run the player for parsed ``args``; return per-stage seconds and the frame count."""
+    from dwg.runtime.splat import start_compiling
+
+    start_compiling()  # on a fresh install, numba compiles while the avatar loads
     from dwg.runtime.avatar import Avatar
 
     if args.fps is not None and (not np.isfinite(args.fps) or args.fps <= 0):

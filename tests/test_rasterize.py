@@ -416,3 +416,46 @@ def test_splat_package_is_not_shadowed_by_a_function():
 
     assert same is package and callable(package.splat) and package.splat is splat
     assert dwg.runtime.splat_reference is splat_reference and dwg.runtime.SplatInputError is SplatInputError
+
+
+_FRESH_INSTALL = """
+import json, os
+import numpy as np
+from dwg.runtime.splat import _kernels as k, splat, start_compiling
+kernels = (k._project_slice, k._bin_count, k._bin_fill, k._composite_worker)
+start_compiling()
+child = k._helper
+rng = np.random.default_rng(0)
+n = 300
+f32 = np.float32
+means = (rng.normal(size=(n, 3)) * 0.3 + [0, 0, 3]).astype(f32)
+image = splat(means, rng.normal(size=(n, 4)).astype(f32), np.full((n, 3), 0.05, f32), np.full(n, 0.7, f32),
+              rng.random((n, 3)), np.eye(4), np.array([[60.0, 0, 24], [0, 60, 20], [0, 0, 1]]), 48, 40)
+start_compiling()  # cached now: no second child
+print(json.dumps({"child": child is not None and child.returncode, "again": k._helper is None,
+                  "signatures": [len(d.signatures) for d in kernels],
+                  "hits": [sum(d.stats.cache_hits.values()) for d in kernels],
+                  "image": image.tolist()}))
+"""
+
+
+def test_fresh_install_compiles_the_kernels_in_two_processes_once(tmp_path):
+    # dwg-play's first frame on a fresh install: a child caches the projection and binning kernels
+    # while this process compiles the compositor; then each kernel holds one signature, the ones
+    # the child compiled come from numba's cache, and the image is the one an in-process compile gives.
+    import json
+    import os
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    res = subprocess.run([sys.executable, "-c", _FRESH_INSTALL], env=env, capture_output=True, text=True, check=True)
+    got = json.loads(res.stdout.strip().splitlines()[-1])
+    assert got["child"] == 0 and got["again"] is True
+    assert got["signatures"] == [1, 1, 1, 1]
+    assert got["hits"] == [1, 1, 1, 0]  # projection and bins from the child's cache; compositor compiled here
+    rng = np.random.default_rng(0)
+    n = 300
+    f32 = np.float32
+    means = (rng.normal(size=(n, 3)) * 0.3 + [0, 0, 3]).astype(f32)
+    want = splat(means, rng.normal(size=(n, 4)).astype(f32), np.full((n, 3), 0.05, f32), np.full(n, 0.7, f32),
+                 rng.random((n, 3)), np.eye(4), np.array([[60.0, 0, 24], [0, 60, 20], [0, 0, 1]]), 48, 40)
+    assert np.array_equal(np.array(got["image"], np.float32), want) and want[..., 3].max() > 0.5

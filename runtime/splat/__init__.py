@@ -32,6 +32,15 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
+def start_compiling():
+    """Start compiling the fast path's numba kernels now, half of them in a child process, if
+    this install has not cached them yet (``dwg-play`` calls it before loading the avatar); the
+    first ``splat`` call finishes the job. Does nothing once they are cached."""
+    from dwg.runtime.splat._kernels import start_compiling as start
+
+    start()
+
+
 def splat(means, quats, scales, opacities, colors, viewmat, K, width, height,
           background=None, sh_degree=None, return_depth=False):
     """Render 3D Gaussians on the CPU (conventions: ``dwg.runtime.splat._conventions``).

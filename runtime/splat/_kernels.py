@@ -19,7 +19,11 @@ pixel; a splat that misses the rows and columns still compositing costs one test
 """
 from __future__ import annotations
 
+import atexit
 import math
+import os
+import subprocess
+import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -206,6 +210,7 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, viewmat,
 def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, height,
                    background=None, sh_degree=None) -> Prepared:
     """Stage 1 of ``splat``: check, project (numba, per Gaussian) and depth-sort once per frame."""
+    _join_helper()
     args = (means, quats, scales, opacities, colors, viewmat, K, width, height, background, sh_degree)
     # Shapes here; the values of the per-Gaussian arrays are checked by the projection kernel.
     (means, quats, scales, opacities, colors, viewmat, K, width, height, background,
@@ -572,6 +577,60 @@ def composite_splats(prep: Prepared, bins: Bins, stats: dict | None = None):
     if stats is not None:
         stats["row_passes"] = int(sum(passes))
     return image, depth
+
+
+# --------------------------------------------------------------------------- first frame
+
+_helper: subprocess.Popen | None = None
+_helper_lock = threading.Lock()
+
+
+def start_compiling():
+    """On a fresh install (no numba cache index for a kernel yet), compile the projection and
+    binning kernels in a child process, into numba's disk cache, while this process goes on
+    loading; the first ``prepare_splats`` compiles the compositor here meanwhile, waits for the
+    child and loads the rest from the cache. The two halves take about the same time, so the
+    numba compile a fresh install pays is split over two cores. Does nothing once cached."""
+    global _helper
+    kernels = (_project_slice, _bin_count, _bin_fill, _composite_worker)
+    with _helper_lock:
+        if _helper is not None or all(os.path.exists(k._cache._cache_file._index_path) for k in kernels):
+            return
+        _helper = subprocess.Popen([sys.executable, "-c", "from dwg.runtime.splat._kernels import "
+                                    "_compile_projection; _compile_projection()"],
+                                   stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        atexit.register(_helper.kill)  # a run that ends before its first frame leaves no child behind
+
+
+def _join_helper():
+    global _helper
+    if _helper is None:
+        return
+    with _helper_lock:
+        if _helper is None:
+            return
+        _compile_compositor()
+        _helper.wait()  # whatever its exit status: a kernel it did not cache compiles here
+        _helper = None
+
+
+def _compile_projection():
+    """Compile the projection and binning kernels for an avatar's argument types (float32
+    Gaussians, float64 RGB as the SH evaluation gives, float64 camera): one splat's worth."""
+    f32 = np.float32
+    prep = prepare_splats(np.array([[0, 0, 2]], f32), np.array([[1, 0, 0, 0]], f32), np.full((1, 3), 0.1, f32),
+                          np.ones(1, f32), np.full((1, 3), 0.5), np.eye(4), np.array([[16.0, 0, 8], [0, 16, 8], [0, 0, 1]]),
+                          16, 16)
+    bin_splats(prep)
+
+
+def _compile_compositor():
+    """Compile the compositor for its production argument types: an empty 16x16 frame."""
+    f32 = np.float32
+    empty = np.empty((0, _NPARAM), f32)
+    prep = Prepared(empty, np.empty((4, 0), np.int32), np.empty(0, np.int64), np.empty(0, np.int32),
+                    np.zeros(3, f32), TILE, TILE)
+    composite_splats(prep, Bins(np.zeros(2, np.int64), np.empty(0, np.int32), empty))
 
 
 # --------------------------------------------------------------------------- threads
