@@ -440,9 +440,9 @@ print(json.dumps({"child": child is not None and child.returncode, "again": k._h
 
 
 def test_fresh_install_compiles_the_kernels_in_two_processes_once(tmp_path):
-    # dwg-play's first frame on a fresh install: a child caches the projection and binning kernels
-    # while this process compiles the compositor; then each kernel holds one signature, the ones
-    # the child compiled come from numba's cache, and the image is the one an in-process compile gives.
+    # dwg-play's first frame on a fresh install: a child caches the projection kernel while this
+    # process compiles binning and compositing; then each kernel holds one signature, the one the
+    # child compiled comes from numba's cache, and the image is the one an in-process compile gives.
     import json
     import os
 
@@ -451,7 +451,7 @@ def test_fresh_install_compiles_the_kernels_in_two_processes_once(tmp_path):
     got = json.loads(res.stdout.strip().splitlines()[-1])
     assert got["child"] == 0 and got["again"] is True
     assert got["signatures"] == [1, 1, 1, 1]
-    assert got["hits"] == [1, 1, 1, 0]  # projection and bins from the child's cache; compositor compiled here
+    assert got["hits"] == [1, 0, 0, 0]  # the projection from the child's cache; the rest compiled here
     rng = np.random.default_rng(0)
     n = 300
     f32 = np.float32

@@ -586,11 +586,12 @@ _helper_lock = threading.Lock()
 
 
 def start_compiling():
-    """On a fresh install (no numba cache index for a kernel yet), compile the projection and
-    binning kernels in a child process, into numba's disk cache, while this process goes on
-    loading; the first ``prepare_splats`` compiles the compositor here meanwhile, waits for the
-    child and loads the rest from the cache. The two halves take about the same time, so the
-    numba compile a fresh install pays is split over two cores. Does nothing once cached."""
+    """On a fresh install (no numba cache index for a kernel yet), compile the projection kernel
+    in a child process, into numba's disk cache, while this process goes on loading; the first
+    ``prepare_splats`` compiles the binning and compositing kernels here meanwhile, waits for the
+    child and loads the projection from the cache. This process starts compiling later (after
+    the avatar loads), so it takes the smaller share: the child is done first. Does nothing once
+    cached."""
     global _helper
     kernels = (_project_slice, _bin_count, _bin_fill, _composite_worker)
     with _helper_lock:
@@ -609,28 +610,27 @@ def _join_helper():
     with _helper_lock:
         if _helper is None:
             return
-        _compile_compositor()
+        _compile_bins_and_compositor()
         _helper.wait()  # whatever its exit status: a kernel it did not cache compiles here
         _helper = None
 
 
 def _compile_projection():
-    """Compile the projection and binning kernels for an avatar's argument types (float32
-    Gaussians, float64 RGB as the SH evaluation gives, float64 camera): one splat's worth."""
+    """Compile the projection kernel for an avatar's argument types (float32 Gaussians, float64
+    RGB as the SH evaluation gives, float64 camera): one splat's worth."""
     f32 = np.float32
-    prep = prepare_splats(np.array([[0, 0, 2]], f32), np.array([[1, 0, 0, 0]], f32), np.full((1, 3), 0.1, f32),
+    prepare_splats(np.array([[0, 0, 2]], f32), np.array([[1, 0, 0, 0]], f32), np.full((1, 3), 0.1, f32),
                           np.ones(1, f32), np.full((1, 3), 0.5), np.eye(4), np.array([[16.0, 0, 8], [0, 16, 8], [0, 0, 1]]),
-                          16, 16)
-    bin_splats(prep)
+                   16, 16)
 
 
-def _compile_compositor():
-    """Compile the compositor for its production argument types: an empty 16x16 frame."""
+def _compile_bins_and_compositor():
+    """Compile binning and compositing for their production argument types: an empty 16x16 frame."""
     f32 = np.float32
     empty = np.empty((0, _NPARAM), f32)
     prep = Prepared(empty, np.empty((4, 0), np.int32), np.empty(0, np.int64), np.empty(0, np.int32),
                     np.zeros(3, f32), TILE, TILE)
-    composite_splats(prep, Bins(np.zeros(2, np.int64), np.empty(0, np.int32), empty))
+    composite_splats(prep, bin_splats(prep))
 
 
 # --------------------------------------------------------------------------- threads
