@@ -418,24 +418,25 @@ def test_splat_package_is_not_shadowed_by_a_function():
     assert dwg.runtime.splat_reference is splat_reference and dwg.runtime.SplatInputError is SplatInputError
 
 
+
 _FRESH_INSTALL = """
-import json, os
+import json, sys
 import numpy as np
 from dwg.runtime.splat import _kernels as k, splat, start_compiling
 kernels = (k._project_slice, k._bin_count, k._bin_fill, k._composite_worker)
 start_compiling()
 child = k._helper
 rng = np.random.default_rng(0)
-n = 300
-f32 = np.float32
-means = (rng.normal(size=(n, 3)) * 0.3 + [0, 0, 3]).astype(f32)
-image = splat(means, rng.normal(size=(n, 4)).astype(f32), np.full((n, 3), 0.05, f32), np.full(n, 0.7, f32),
-              rng.random((n, 3)), np.eye(4), np.array([[60.0, 0, 24], [0, 60, 20], [0, 0, 1]]), 48, 40)
+n, f32 = 300, np.float32
+scene = dict(means=(rng.normal(size=(n, 3)) * 0.3 + [0, 0, 3]).astype(f32), quats=rng.normal(size=(n, 4)).astype(f32),
+             scales=np.full((n, 3), 0.05, f32), opacities=np.full(n, 0.7, f32), colors=rng.random((n, 3)),
+             viewmat=np.eye(4), K=np.array([[60.0, 0, 24], [0, 60, 20], [0, 0, 1]]), width=48, height=40)
+image = splat(**scene)
 start_compiling()  # cached now: no second child
-print(json.dumps({"child": child is not None and child.returncode, "again": k._helper is None,
+np.savez(sys.argv[1], image=image, **{key: v for key, v in scene.items() if key not in ("width", "height")})
+print(json.dumps({"child": None if child is None else child.returncode, "again": k._helper is None,
                   "signatures": [len(d.signatures) for d in kernels],
-                  "hits": [sum(d.stats.cache_hits.values()) for d in kernels],
-                  "image": image.tolist()}))
+                  "hits": [sum(d.stats.cache_hits.values()) for d in kernels]}))
 """
 
 
@@ -446,16 +447,15 @@ def test_fresh_install_compiles_the_kernels_in_two_processes_once(tmp_path):
     import json
     import os
 
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
-    res = subprocess.run([sys.executable, "-c", _FRESH_INSTALL], env=env, capture_output=True, text=True, check=True)
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    out = tmp_path / "frame.npz"
+    res = subprocess.run([sys.executable, "-c", _FRESH_INSTALL, str(out)], env=env, capture_output=True, text=True,
+                         check=True)
     got = json.loads(res.stdout.strip().splitlines()[-1])
     assert got["child"] == 0 and got["again"] is True
     assert got["signatures"] == [1, 1, 1, 1]
     assert got["hits"] == [1, 0, 0, 0]  # the projection from the child's cache; the rest compiled here
-    rng = np.random.default_rng(0)
-    n = 300
-    f32 = np.float32
-    means = (rng.normal(size=(n, 3)) * 0.3 + [0, 0, 3]).astype(f32)
-    want = splat(means, rng.normal(size=(n, 4)).astype(f32), np.full((n, 3), 0.05, f32), np.full(n, 0.7, f32),
-                 rng.random((n, 3)), np.eye(4), np.array([[60.0, 0, 24], [0, 60, 20], [0, 0, 1]]), 48, 40)
-    assert np.array_equal(np.array(got["image"], np.float32), want) and want[..., 3].max() > 0.5
+    saved = dict(np.load(out))
+    image = saved.pop("image")
+    want = splat(**saved, width=48, height=40)
+    assert np.array_equal(image, want) and want[..., 3].max() > 0.5

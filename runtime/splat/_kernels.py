@@ -611,7 +611,10 @@ def _join_helper():
         if _helper is None:
             return
         _compile_bins_and_compositor()
-        _helper.wait()  # whatever its exit status: a kernel it did not cache compiles here
+        try:
+            _helper.wait(timeout=300)  # whatever its exit status: a kernel it did not cache compiles here
+        except subprocess.TimeoutExpired:
+            _helper.kill()
         _helper = None
 
 
@@ -619,9 +622,9 @@ def _compile_projection():
     """Compile the projection kernel for an avatar's argument types (float32 Gaussians, float64
     RGB as the SH evaluation gives, float64 camera): one splat's worth."""
     f32 = np.float32
+    K = np.array([[16.0, 0, 8], [0, 16, 8], [0, 0, 1]])
     prepare_splats(np.array([[0, 0, 2]], f32), np.array([[1, 0, 0, 0]], f32), np.full((1, 3), 0.1, f32),
-                          np.ones(1, f32), np.full((1, 3), 0.5), np.eye(4), np.array([[16.0, 0, 8], [0, 16, 8], [0, 0, 1]]),
-                   16, 16)
+                   np.ones(1, f32), np.full((1, 3), 0.5), np.eye(4), K, TILE, TILE)
 
 
 def _compile_bins_and_compositor():
