@@ -97,40 +97,41 @@ class HashGridEncoding(nn.Module):
         return self.forward_torch(x)
 
     def forward_torch(self, x: torch.Tensor) -> torch.Tensor:
-        """The pure-torch formulation (any device, differentiable in x, exports to ONNX)."""
+        """The pure-torch formulation (any device, differentiable in x, exports to ONNX).
+
+        Level-major: every per-point array is (L, N) or (L, 3, N), so each elementwise op (and each
+        ONNX node it exports to) runs over contiguous rows, and the 8 corners are unrolled rather
+        than broadcast into (N, L, 2, 2, 2) blocks: onnxruntime ran this 2x faster than the
+        point-major layout (a trained avatar's field graph runs over every Gaussian at load)."""
         n = x.shape[0]
-        u = ((x.float() + self.bound) / (2.0 * self.bound)).clamp(0.0, 1.0)
-        res = self.resolutions.to(u.dtype)  # (L,)
-        pos = u[:, None, :] * res[None, :, None]  # (N, L, 3)
+        u = ((x.float() + self.bound) / (2.0 * self.bound)).clamp(0.0, 1.0).t()  # (3, N)
+        res = self.resolutions.to(u.dtype)[:, None, None]  # (L, 1, 1)
+        pos = u[None] * res  # (L, 3, N)
         # Clamp the lower corner so u = 1 uses the last cell with weight 1 on its far vertices.
-        base = torch.minimum(torch.floor(pos), (res - 1.0)[None, :, None])
-        frac = pos - base  # (N, L, 3)
+        base = torch.minimum(torch.floor(pos), res - 1.0)
+        frac = pos - base
         lo = base.to(torch.int64)
-        # Per axis, the two lattice coordinates of the cell (N, L, 3, 2); the corner terms are formed per
-        # axis and combined by broadcasting, which is ~3x cheaper than materialising (N, L, 8, 3).
-        v = torch.stack([lo, lo + 1], dim=-1)
-        stride = self.resolutions + 1  # (L,)
+        # Per level and axis the index multiplier: the hash primes, or the dense strides 1, R+1, (R+1)^2.
+        stride = self.resolutions + 1
         dense_mult = torch.stack([torch.ones_like(stride), stride, stride * stride], dim=-1)  # (L, 3)
-        hp = v * self.primes[None, None, :, None]
-        dp = v * dense_mult[None, :, :, None]
-        hashed = torch.bitwise_xor(torch.bitwise_xor(hp[:, :, 0, :, None, None], hp[:, :, 1, None, :, None]),
-                                   hp[:, :, 2, None, None, :])
-        dense = dp[:, :, 0, :, None, None] + dp[:, :, 1, None, :, None] + dp[:, :, 2, None, None, :]
+        mult = torch.where(self.hashed[:, None], self.primes[None, :], dense_mult)[:, :, None]
+        near, far = (lo * mult).unbind(1), ((lo + 1) * mult).unbind(1)  # per axis (L, N)
+        f = frac.unbind(1)
+        hashed = self.hashed[:, None]
         # Hashed levels' tables hold exactly T = 2^log2 rows, so "mod T" is a mask of the low bits; a dense
         # index is below its table size by construction.
-        hashed = torch.bitwise_and(hashed, 2**self.log2_table_size - 1)
-        index = torch.where(self.hashed[None, :, None, None, None], hashed, dense).reshape(n, self.num_levels, 8)
-        index = index + self.offsets[None, :, None]
-
-        # Trilinear weights in the same (x, y, z) corner layout: w = wx * wy * wz, each (1 - f, f).
-        w = torch.stack([1.0 - frac, frac], dim=-1)  # (N, L, 3, 2)
-        w = (w[:, :, 0, :, None, None] * w[:, :, 1, None, :, None] * w[:, :, 2, None, None, :]).reshape(
-            n, self.num_levels, 8)
-
-        feats = F.embedding(index.reshape(n, self.num_levels * 8), self.embeddings)
-        feats = feats.reshape(n, self.num_levels, 8, self.features_per_level)
-        out = (feats * w[..., None].to(feats.dtype)).sum(dim=2)  # (N, L, F)
-        return out.reshape(n, self.output_dim)
+        mask = 2**self.log2_table_size - 1
+        offsets = self.offsets[:, None]
+        out = None
+        for cx, wx in ((near[0], 1.0 - f[0]), (far[0], f[0])):
+            for cy, wy in ((near[1], 1.0 - f[1]), (far[1], f[1])):
+                wxy = wx * wy
+                for cz, wz in ((near[2], 1.0 - f[2]), (far[2], f[2])):
+                    index = torch.where(hashed, torch.bitwise_and(torch.bitwise_xor(torch.bitwise_xor(cx, cy), cz), mask),
+                                        cx + cy + cz) + offsets  # (L, N)
+                    term = F.embedding(index, self.embeddings) * (wxy * wz)[..., None].to(self.embeddings.dtype)
+                    out = term if out is None else out + term  # (L, N, F)
+        return out.transpose(0, 1).reshape(n, self.output_dim)
 
 
 def _use_cpu_kernel(x: torch.Tensor, emb: torch.Tensor) -> bool:
