@@ -296,8 +296,11 @@ def play(args, out=sys.stderr) -> dict:
 
     inputs = [args.avatar, args.motion] + ([args.background] if image is not None else [])
     sinks, bar = open_sinks(args, args.size, args.size, args.fps, n, out, inputs)
+    # Posing one chunk ahead and encoding on their own threads: 6 of 6 interleaved runs faster than
+    # the sequential loop on this project's 2-core machine once posing got cheap (sample 22-24 ->
+    # 25-26 fps, 100k 16-18 -> 18.5-20 at 512, quiet); the frames are the same either way.
     stats = player.play(avatar, motion, cameras, backgrounds, sinks, chunk=args.chunk, max_frames=n,
-                        on_frame=lambda i: bar.update(1), betas=betas)
+                        on_frame=lambda i: bar.update(1), betas=betas, pose_ahead=1, encode_ahead=2)
     bar.close()
     return {"motion parse": parse, **stats}
 

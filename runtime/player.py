@@ -88,10 +88,10 @@ def play(avatar, motion, cameras: Cameras, backgrounds=WHITE, sinks: Iterable = 
     betas: as for :func:`render_frames`.
     pose_ahead: chunks posed ahead on a worker thread (see :func:`render_frames`); encode_ahead:
     frames queued for the sinks, which then write (and on_frame runs) on a thread of their own.
-    Both default to 0, the sequential loop on the calling thread: on this project's 2-core machine
-    the threads measured no gain (posing and splatting share the cores), and a signal test once
-    hung with them on (not reproduced); e.g. pose_ahead=1, encode_ahead=2 overlap the stages on
-    bigger machines. The frames and their order are the same either way.
+    Both default to 0, the sequential loop on the calling thread (an embedding app keeps its
+    threads); ``dwg-play`` passes pose_ahead=1, encode_ahead=2, which overlap the stages (faster on
+    this project's 2-core machine too once posing got cheap). The frames and their order are the
+    same either way.
     Returns {"deformation", "skinning", "splat", "encode": seconds this run spent in each,
     "frames": frames written}; "encode" is the time inside the sinks' write and close.
     """
