@@ -172,19 +172,13 @@ def run(args, out=sys.stderr) -> dict:
         elif layer is not None:
             layer.close()
         timings["layer"] = (time.perf_counter() - t) + (layer_thread.encode if layer_thread is not None else 0.0)
-    except ValueError as e:
+    except BaseException as e:  # nothing half-written is left: the outputs are aborted, then the error goes on
         if layer_thread is not None:
             layer_thread.abandon()
         for s in sinks:
             s.abort()
-        if isinstance(e, DwgError):
-            raise
-        raise ReenactError(f"{args.video}: {e}") from None
-    except BaseException:
-        if layer_thread is not None:
-            layer_thread.abandon()
-        for s in sinks:
-            s.abort()
+        if isinstance(e, ValueError) and not isinstance(e, DwgError):
+            raise ReenactError(f"{args.video}: {e}") from None
         raise
     if not args.quiet:
         for note in notes:
