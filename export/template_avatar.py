@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from dwg.runtime.avatar import sparse_correctives
 from dwg.runtime.rotations import quat_from_rotmat, triangle_frames
 from dwg.runtime.smplx_tables import SMPLX_JOINT_NAMES, SMPLX_PARENTS
 from dwg.runtime.splat import SH_C0
@@ -95,22 +96,15 @@ def _expression_names(meta: dict, E: int) -> tuple:
     return tuple(f"expression{e:03d}" for e in range(E))
 
 
-def correctives(posedirs: np.ndarray, vertex_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Posedirs (V, 3, C) restricted to ``vertex_ids`` -> the part's sparse pose correctives: local
-    indices (n,) int32 of the vertices that have any, and their (n, 3, C) float32 blend shapes."""
-    pd = posedirs[vertex_ids]
-    keep = np.flatnonzero(np.abs(pd).reshape(len(vertex_ids), -1).max(1) > 0).astype(np.int32)
-    return keep, np.ascontiguousarray(pd[keep], np.float32)
-
-
 def part_mesh(name, verts, faces, W, exprdirs, shapedirs, posedirs, vertex_ids, face_ids) -> PartMesh:
     """The PartMesh of the body model's vertices ``vertex_ids`` and triangles ``face_ids``."""
     remap = -np.ones(len(verts), np.int64)
     remap[vertex_ids] = np.arange(len(vertex_ids))
     pidx, pw = exact_weights(W[vertex_ids])
     per_unit = lambda dirs: np.ascontiguousarray(dirs[vertex_ids].transpose(2, 0, 1), np.float32)  # noqa: E731
+    corrective_vertices, correctives = sparse_correctives(posedirs[vertex_ids])
     return PartMesh(name, verts[vertex_ids].astype(np.float32), remap[faces[face_ids]].astype(np.int32), pidx, pw,
-                    per_unit(exprdirs), per_unit(shapedirs), *correctives(posedirs, vertex_ids))
+                    per_unit(exprdirs), per_unit(shapedirs), corrective_vertices, correctives.astype(np.float32))
 
 
 def template_avatar(model, num_free: int = 20000, seed: int = 0, prompt: str = "", betas=None,

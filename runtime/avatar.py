@@ -29,16 +29,25 @@ def _dense(idx: np.ndarray, w: np.ndarray, J: int) -> np.ndarray:
     return out
 
 
-def _posedirs(parts, C: int) -> tuple[np.ndarray, np.ndarray]:
-    """The parts' sparse pose correctives, concatenated, as the graph takes them: posedirs (C, 3 (n + 1))
-    with block 0 zero, and per vertex (V,) int64 the block that holds its correctives (0: none)."""
-    blocks, index, off = [np.zeros((C, 1, 3), np.float32)], [], 0
-    for p in parts:
-        idx = np.zeros(p.points.shape[0], np.int64)
-        n = p.corrective_vertices.shape[0]
+def sparse_correctives(posedirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pose correctives (V, 3, C) -> the sparse form an asset stores: the indices (n,) int32 of the
+    vertices that have any, and their (n, 3, C) blend shapes."""
+    keep = np.flatnonzero(np.abs(posedirs).reshape(len(posedirs), -1).max(1, initial=0) > 0).astype(np.int32)
+    return keep, posedirs[keep]
+
+
+def corrective_feeds(meshes, C: int, dtype=np.float32) -> tuple[np.ndarray, np.ndarray]:
+    """Sparse pose correctives of meshes, concatenated, as the skinning graph takes them (and
+    ``dwg.train.avatar.posing.pose_correctives``): meshes are (vertex count, corrective vertices (n,),
+    their correctives (n, 3, C)); returns posedirs (C, 3 (n + 1)) with block 0 zero, and per vertex
+    (V,) int64 the block that holds its correctives (0: none)."""
+    blocks, index, off = [np.zeros((C, 1, 3), dtype)], [], 0
+    for num_vertices, vertices, correctives in meshes:
+        idx = np.zeros(num_vertices, np.int64)
+        n = len(vertices)
         if n:
-            idx[p.corrective_vertices] = off + 1 + np.arange(n)
-            blocks.append(np.ascontiguousarray(p.correctives.transpose(2, 0, 1), np.float32))  # (C, n, 3)
+            idx[vertices] = off + 1 + np.arange(n)
+            blocks.append(np.ascontiguousarray(np.transpose(correctives, (2, 0, 1)), dtype))  # (C, n, 3)
             off += n
         index.append(idx)
     return np.concatenate(blocks, 1).reshape(C, -1), np.concatenate(index)
@@ -48,7 +57,8 @@ def _mesh_feeds(parts, S: int, E: int, J: int) -> dict:
     """points, dense weights, expression / shape offsets and pose correctives of ``parts`` concatenated."""
     width = lambda a, k: a if a.shape[0] == k else np.concatenate(  # noqa: E731  (pad to the graph's width)
         [a, np.zeros((k - a.shape[0],) + a.shape[1:], np.float32)])
-    posedirs, index = _posedirs(parts, 9 * (J - 1))
+    posedirs, index = corrective_feeds([(len(p.points), p.corrective_vertices, p.correctives) for p in parts],
+                                       9 * (J - 1))
     return {
         "points": np.concatenate([p.points for p in parts]).astype(np.float32),
         "weights": np.concatenate([_dense(p.joint_indices, p.joint_weights, J) for p in parts]),

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from dwg.runtime.avatar import corrective_feeds, sparse_correctives
 from dwg.runtime.graphs import PARAM_SIZES
 
 from .bound import BoundGaussians
@@ -71,14 +72,12 @@ def canonical_directions(weights: torch.Tensor, bind_inverse: torch.Tensor, dirs
 
 
 def sparse_posedirs(posedirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Posedirs (V, 3, C) -> the layout ``posing.pose_correctives`` takes: (C, 3 (n + 1)) for the n vertices
-    that have any (block 0 zero) and per vertex (V,) the block holding its correctives (0: none)."""
-    V, _, C = posedirs.shape
-    keep = torch.nonzero(posedirs.reshape(V, -1).abs().amax(1) > 0).reshape(-1)
-    index = torch.zeros(V, dtype=torch.long, device=posedirs.device)
-    index[keep] = torch.arange(1, len(keep) + 1, device=posedirs.device)
-    blocks = torch.cat([posedirs.new_zeros(1, 3, C), posedirs[keep]])  # (n + 1, 3, C)
-    return blocks.permute(2, 0, 1).reshape(C, -1), index
+    """Posedirs (V, 3, C) -> the layout ``posing.pose_correctives`` takes (the runtime's
+    ``corrective_feeds``, in the tensors' dtype and device): (C, 3 (n + 1)) for the n vertices that
+    have any (block 0 zero) and per vertex (V,) the block holding its correctives (0: none)."""
+    dense = posedirs.detach().cpu().numpy()
+    feeds, index = corrective_feeds([(len(dense), *sparse_correctives(dense))], dense.shape[2], dense.dtype)
+    return torch.as_tensor(feeds, device=posedirs.device), torch.as_tensor(index, device=posedirs.device)
 
 
 class H3GA(nn.Module):
