@@ -96,6 +96,11 @@ def _expression_names(meta: dict, E: int) -> tuple:
     return tuple(f"expression{e:03d}" for e in range(E))
 
 
+def joint_shapedirs(body) -> np.ndarray:
+    """How the zero-pose joints move per shape coefficient, (J, 3, S) float64: J_regressor @ shapedirs."""
+    return np.einsum("jv,vcs->jcs", body.J_regressor.double().numpy(), body.shapedirs.double().numpy())
+
+
 def part_mesh(name, verts, faces, W, exprdirs, shapedirs, posedirs, vertex_ids, face_ids) -> PartMesh:
     """The PartMesh of the body model's vertices ``vertex_ids`` and triangles ``face_ids``."""
     remap = -np.ones(len(verts), np.int64)
@@ -181,7 +186,7 @@ def template_avatar(model, num_free: int = 20000, seed: int = 0, prompt: str = "
             joint_names=SMPLX_JOINT_NAMES, parents=SMPLX_PARENTS.astype(np.int32), rest_joints=rest.astype(np.float32),
             bind_transforms=bind, keypoints=kp.astype(np.float32), keypoint_joint_indices=kidx,
             keypoint_joint_weights=kw,
-            joint_shapedirs=np.einsum("jv,vcs->jcs", model.J_regressor.double().numpy(), shapedirs).astype(np.float32)),
+            joint_shapedirs=joint_shapedirs(model).astype(np.float32)),
         free=FreeGaussians(
             positions=pos.astype(np.float32), orientations=free_q.astype(np.float32),
             scales=free_scales.astype(np.float32), opacities=np.full(num_free, 0.9, np.float32),

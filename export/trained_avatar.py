@@ -32,7 +32,7 @@ from dwg.train.avatar.h3ga import canonical_directions
 from dwg.train.avatar.nearest import nearest_triangles
 from dwg.usd import BODY_PART, FREE_INFLUENCES, AvatarAsset, BoundGaussians, FreeGaussians, Skeleton
 
-from .template_avatar import PART_PRIMS, _expression_names, part_mesh, rgb_to_sh0, top_k
+from .template_avatar import PART_PRIMS, _expression_names, joint_shapedirs, part_mesh, rgb_to_sh0, top_k
 
 
 def canonical_shapedirs(body, bind_inverse: torch.Tensor) -> np.ndarray:
@@ -46,7 +46,7 @@ def canonical_shapedirs(body, bind_inverse: torch.Tensor) -> np.ndarray:
     bind rotation, which is the case on the hands); on a zero-pose canonical space (R = I) it is S_v."""
     W = body.lbs_weights.double()
     R = bind_inverse[:, :3, :3].double().transpose(1, 2)
-    dJ = torch.einsum("jv,vcs->jcs", body.J_regressor.double(), body.shapedirs.double())  # (J, 3, S)
+    dJ = torch.as_tensor(joint_shapedirs(body))  # (J, 3, S)
     lag = torch.einsum("vj,jrc,jcs->vrs", W, torch.eye(3, dtype=torch.float64) - R, dJ)
     return (canonical_directions(W, bind_inverse, body.shapedirs) + lag).numpy()
 
@@ -120,8 +120,7 @@ def trained_avatar(model, prompt: str = "", half_field: bool = False, graphs: di
         skeleton=Skeleton(joint_names=SMPLX_JOINT_NAMES, parents=SMPLX_PARENTS.astype(np.int32),
                           rest_joints=model.rest_joints.numpy().astype(np.float32), bind_transforms=bind,
                           keypoints=kp.astype(np.float32), keypoint_joint_indices=kidx, keypoint_joint_weights=kw,
-                          joint_shapedirs=np.einsum("jv,vcs->jcs", body.J_regressor.double().numpy(),
-                                                    body.shapedirs.double().numpy()).astype(np.float32)),
+                          joint_shapedirs=joint_shapedirs(body).astype(np.float32)),
         free=FreeGaussians(positions=pos[:N], orientations=q.numpy().astype(np.float32),
                            scales=model.free_log_scales.exp().numpy().astype(np.float32), opacities=opacity[:N],
                            sh=rgb_to_sh0(colour[:N]), joint_indices=fidx, joint_weights=fw,
