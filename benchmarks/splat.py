@@ -123,10 +123,14 @@ def box_evaluations(prep, bins) -> tuple[int, int]:
     tile = np.repeat(np.arange(offsets.size - 1), np.diff(offsets))
     p = params[ids]
     i0, j0 = (tile // gx) * TILE, (tile % gx) * TILE
-    u, v, ex, ey = p[:, 0], p[:, 1], p[:, 10], p[:, 11]
+    if p.shape[1] == 16:  # the pixel box stored in the rows, as int32
+        top, bottom, left, right = p[:, 11:15].view(np.int32).T
+    else:  # older revisions: the box's half-extents, in columns 10 and 11
+        u, v, ex, ey = p[:, 0], p[:, 1], p[:, 10], p[:, 11]
+        top, bottom, left, right = np.ceil(v - ey - 0.5), np.floor(v + ey - 0.5), np.ceil(u - ex - 0.5), np.floor(u + ex - 0.5)
     i1, j1 = np.minimum(i0 + TILE, prep.height) - 1, np.minimum(j0 + TILE, prep.width) - 1
-    rows = np.minimum(i1, np.floor(v + ey - 0.5)) - np.maximum(i0, np.ceil(v - ey - 0.5)) + 1
-    cols = np.minimum(j1, np.floor(u + ex - 0.5)) - np.maximum(j0, np.ceil(u - ex - 0.5)) + 1
+    rows = np.minimum(i1, bottom) - np.maximum(i0, top) + 1
+    cols = np.minimum(j1, right) - np.maximum(j0, left) + 1
     rows, cols = np.maximum(rows, 0), np.maximum(cols, 0)
     return int((rows * cols).sum()), int(rows[cols > 0].sum())
 

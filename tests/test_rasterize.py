@@ -348,7 +348,7 @@ def test_opacity_aware_binning_drops_pairs_not_pixels():
     proj = project_gaussians(*args[:9], sh_degree=args[10])
     np.testing.assert_array_equal(prep.radii, proj.radii)
     inria = copy.copy(prep)
-    inria.rects = np.stack(tile_rects(proj.means2d, proj.radii, 160, 160))
+    inria.rects = np.stack(tile_rects(proj.means2d, proj.radii, 160, 160), axis=1)
     bins_i = bin_splats(inria)
     assert bins.ids.size < 0.85 * bins_i.ids.size, (bins.ids.size, bins_i.ids.size)
     img, dep = composite_splats(prep, bins)

@@ -28,6 +28,7 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
+import llvmlite.binding as llvm
 import numba
 import numpy as np
 from llvmlite import ir
@@ -60,6 +61,20 @@ def _fetch_add(typingctx, counter, index, value):
 
     return types.int64(counter, types.intp, types.int64), codegen
 
+@intrinsic
+def _as_float32_bits(typingctx, value):
+    """The float32 whose bit pattern is the int32 ``value`` (stored into a float32 row, it reads
+    back as ``value`` through an int32 view)."""
+    if not isinstance(value, types.Integer):
+        return None
+
+    def codegen(context, builder, signature, args):
+        v = context.cast(builder, args[0], signature.args[0], types.int32)
+        return builder.bitcast(v, ir.FloatType())
+
+    return types.float32(value), codegen
+
+
 _F0_5 = np.float32(0.5)
 _F1 = np.float32(1.0)
 _FM0_5 = np.float32(-0.5)
@@ -70,17 +85,22 @@ _LOG2E = 1.44269504088896341
 _LN2_HI, _LN2_LO = 0.693359375, -2.12194440e-4
 _EXP_POLY = (1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1,
              5.0000001201e-1)
-# Columns of the per-splat parameter rows handed to the compositor (front-to-back order).
-_U, _V, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _EX, _EY, _RE = range(13)
-_NPARAM = 13
+# Columns of the per-splat parameter rows handed to the compositor (front-to-back order): 11
+# float32, then the pixel box of the alpha >= 1/255 ellipse (first and last row, first and last
+# column whose pixel centre it holds) as int32 bit patterns, read through an int32 view of the
+# rows, so the compositor does no float -> int work per (tile, splat) pair; one unused column
+# makes a row 64 bytes, one cache line.
+_U, _V, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _RE, _ROW0, _ROW1, _COL0, _COL1 = range(15)
+_NPARAM = 16
 
 
 @dataclass
 class Prepared:
     """Projected splats in front-to-back order, ready for binning.
 
-    params (N, 13) float32 rows (u, v, conic a b c, opacity, r g b, z, x/y half-extent of the
-    alpha >= 1/255 ellipse, its bound on d^T conic d with margins); rects (4, N) int32 tile ranges
+    params (N, 16) float32 rows (u, v, conic a b c, opacity, r g b, z, the bound on d^T conic d
+    of the alpha >= 1/255 ellipse with margins, then that ellipse's pixel box as int32 bit
+    patterns: first and last pixel row and column whose centre it holds, and one unused column); rects (N, 4) int32 tile ranges
     x0 x1 y0 y1 (getRect cut to that ellipse's box); order (M,) the drawn Gaussians front to back
     (rows are not moved: the tile lists index them); radii (N,) int32 (Inria's); background (3,)
     float32.
@@ -95,64 +115,79 @@ class Prepared:
     height: int
 
 
+# The projection loop is written to be vectorised by LLVM (8 or 4 Gaussians per instruction):
+# no early exit (culled Gaussians compute on and are masked by selects), flat arrays indexed by
+# unsigned integers (no negative-index wrap-around), the logarithm precomputed by numpy (a libm
+# call would keep the loop scalar). Its two dozen arrays need more runtime overlap and
+# index-wrap checks than LLVM's default budgets allow, so those budgets are raised (numba sets
+# its own LLVM options the same way); this changes which loops vectorise, never a result.
+llvm.set_option("", "-vectorize-scev-check-threshold=256")
+llvm.set_option("", "-runtime-memory-check-threshold=256")
+# Positions and extents in pixels are clamped to this, so u +- extent fits an int32 (a float ->
+# int conversion that overflows is undefined in LLVM); no screen is near it.
+_INT_LIMIT = 1e9
+
+
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, viewmat, K, width, height,
+def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, log_opacity, viewmat, K, width, height,
                    params, rects, radii, depth, drawn):
     """Per-Gaussian EWA projection, the scalar twin of ``project_gaussians`` (float64 maths).
 
-    The inputs may be float32 or float64 (each value is read into float64, exactly as a cast of
-    the array would). Returns the number of Gaussians with a NaN or inf among their inputs;
-    drawn (N,) says which ones the compositor can see (on screen, opacity >= 1/255 in float32).
+    means, quats, scales, rgb and params, rects are the flat (N * columns,) views of the (N, 3),
+    (N, 4), (N, 3), (N, 3), (N, 16), (N, 4) arrays; log_opacity (N,) float64 is
+    log(255 max(opacity, 1/255)). The inputs may be float32 or float64 (each value is read into
+    float64, exactly as a cast of the array would). Returns the number of Gaussians with a NaN or
+    inf among their inputs; drawn (N,) says which ones the compositor can see (on screen, opacity
+    >= 1/255 in float32); params and rects rows are meaningful for those only.
     """
     gx = (width + TILE - 1) // TILE
     gy = (height + TILE - 1) // TILE
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     limx = FOV_CLAMP * width / (2 * fx)
     limy = FOV_CLAMP * height / (2 * fy)
-    V = viewmat
+    v00, v01, v02, v03 = viewmat[0, 0], viewmat[0, 1], viewmat[0, 2], viewmat[0, 3]
+    v10, v11, v12, v13 = viewmat[1, 0], viewmat[1, 1], viewmat[1, 2], viewmat[1, 3]
+    v20, v21, v22, v23 = viewmat[2, 0], viewmat[2, 1], viewmat[2, 2], viewmat[2, 3]
     bad = 0
-    n = means.shape[0]
-    for g in range(n * th // n_threads, n * (th + 1) // n_threads):
-        radii[g] = 0
-        drawn[g] = False
-        mx, my, mz = np.float64(means[g, 0]), np.float64(means[g, 1]), np.float64(means[g, 2])
-        qw, qx, qy, qz = (np.float64(quats[g, 0]), np.float64(quats[g, 1]), np.float64(quats[g, 2]),
-                          np.float64(quats[g, 3]))
-        s0, s1, s2 = np.float64(scales[g, 0]), np.float64(scales[g, 1]), np.float64(scales[g, 2])
+    n = opacities.shape[0]
+    for i in range(n * th // n_threads, n * (th + 1) // n_threads):
+        g = np.uintp(i)  # unsigned: no negative-index wrap-around in the loop
+        mx, my, mz = np.float64(means[np.uintp(i * 3)]), np.float64(means[np.uintp(i * 3 + 1)]), np.float64(means[np.uintp(i * 3 + 2)])
+        qw, qx, qy, qz = (np.float64(quats[np.uintp(i * 4)]), np.float64(quats[np.uintp(i * 4 + 1)]), np.float64(quats[np.uintp(i * 4 + 2)]),
+                          np.float64(quats[np.uintp(i * 4 + 3)]))
+        s0, s1, s2 = np.float64(scales[np.uintp(i * 3)]), np.float64(scales[np.uintp(i * 3 + 1)]), np.float64(scales[np.uintp(i * 3 + 2)])
         o = np.float64(opacities[g])
-        cr, cg, cb = np.float64(rgb[g, 0]), np.float64(rgb[g, 1]), np.float64(rgb[g, 2])
+        cr, cg, cb = np.float64(rgb[np.uintp(i * 3)]), np.float64(rgb[np.uintp(i * 3 + 1)]), np.float64(rgb[np.uintp(i * 3 + 2)])
         # x * 0 is 0 for every finite x and NaN for NaN or inf: one test for all 14 inputs.
-        if (mx * 0 + my * 0 + mz * 0 + qw * 0 + qx * 0 + qy * 0 + qz * 0 + s0 * 0 + s1 * 0
-                + s2 * 0 + o * 0 + cr * 0 + cg * 0 + cb * 0) != 0:
-            bad += 1
-            depth[g] = 0.0
-            continue
-        px = V[0, 0] * mx + V[0, 1] * my + V[0, 2] * mz + V[0, 3]
-        py = V[1, 0] * mx + V[1, 1] * my + V[1, 2] * mz + V[1, 3]
-        pz = V[2, 0] * mx + V[2, 1] * my + V[2, 2] * mz + V[2, 3]
-        depth[g] = pz
-        if not pz > NEAR:
-            continue
+        finite = (mx * 0 + my * 0 + mz * 0 + qw * 0 + qx * 0 + qy * 0 + qz * 0 + s0 * 0 + s1 * 0
+                  + s2 * 0 + o * 0 + cr * 0 + cg * 0 + cb * 0) == 0
+        bad += 0 if finite else 1
+        px = v00 * mx + v01 * my + v02 * mz + v03
+        py = v10 * mx + v11 * my + v12 * mz + v13
+        pz = v20 * mx + v21 * my + v22 * mz + v23
+        depth[g] = pz if finite else 0.0
         u = fx * px / pz + cx
         v = fy * py / pz + cy
         tx = _min((limx, _max((-limx, px / pz))))
         ty = _min((limy, _max((-limy, py / pz))))
         qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        if qn > 0:
-            qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
-        else:
-            qw, qx, qy, qz = 1.0, 0.0, 0.0, 0.0
+        unit = qn > 0
+        qn = qn if unit else 1.0
+        qw = qw / qn if unit else 1.0
+        qx = qx / qn if unit else 0.0
+        qy = qy / qn if unit else 0.0
+        qz = qz / qn if unit else 0.0
         # Columns of R S (no per-Gaussian heap arrays: this loop runs 1e5 times a frame).
         r00, r01, r02 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)
         r10, r11, r12 = 2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)
         r20, r21, r22 = 2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)
         # Rows of J W with J = [[fx/z, 0, -fx tx/z], [0, fy/z, -fy ty/z]] (tx = clamped x/z).
-        w00 = fx / pz * (V[0, 0] - tx * V[2, 0])
-        w01 = fx / pz * (V[0, 1] - tx * V[2, 1])
-        w02 = fx / pz * (V[0, 2] - tx * V[2, 2])
-        w10 = fy / pz * (V[1, 0] - ty * V[2, 0])
-        w11 = fy / pz * (V[1, 1] - ty * V[2, 1])
-        w12 = fy / pz * (V[1, 2] - ty * V[2, 2])
+        w00 = fx / pz * (v00 - tx * v20)
+        w01 = fx / pz * (v01 - tx * v21)
+        w02 = fx / pz * (v02 - tx * v22)
+        w10 = fy / pz * (v10 - ty * v20)
+        w11 = fy / pz * (v11 - ty * v21)
+        w12 = fy / pz * (v12 - ty * v22)
         a00 = (w00 * r00 + w01 * r10 + w02 * r20) * s0
         a01 = (w00 * r01 + w01 * r11 + w02 * r21) * s1
         a02 = (w00 * r02 + w01 * r12 + w02 * r22) * s2
@@ -163,47 +198,55 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, viewmat,
         cxy = a00 * a10 + a01 * a11 + a02 * a12
         cyy = a10 * a10 + a11 * a11 + a12 * a12 + BLUR
         det = cxx * cyy - cxy * cxy
-        if not det > 0:
-            continue
+        kept = finite and pz > NEAR and det > 0  # not culled (on screen is tested below)
         mid = 0.5 * (cxx + cyy)
         lam = mid + math.sqrt(_max((0.1, mid * mid - det)))
-        rad = math.ceil(3.0 * math.sqrt(lam))
+        # Culled Gaussians go on with zeros, so every float -> int conversion below is defined.
+        rad = _min((_INT_LIMIT, math.ceil(3.0 * math.sqrt(lam)))) if kept else 0.0
+        u = _min((_INT_LIMIT, _max((-_INT_LIMIT, u)))) if kept else 0.0
+        v = _min((_INT_LIMIT, _max((-_INT_LIMIT, v)))) if kept else 0.0
         x0 = _min((gx, _max((0, _int(math.floor((u - 0.5 - rad) / TILE))))))
         x1 = _min((gx, _max((0, _int(math.floor((u - 0.5 + rad + TILE - 1) / TILE))))))
         y0 = _min((gy, _max((0, _int(math.floor((v - 0.5 - rad) / TILE))))))
         y1 = _min((gy, _max((0, _int(math.floor((v - 0.5 + rad + TILE - 1) / TILE))))))
-        if x1 <= x0 or y1 <= y0:
-            continue
-        radii[g] = _int(rad)
-        drawn[g] = np.float32(o) >= _ALPHA_MIN
+        shown = kept and x1 > x0 and y1 > y0
+        radii[g] = _int(rad) if shown else 0
+        drawn[g] = shown and np.float32(o) >= _ALPHA_MIN
         # Outside this ellipse o exp(power) < 1/255; the margins keep rounding from dropping a pixel.
-        reach = 2.0 * (math.log(255.0 * _max((o, ALPHA_MIN))) + 1e-3)
-        params[g, _U] = u
-        params[g, _V] = v
-        params[g, _CA] = cyy / det
-        params[g, _CB] = -cxy / det
-        params[g, _CC] = cxx / det
-        params[g, _OP] = o
-        params[g, _R] = cr
-        params[g, _G] = cg
-        params[g, _B] = cb
-        params[g, _Z] = pz
-        params[g, _EX] = math.sqrt(reach * cxx) * (1 + 1e-4) + 1e-3
-        params[g, _EY] = math.sqrt(reach * cyy) * (1 + 1e-4) + 1e-3
-        params[g, _RE] = reach * (1 + 1e-3)
+        reach = 2.0 * (log_opacity[g] + 1e-3)
+        ex = _min((_INT_LIMIT, math.sqrt(reach * cxx) * (1 + 1e-4) + 1e-3)) if kept else 0.0
+        ey = _min((_INT_LIMIT, math.sqrt(reach * cyy) * (1 + 1e-4) + 1e-3)) if kept else 0.0
+        u32, v32, ex32, ey32 = np.float32(u), np.float32(v), np.float32(ex), np.float32(ey)
+        row = i * _NPARAM
+        params[np.uintp(row + _U)] = u32
+        params[np.uintp(row + _V)] = v32
+        params[np.uintp(row + _CA)] = cyy / det
+        params[np.uintp(row + _CB)] = -cxy / det
+        params[np.uintp(row + _CC)] = cxx / det
+        params[np.uintp(row + _OP)] = o
+        params[np.uintp(row + _R)] = cr
+        params[np.uintp(row + _G)] = cg
+        params[np.uintp(row + _B)] = cb
+        params[np.uintp(row + _Z)] = pz
+        params[np.uintp(row + _RE)] = reach * (1 + 1e-3)
         # Bin only the getRect tiles that hold a pixel centre of the alpha >= 1/255 box, computed
         # in float32 exactly as the compositor computes its pixel box: the tiles dropped are the
         # ones it would skip anyway, so the image is unchanged and the tile lists get shorter.
-        u32, v32 = params[g, _U], params[g, _V]
-        ex32, ey32 = params[g, _EX], params[g, _EY]
         ra = _int(math.ceil(v32 - ey32 - _F0_5))
         rb = _int(math.floor(v32 + ey32 - _F0_5))
         ca = _int(math.ceil(u32 - ex32 - _F0_5))
-        cb = _int(math.floor(u32 + ex32 - _F0_5))
-        rects[0, g] = _max((x0, ca // TILE))
-        rects[1, g] = _max((rects[0, g], _min((x1, cb // TILE + 1))))
-        rects[2, g] = _max((y0, ra // TILE))
-        rects[3, g] = _max((rects[2, g], _min((y1, rb // TILE + 1))))
+        cb_ = _int(math.floor(u32 + ex32 - _F0_5))
+        params[np.uintp(row + _ROW0)] = _as_float32_bits(ra)
+        params[np.uintp(row + _ROW1)] = _as_float32_bits(rb)
+        params[np.uintp(row + _COL0)] = _as_float32_bits(ca)
+        params[np.uintp(row + _COL1)] = _as_float32_bits(cb_)
+        params[np.uintp(row + _COL1 + 1)] = 0
+        r0 = _max((x0, ca // TILE))
+        r2 = _max((y0, ra // TILE))
+        rects[np.uintp(i * 4)] = r0
+        rects[np.uintp(i * 4 + 1)] = _max((r0, _min((x1, cb_ // TILE + 1))))
+        rects[np.uintp(i * 4 + 2)] = r2
+        rects[np.uintp(i * 4 + 3)] = _max((r2, _min((y1, rb // TILE + 1))))
     return bad
 
 
@@ -225,12 +268,16 @@ def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, h
         rgb = colors
     n = means.shape[0]
     params = np.empty((n, _NPARAM), np.float32)
-    rects = np.empty((4, n), np.int32)
+    rects = np.empty((n, 4), np.int32)
     radii = np.empty(n, np.int32)
     depth = np.empty(n, np.float64)
     drawn = np.empty(n, np.bool_)
-    bad = _on_threads(_project_slice, _threads(), _c(means), _c(quats), _c(scales), _c(opacities), _c(rgb),
-                      viewmat, K, width, height, params, rects, radii, depth, drawn)
+    opacities = _c(opacities)
+    with np.errstate(invalid="ignore", divide="ignore"):  # NaN opacities are reported below, by name
+        log_opacity = np.log(255.0 * np.maximum(opacities.astype(np.float64), ALPHA_MIN))
+    bad = _on_threads(_project_slice, _threads(), _flat(means), _flat(quats), _flat(scales), opacities, _flat(rgb),
+                      log_opacity, viewmat, K, width, height, params.reshape(-1), rects.reshape(-1), radii,
+                      depth, drawn)
     if sum(bad):
         check_inputs(*args)  # raises, naming the array that holds the NaN or inf
     # drawn leaves out splats whose peak alpha (their opacity) is under 1/255: skipped everywhere.
@@ -290,7 +337,7 @@ def _bin_count(th, n_threads, rects, order, r, counts, corners, grid_x):
     n_tiles = counts.size
     for q in range(n * th // n_threads, n * (th + 1) // n_threads):
         k = order[q]
-        r[q, 0], r[q, 1], r[q, 2], r[q, 3] = rects[0, k], rects[1, k], rects[2, k], rects[3, k]
+        r[q, 0], r[q, 1], r[q, 2], r[q, 3] = rects[k, 0], rects[k, 1], rects[k, 2], rects[k, 3]
         # A rect can be empty past the screen's edge (no list holds it): any corner will do.
         corners[_min((n_tiles - 1, r[q, 2] * grid_x + r[q, 0]))] += 1
         for ty in range(r[q, 2], r[q, 3]):
@@ -348,7 +395,9 @@ def bin_splats(prep: Prepared) -> Bins:
     _, corner_cursor = _slice_cursors(corners)
     ids = np.empty(offsets[-1], np.int32)
     grouped = np.empty((prep.order.size, _NPARAM), np.float32)
-    _on_threads(_bin_fill, n_threads, r, prep.order, prep.params, cursor, corner_cursor, gx, ids, grouped,
+    # Copied as int32 bit patterns: a row holds int32 columns too.
+    _on_threads(_bin_fill, n_threads, r, prep.order, prep.params.view(np.int32), cursor, corner_cursor, gx, ids,
+                grouped.view(np.int32),
                 per_thread=(cursor, corner_cursor))
     return Bins(offsets, ids, grouped)
 
@@ -464,7 +513,7 @@ def _row_pass(typingctx, state, base, x0, lanes, u, dy, qa, qb, qc, op, low, cr,
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, image, depth, state, rows):
+def _composite_tile(t, offsets, ids, params, boxes, grid_x, width, height, background, image, depth, state, rows):
     """Composite one 16x16 tile front to back.
 
     A splat is evaluated a tile row at a time (``_row_pass``: the row's 16 pixels as one vector),
@@ -494,19 +543,18 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
     x0 = np.float32(j0) + _F0_5
     for s in range(offsets[t], offsets[t + 1]):
         k = ids[s]
-        u, v, op = params[k, _U], params[k, _V], params[k, _OP]
-        ex, ey = params[k, _EX], params[k, _EY]
         # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, within the tile.
-        ra = _max((i0, _int(math.ceil(v - ey - _F0_5))))
-        rb = _min((i1 - 1, _int(math.floor(v + ey - _F0_5))))
-        ca = _max((j0, _int(math.ceil(u - ex - _F0_5)))) - j0
-        cb = _min((j1 - 1, _int(math.floor(u + ex - _F0_5)))) - j0
+        ra = _max((i0, np.intp(boxes[k, _ROW0])))
+        rb = _min((i1 - 1, np.intp(boxes[k, _ROW1])))
+        ca = _max((j0, np.intp(boxes[k, _COL0]))) - j0
+        cb = _min((j1 - 1, np.intp(boxes[k, _COL1]))) - j0
         if ra > rb or ca > cb:
             continue
         span = (full >> (TILE - 1 - cb)) & ~((1 << ca) - 1)
         rspan = live_rows & (full >> (TILE - 1 - (rb - i0))) & ~((1 << (ra - i0)) - 1)
         if rspan == 0 or (live_cols & span) == 0:
             continue
+        u, v, op = params[k, _U], params[k, _V], params[k, _OP]
         qa, qb, qc = params[k, _CA], params[k, _CB], params[k, _CC]
         cr, cg, cb_, cz = params[k, _R], params[k, _G], params[k, _B], params[k, _Z]
         # power below this gives alpha < 1/255 (with a margin): those pixels are skipped.
@@ -546,7 +594,7 @@ def _composite_tile(t, offsets, ids, params, grid_x, width, height, background, 
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def _composite_worker(th, n_threads, offsets, ids, params, tiles, grid_x, width, height, background,
+def _composite_worker(th, n_threads, offsets, ids, params, boxes, tiles, grid_x, width, height, background,
                       image, depth, counter, state, rows):
     # Every thread takes the next tile from a shared atomic counter: tile costs differ by orders
     # of magnitude (background vs torso), so a static split would leave one core idle.
@@ -555,7 +603,7 @@ def _composite_worker(th, n_threads, offsets, ids, params, tiles, grid_x, width,
         q = _fetch_add(counter, 0, 1)
         if q >= tiles.size:
             return passes
-        passes += _composite_tile(tiles[q], offsets, ids, params, grid_x, width, height, background, image, depth,
+        passes += _composite_tile(tiles[q], offsets, ids, params, boxes, grid_x, width, height, background, image, depth,
                                   state, rows)
 
 
@@ -571,8 +619,9 @@ def composite_splats(prep: Prepared, bins: Bins, stats: dict | None = None):
     n_threads = _threads()
     state = np.empty((n_threads, 5 * _PLANE), np.float32)
     rows = np.empty((n_threads, TILE), np.int64)
+    grouped = _c(bins.params, np.float32)
     passes = _on_threads(_composite_worker, n_threads, _c(bins.offsets, np.int64), _c(bins.ids, np.int32),
-                         _c(bins.params, np.float32), tiles, gx, prep.width, prep.height, prep.background, image,
+                         grouped, grouped.view(np.int32), tiles, gx, prep.width, prep.height, prep.background, image,
                          depth, np.zeros(1, np.int64), state, rows, per_thread=(state, rows))
     if stats is not None:
         stats["row_passes"] = int(sum(passes))
@@ -631,7 +680,7 @@ def _compile_bins_and_compositor():
     """Compile binning and compositing for their production argument types: an empty 16x16 frame."""
     f32 = np.float32
     empty = np.empty((0, _NPARAM), f32)
-    prep = Prepared(empty, np.empty((4, 0), np.int32), np.empty(0, np.int64), np.empty(0, np.int32),
+    prep = Prepared(empty, np.empty((0, 4), np.int32), np.empty(0, np.int64), np.empty(0, np.int32),
                     np.zeros(3, f32), TILE, TILE)
     composite_splats(prep, bin_splats(prep))
 
@@ -651,6 +700,11 @@ def _threads() -> int:
 def _c(a, dtype=None):
     """``a`` C-contiguous (and of ``dtype``): one compiled signature per kernel, not one per layout."""
     return np.ascontiguousarray(a, dtype)
+
+
+def _flat(a):
+    """The flat C-order view of ``a`` (a copy only if ``a`` is not C-contiguous)."""
+    return np.ascontiguousarray(a).reshape(-1)
 
 
 def _on_threads(kernel, n_threads, *args, per_thread=()):
