@@ -62,6 +62,33 @@ def _fetch_add(typingctx, counter, index, value):
     return types.int64(counter, types.intp, types.int64), codegen
 
 @intrinsic
+def _prefetch(typingctx, array, row):
+    """Ask the CPU to start loading row ``row`` of the 2D C-contiguous ``array`` into cache: the
+    binning reads rows in depth order, random in memory, and would wait on each miss."""
+    if not (isinstance(array, types.Array) and array.ndim == 2 and isinstance(row, types.Integer)):
+        return None
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        i = context.cast(builder, args[1], signature.args[1], types.intp)
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [i, context.get_constant(types.intp, 0)])
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]),
+                                            "llvm.prefetch.p0i8")
+        # read, locality 3 (keep in all cache levels), data cache
+        builder.call(fn, [builder.bitcast(ptr, i8p), ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+
+    return types.none(array, row), codegen
+
+
+# How many splats ahead (in depth order) the binning prefetches rows.
+_AHEAD = 16
+
+
+@intrinsic
 def _as_float32_bits(typingctx, value):
     """The float32 whose bit pattern is the int32 ``value`` (stored into a float32 row, it reads
     back as ``value`` through an int32 view)."""
@@ -335,7 +362,10 @@ def _bin_count(th, n_threads, rects, order, r, counts, corners, grid_x):
     corner tile into corners (T,)."""
     n = order.size
     n_tiles = counts.size
-    for q in range(n * th // n_threads, n * (th + 1) // n_threads):
+    end = n * (th + 1) // n_threads
+    for q in range(n * th // n_threads, end):
+        if q + _AHEAD < end:
+            _prefetch(rects, order[q + _AHEAD])
         k = order[q]
         r[q, 0], r[q, 1], r[q, 2], r[q, 3] = rects[k, 0], rects[k, 1], rects[k, 2], rects[k, 3]
         # A rect can be empty past the screen's edge (no list holds it): any corner will do.
@@ -351,7 +381,10 @@ def _bin_fill(th, n_threads, r, order, params, cursor, corner_cursor, grid_x, id
     next of its corner tile) and write that place into the lists of its tiles from cursor on."""
     n = order.size
     n_tiles = cursor.size
-    for q in range(n * th // n_threads, n * (th + 1) // n_threads):
+    end = n * (th + 1) // n_threads
+    for q in range(n * th // n_threads, end):
+        if q + _AHEAD < end:
+            _prefetch(params, order[q + _AHEAD])
         k = order[q]
         c = _min((n_tiles - 1, r[q, 2] * grid_x + r[q, 0]))
         j = corner_cursor[c]
