@@ -19,7 +19,7 @@ import numpy as np
 from dwg.runtime.cameras import Camera, intrinsics, look_at
 from dwg.runtime.graphs import GRAPH_INPUTS, GRAPH_OUTPUTS, PARAM_SIZES, check_graphs
 from dwg.runtime.rotations import quat_from_rotmat, quat_to_rotmat, triangle_frames
-from dwg.runtime.splat import splat
+from dwg.runtime.splat import splat, to_rgb8
 from dwg.usd import AssetError, AvatarAsset, PartMesh, read_avatar
 
 
@@ -331,11 +331,9 @@ class Avatar:
         """One frame as (H, W, 3) uint8 RGB; ``image`` (H, W, 3) float in [0, 1] composites behind it."""
         rgba = self.render_rgba(posed, frame, camera, np.zeros(3) if image is not None else background)
         t0 = time.perf_counter()
-        rgb = rgba[..., :3]
-        if image is not None:
-            rgb = rgb + (1.0 - rgba[..., 3:4]) * image
+        rgb8 = to_rgb8(rgba, image)
         self.timings["splat"] += time.perf_counter() - t0
-        return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        return rgb8
 
     def render_rgba(self, posed: PosedGaussians, frame: int, camera: Camera, background=(0.0, 0.0, 0.0)) -> np.ndarray:
         """One frame as the splatter's (H, W, 4) float32 RGBA: on black, RGB is premultiplied by alpha

@@ -33,7 +33,7 @@ from dwg.runtime.cameras import Camera, intrinsics, look_at
 from dwg.runtime.gaussians import GaussianCloud, pad_sh, quat_multiply, rotate_sh
 from dwg.runtime.player import _END, WHITE, _background_source, _camera_source, _image, to_sinks
 from dwg.runtime.rotations import quat_from_rotmat
-from dwg.runtime.splat import splat
+from dwg.runtime.splat import splat, to_rgb8
 from dwg.usd.errors import DwgError
 
 STAGES = ("pose", "merge", "splat")
@@ -171,9 +171,9 @@ class Scene:
                      camera.width, camera.height,
                      background=np.zeros(3) if image is not None else np.asarray(background, np.float64),
                      sh_degree=g["sh_degree"])
-        rgb = rgba[..., :3] if image is None else rgba[..., :3] + (1.0 - rgba[..., 3:4]) * image
+        rgb8 = to_rgb8(rgba, image)
         self.timings["splat"] += time.perf_counter() - t
-        return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        return rgb8
 
     # ------------------------------------------------------------------ frames
 

@@ -459,3 +459,22 @@ def test_fresh_install_compiles_the_kernels_in_two_processes_once(tmp_path):
     image = saved.pop("image")
     want = splat(**saved, width=48, height=40)
     assert np.array_equal(image, want) and want[..., 3].max() > 0.5
+
+
+def test_to_rgb8_rounds_like_numpy_in_one_pass():
+    """The uint8 conversion of a rendered frame equals numpy's clip * 255 + 0.5 in float32, also at
+    the rounding boundaries and outside [0, 1], and over a background image."""
+    from dwg.runtime.splat import to_rgb8
+
+    rng = np.random.default_rng(0)
+    rgba = rng.uniform(-0.2, 1.2, (37, 53, 4)).astype(np.float32)
+    edges = np.float32([(k + 0.5) / 255 for k in range(255)])
+    rgba[:5, :51, 0] = edges[:255].reshape(5, 51)  # x * 255 lands on (or next to) a half
+    rgba[5, :3, :3] = [[-0.0, 0.0, 1.0], [np.nextafter(np.float32(1), np.float32(2)), 2.0, -1.0], [0.5, 0.25, 1e-9]]
+    want = (np.clip(rgba[..., :3], 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    got = to_rgb8(rgba)
+    assert got.dtype == np.uint8 and got.shape == (37, 53, 3)
+    np.testing.assert_array_equal(got, want)
+    image = rng.random((37, 53, 3))
+    want = (np.clip(rgba[..., :3] + (1.0 - rgba[..., 3:4]) * image, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    np.testing.assert_array_equal(to_rgb8(rgba, image), want)

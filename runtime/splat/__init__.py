@@ -16,7 +16,7 @@ from dwg.runtime.splat._conventions import (ALPHA_MAX, ALPHA_MIN, BLUR, FOV_CLAM
 from dwg.runtime.splat._reference import splat_reference
 
 __all__ = ["splat", "splat_reference", "SplatInputError", "check_inputs", "eval_sh",
-           "prepare_splats", "bin_splats", "composite_splats", "Prepared", "Bins",
+           "prepare_splats", "bin_splats", "composite_splats", "Prepared", "Bins", "to_rgb8",
            "TILE", "BLUR", "NEAR", "ALPHA_MAX", "ALPHA_MIN", "T_MIN", "FOV_CLAMP",
            "SH_C0", "SH_C1", "SH_C2", "SH_C3"]
 
@@ -56,3 +56,12 @@ def splat(means, quats, scales, opacities, colors, viewmat, K, width, height,
                           background, sh_degree)
     image, depth = composite_splats(prep, bin_splats(prep))
     return (image, depth) if return_depth else image
+
+
+def to_rgb8(rgba, image=None):
+    """A rendered frame's (H, W, 4) float32 RGBA -> (H, W, 3) uint8 RGB, rounded half up from
+    clip(rgb, 0, 1) * 255; with ``image`` (H, W, 3) float in [0, 1], of rgb + (1 - alpha) image
+    (the RGBA rendered on black, over that image)."""
+    from dwg.runtime.splat._kernels import to_rgb8 as convert
+
+    return convert(rgba, image)

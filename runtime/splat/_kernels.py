@@ -285,7 +285,9 @@ def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, h
     # Shapes here; the values of the per-Gaussian arrays are checked by the projection kernel.
     (means, quats, scales, opacities, colors, viewmat, K, width, height, background,
      sh_degree) = check_inputs(*args, lazy=True)
-    if colors.ndim == 3:
+    if colors.ndim == 3 and sh_degree == 0:  # view-independent: no view directions needed
+        rgb = np.maximum(eval_sh(colors, None, 0) + 0.5, 0.0)
+    elif colors.ndim == 3:
         centre = -viewmat[:3, :3].T @ viewmat[:3, 3]
         d = means - centre
         with np.errstate(invalid="ignore"):  # NaN means are reported below, by name
@@ -661,6 +663,29 @@ def composite_splats(prep: Prepared, bins: Bins, stats: dict | None = None):
     return image, depth
 
 
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _rgb8_rows(th, n_threads, rgba, out):
+    height = rgba.shape[0]
+    for i in range(height * th // n_threads, height * (th + 1) // n_threads):
+        for j in range(rgba.shape[1]):
+            for c in range(3):
+                out[i, j, c] = np.uint8(_min((_F1, _max((np.float32(0.0), rgba[i, j, c])))) * np.float32(255.0)
+                                        + _F0_5)
+
+
+def to_rgb8(rgba: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
+    """A rendered frame's (H, W, 4) float32 RGBA -> (H, W, 3) uint8 RGB: round(clip(rgb, 0, 1) *
+    255), half up; with ``image`` (H, W, 3) float in [0, 1], of rgb + (1 - alpha) image (the
+    premultiplied RGBA rendered on black, over that image). Without an image, one numba pass
+    (numpy's ``(np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)`` in float32 made four)."""
+    if image is not None:
+        return (np.clip(rgba[..., :3] + (1.0 - rgba[..., 3:4]) * image, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    rgba = _c(rgba, np.float32)
+    out = np.empty(rgba.shape[:2] + (3,), np.uint8)
+    _on_threads(_rgb8_rows, _threads(), rgba, out)
+    return out
+
+
 # --------------------------------------------------------------------------- first frame
 
 _helper: subprocess.Popen | None = None
@@ -669,13 +694,13 @@ _helper_lock = threading.Lock()
 
 def start_compiling():
     """On a fresh install (no numba cache index for a kernel yet), compile the projection kernel
-    in a child process, into numba's disk cache, while this process goes on loading; the first
+    (and the uint8 conversion) in a child process, into numba's disk cache, while this process goes on loading; the first
     ``prepare_splats`` compiles the binning and compositing kernels here meanwhile, waits for the
     child and loads the projection from the cache. This process starts compiling later (after
     the avatar loads), so it takes the smaller share: the child is done first. Does nothing once
     cached."""
     global _helper
-    kernels = (_project_slice, _bin_count, _bin_fill, _composite_worker)
+    kernels = (_project_slice, _bin_count, _bin_fill, _composite_worker, _rgb8_rows)
     with _helper_lock:
         if _helper is not None or all(os.path.exists(k._cache._cache_file._index_path) for k in kernels):
             return
@@ -702,11 +727,12 @@ def _join_helper():
 
 def _compile_projection():
     """Compile the projection kernel for an avatar's argument types (float32 Gaussians, float64
-    RGB as the SH evaluation gives, float64 camera): one splat's worth."""
+    RGB as the SH evaluation gives, float64 camera): one splat's worth; and the uint8 conversion."""
     f32 = np.float32
     K = np.array([[16.0, 0, 8], [0, 16, 8], [0, 0, 1]])
     prepare_splats(np.array([[0, 0, 2]], f32), np.array([[1, 0, 0, 0]], f32), np.full((1, 3), 0.1, f32),
                    np.ones(1, f32), np.full((1, 3), 0.5), np.eye(4), K, TILE, TILE)
+    to_rgb8(np.zeros((1, 1, 4), f32))
 
 
 def _compile_bins_and_compositor():
