@@ -376,19 +376,26 @@ def test_fast_path_finds_inf_in_float32_and_sh_inputs(field):
 
 
 def test_fast_depth_order_is_the_stable_argsort():
-    """The packed-key sort (depth bits with the index in the low bits, then a fix-up of runs
-    whose truncated depths tie) gives the stable float64 order: exact ties, ties in the low
-    mantissa bits only, and hidden splats."""
-    from dwg.runtime.splat._kernels import _depth_order_fast
+    """The packed-key sort (depth bits with the index in the low bits, written by the projection
+    kernel, then a fix-up of runs whose truncated depths tie) gives the stable float64 order:
+    exact ties, ties in the low mantissa bits only, and hidden splats."""
+    from dwg.runtime.splat import prepare_splats
     from dwg.runtime.splat._reference import depth_order
 
     rng = np.random.default_rng(7)
+    K = np.array([[50.0, 0, 16], [0, 50, 16], [0, 0, 1]])
     for n in (0, 1, 2, 777, 5000):
         for depths in (rng.uniform(0.3, 5.0, n), np.round(rng.uniform(0.3, 5.0, n), 1),
                        2.0 + rng.integers(0, 6, n) * 4.440892098500626e-16):
             drawn = rng.random(n) < 0.8
+            # On the optical axis with the identity view, a splat's camera depth is its z exactly.
+            means = np.zeros((n, 3))
+            means[:, 2] = depths
+            opacities = np.where(drawn, 0.5, 1e-3)  # under 1/255: not drawn
+            prep = prepare_splats(means, np.tile([1.0, 0, 0, 0], (n, 1)), np.full((n, 3), 0.01), opacities,
+                                  np.full((n, 3), 0.5), np.eye(4), K, 32, 32)
             expect = depth_order(depths, drawn.astype(np.int32))
-            np.testing.assert_array_equal(_depth_order_fast(depths, drawn), expect)
+            np.testing.assert_array_equal(prep.order, expect)
 
 
 def _loaded_after(code: str) -> dict:

@@ -102,6 +102,21 @@ def _as_float32_bits(typingctx, value):
     return types.float32(value), codegen
 
 
+
+@intrinsic
+def _as_uint64_bits(typingctx, value):
+    """The bit pattern of the float64 ``value`` as a uint64."""
+    if value != types.float64:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(64))
+
+    return types.uint64(value), codegen
+
+
+# The sort key of a splat that is not drawn: after every drawn one.
+_NOT_DRAWN = np.uint64(2**64 - 1)
 _F0_5 = np.float32(0.5)
 _F1 = np.float32(1.0)
 _FM0_5 = np.float32(-0.5)
@@ -157,7 +172,7 @@ _INT_LIMIT = 1e9
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
 def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, log_opacity, viewmat, K, width, height,
-                   params, rects, radii, depth, drawn):
+                   params, rects, radii, depth, drawn, keys, shift):
     """Per-Gaussian EWA projection, the scalar twin of ``project_gaussians`` (float64 maths).
 
     means, quats, scales, rgb and params, rects are the flat (N * columns,) views of the (N, 3),
@@ -165,7 +180,9 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, log_opac
     log(255 max(opacity, 1/255)). The inputs may be float32 or float64 (each value is read into
     float64, exactly as a cast of the array would). Returns the number of Gaussians with a NaN or
     inf among their inputs; drawn (N,) says which ones the compositor can see (on screen, opacity
-    >= 1/255 in float32); params and rects rows are meaningful for those only.
+    >= 1/255 in float32); params and rects rows are meaningful for those only. keys (N,) uint64
+    get each drawn splat's depth-sort key (``_depth_order_fast``: its depth's bits with the low
+    ``shift`` (uint64) replaced by its index), the others one that sorts after all of them.
     """
     gx = (width + TILE - 1) // TILE
     gy = (height + TILE - 1) // TILE
@@ -238,7 +255,9 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, log_opac
         y1 = _min((gy, _max((0, _int(math.floor((v - 0.5 + rad + TILE - 1) / TILE))))))
         shown = kept and x1 > x0 and y1 > y0
         radii[g] = _int(rad) if shown else 0
-        drawn[g] = shown and np.float32(o) >= _ALPHA_MIN
+        visible = shown and np.float32(o) >= _ALPHA_MIN
+        drawn[g] = visible
+        keys[g] = (((_as_uint64_bits(pz) >> shift) << shift) | g) if visible else _NOT_DRAWN
         # Outside this ellipse o exp(power) < 1/255; the margins keep rounding from dropping a pixel.
         reach = 2.0 * (log_opacity[g] + 1e-3)
         ex = _min((_INT_LIMIT, math.sqrt(reach * cxx) * (1 + 1e-4) + 1e-3)) if kept else 0.0
@@ -304,29 +323,30 @@ def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, h
     opacities = _c(opacities)
     with np.errstate(invalid="ignore", divide="ignore"):  # NaN opacities are reported below, by name
         log_opacity = np.log(255.0 * np.maximum(opacities.astype(np.float64), ALPHA_MIN))
+    keys = np.empty(n, np.uint64)
+    shift = np.uint64(max(1, int(n - 1).bit_length()))
     bad = _on_threads(_project_slice, _threads(), _flat(means), _flat(quats), _flat(scales), opacities, _flat(rgb),
                       log_opacity, viewmat, K, width, height, params.reshape(-1), rects.reshape(-1), radii,
-                      depth, drawn)
+                      depth, drawn, keys, shift)
     if sum(bad):
         check_inputs(*args)  # raises, naming the array that holds the NaN or inf
     # drawn leaves out splats whose peak alpha (their opacity) is under 1/255: skipped everywhere.
-    order = _depth_order_fast(depth, drawn)
+    order = _depth_order_fast(keys, depth, int(np.count_nonzero(drawn)), shift)
     return Prepared(params, rects, order, radii, background.astype(np.float32), width, height)
 
 
-def _depth_order_fast(depths: np.ndarray, drawn: np.ndarray) -> np.ndarray:
-    """``depth_order`` of the ``drawn`` splats, by one numpy SIMD sort of packed uint64 keys.
+def _depth_order_fast(keys: np.ndarray, depths: np.ndarray, count: int, shift: np.uint64) -> np.ndarray:
+    """``depth_order`` of the ``count`` drawn splats, by one numpy SIMD sort of packed uint64 keys
+    (sorted in place; the projection kernel writes them).
 
     A key is the depth's float64 bit pattern (monotonic for positive floats: drawn depths are
     > NEAR) with its low ``shift`` bits replaced by the Gaussian's index, so sorting the keys
-    orders by truncated depth, then by index; the rare runs of equal truncated depth are then put
-    in full-depth order, ties by index, which gives the stable float64 argsort's order exactly.
-    numpy, not numba: as fast here, and nothing to compile on a fresh install.
+    orders by truncated depth, then by index (splats not drawn sort last); the rare runs of equal
+    truncated depth are then put in full-depth order, ties by index, which gives the stable
+    float64 argsort's order exactly.
     """
-    shift = np.uint64(max(1, int(depths.size - 1).bit_length()))
-    index = np.flatnonzero(drawn).astype(np.uint64)
-    keys = ((depths.view(np.uint64)[index] >> shift) << shift) | index
     keys.sort()
+    keys = keys[:count]
     order = (keys & ((np.uint64(1) << shift) - np.uint64(1))).astype(np.int64)
     truncated = keys >> shift
     tie = truncated[1:] == truncated[:-1]
