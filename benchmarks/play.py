@@ -114,6 +114,14 @@ def splat_kernels(module):
         old = module
         module = types.SimpleNamespace(**vars(old))
         module.composite_splats = lambda prep, bins: old.composite_splats(prep, *bins)
+    if not hasattr(module, "to_rgb8"):
+        # Revisions before the numba uint8 conversion: the frame was converted by numpy.
+        import types
+        old = module
+        module = types.SimpleNamespace(**vars(old))
+        module.to_rgb8 = lambda rgba, image=None: (np.clip(
+            rgba[..., :3] if image is None else rgba[..., :3] + (1.0 - rgba[..., 3:4]) * image, 0.0, 1.0)
+            * 255.0 + 0.5).astype(np.uint8)
     saved = sys.modules[key]
     sys.modules[key] = module
     try:
