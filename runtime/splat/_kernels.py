@@ -685,12 +685,13 @@ def composite_splats(prep: Prepared, bins: Bins, stats: dict | None = None):
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
 def _rgb8_rows(th, n_threads, rgba, out):
-    height = rgba.shape[0]
-    for i in range(height * th // n_threads, height * (th + 1) // n_threads):
-        for j in range(rgba.shape[1]):
-            for c in range(3):
-                out[i, j, c] = np.uint8(_min((_F1, _max((np.float32(0.0), rgba[i, j, c])))) * np.float32(255.0)
-                                        + _F0_5)
+    """Slice ``th`` of the pixels: flat (P * 4,) float32 RGBA -> flat (P * 3,) uint8 RGB (flat and
+    unsigned-indexed, so LLVM vectorises the loop)."""
+    n = rgba.shape[0] // 4
+    for i in range(n * th // n_threads, n * (th + 1) // n_threads):
+        for c in range(3):
+            x = rgba[np.uintp(i * 4 + c)]
+            out[np.uintp(i * 3 + c)] = np.uint8(_min((_F1, _max((np.float32(0.0), x)))) * np.float32(255.0) + _F0_5)
 
 
 def to_rgb8(rgba: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
@@ -702,7 +703,7 @@ def to_rgb8(rgba: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
         return (np.clip(rgba[..., :3] + (1.0 - rgba[..., 3:4]) * image, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
     rgba = _c(rgba, np.float32)
     out = np.empty(rgba.shape[:2] + (3,), np.uint8)
-    _on_threads(_rgb8_rows, _threads(), rgba, out)
+    _on_threads(_rgb8_rows, _threads(), rgba.reshape(-1), out.reshape(-1))
     return out
 
 
