@@ -348,7 +348,7 @@ def test_opacity_aware_binning_drops_pairs_not_pixels():
     proj = project_gaussians(*args[:9], sh_degree=args[10])
     np.testing.assert_array_equal(prep.radii, proj.radii)
     inria = copy.copy(prep)
-    inria.rects = np.stack(tile_rects(proj.means2d, proj.radii, 160, 160))
+    inria.rects = np.stack(tile_rects(proj.means2d, proj.radii, 160, 160), axis=1)
     bins_i = bin_splats(inria)
     assert bins.ids.size < 0.85 * bins_i.ids.size, (bins.ids.size, bins_i.ids.size)
     img, dep = composite_splats(prep, bins)
@@ -376,19 +376,26 @@ def test_fast_path_finds_inf_in_float32_and_sh_inputs(field):
 
 
 def test_fast_depth_order_is_the_stable_argsort():
-    """The packed-key sort (depth bits with the index in the low bits, then a fix-up of runs
-    whose truncated depths tie) gives the stable float64 order: exact ties, ties in the low
-    mantissa bits only, and hidden splats."""
-    from dwg.runtime.splat._kernels import _depth_order_fast
+    """The packed-key sort (depth bits with the index in the low bits, written by the projection
+    kernel, then a fix-up of runs whose truncated depths tie) gives the stable float64 order:
+    exact ties, ties in the low mantissa bits only, and hidden splats."""
+    from dwg.runtime.splat import prepare_splats
     from dwg.runtime.splat._reference import depth_order
 
     rng = np.random.default_rng(7)
+    K = np.array([[50.0, 0, 16], [0, 50, 16], [0, 0, 1]])
     for n in (0, 1, 2, 777, 5000):
         for depths in (rng.uniform(0.3, 5.0, n), np.round(rng.uniform(0.3, 5.0, n), 1),
                        2.0 + rng.integers(0, 6, n) * 4.440892098500626e-16):
             drawn = rng.random(n) < 0.8
+            # On the optical axis with the identity view, a splat's camera depth is its z exactly.
+            means = np.zeros((n, 3))
+            means[:, 2] = depths
+            opacities = np.where(drawn, 0.5, 1e-3)  # under 1/255: not drawn
+            prep = prepare_splats(means, np.tile([1.0, 0, 0, 0], (n, 1)), np.full((n, 3), 0.01), opacities,
+                                  np.full((n, 3), 0.5), np.eye(4), K, 32, 32)
             expect = depth_order(depths, drawn.astype(np.int32))
-            np.testing.assert_array_equal(_depth_order_fast(depths, drawn), expect)
+            np.testing.assert_array_equal(prep.order, expect)
 
 
 def _loaded_after(code: str) -> dict:
@@ -459,3 +466,22 @@ def test_fresh_install_compiles_the_kernels_in_two_processes_once(tmp_path):
     image = saved.pop("image")
     want = splat(**saved, width=48, height=40)
     assert np.array_equal(image, want) and want[..., 3].max() > 0.5
+
+
+def test_to_rgb8_rounds_like_numpy_in_one_pass():
+    """The uint8 conversion of a rendered frame equals numpy's clip * 255 + 0.5 in float32, also at
+    the rounding boundaries and outside [0, 1], and over a background image."""
+    from dwg.runtime.splat import to_rgb8
+
+    rng = np.random.default_rng(0)
+    rgba = rng.uniform(-0.2, 1.2, (37, 53, 4)).astype(np.float32)
+    edges = np.float32([(k + 0.5) / 255 for k in range(255)])
+    rgba[:5, :51, 0] = edges[:255].reshape(5, 51)  # x * 255 lands on (or next to) a half
+    rgba[5, :3, :3] = [[-0.0, 0.0, 1.0], [np.nextafter(np.float32(1), np.float32(2)), 2.0, -1.0], [0.5, 0.25, 1e-9]]
+    want = (np.clip(rgba[..., :3], 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    got = to_rgb8(rgba)
+    assert got.dtype == np.uint8 and got.shape == (37, 53, 3)
+    np.testing.assert_array_equal(got, want)
+    image = rng.random((37, 53, 3))
+    want = (np.clip(rgba[..., :3] + (1.0 - rgba[..., 3:4]) * image, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    np.testing.assert_array_equal(to_rgb8(rgba, image), want)
