@@ -13,7 +13,9 @@
 2. Peak memory of a long motion (--long frames, looped sample motion) at 32x32 with a 4k-Gaussian
    subset of the sample, against a run 10x shorter: ru_maxrss of a fresh process for each, so a flat
    streaming player shows the same peak for both.
-Rows of 1.: "threaded" is play() as dwg-play runs it (posing ahead on a worker thread, sinks on
+Each row gives fps over the whole clip (motion parse and avatar load included) and the steady
+rate after the first frame (frames written after it over the time to the last). Rows of 1.:
+"threaded" is play() as dwg-play runs it (posing ahead on a worker thread, sinks on
 theirs), "sequential" the same kernels with pose_ahead=0, encode_ahead=0 (the loop before the
 pipeline), and with --baseline REV "sequential @REV" also swaps in that revision's splat kernels
 (benchmarks/splat.py baseline_kernels): the code of REV, in the same run.
@@ -50,10 +52,13 @@ def run_clip(avatar_path, motion_path, frames, size, threads=None, png=None, pip
         avatar = Avatar.load(avatar_path, threads=threads)
         sinks = [Mp4Writer(os.path.join(tmp, "o.mp4"), size, size, FPS)] + ([PngWriter(png)] if png else [])
         ahead = {"pose_ahead": 1, "encode_ahead": 2} if pipeline else {"pose_ahead": 0, "encode_ahead": 0}
+        written = []
         stages = player.play(avatar, motion, player.front_cameras(avatar, size), player.WHITE, sinks,
-                             max_frames=frames, **ahead)
+                             max_frames=frames, on_frame=lambda i: written.append(time.perf_counter()), **ahead)
         wall = time.perf_counter() - t0
     stages["motion parse"] = parse
+    # Steady rate: frames after the first over the time between the first and the last written.
+    stages["steady fps"] = (len(written) - 1) / (written[-1] - written[0]) if len(written) > 1 else float("nan")
     return wall, stages
 
 
@@ -146,7 +151,8 @@ def report(name, wall, st):
     ms = {k: 1000 * st[k] / n for k in stages}
     other = 1000 * wall / n - sum(ms.values())
     cells = "  ".join(f"{k} {v:7.2f}" for k, v in ms.items())
-    print(f"{name:<48} {n / wall:6.2f} fps | ms/frame: {cells}  other {other:6.2f}")
+    print(f"{name:<48} {n / wall:6.2f} fps ({st['steady fps']:6.2f} after the first frame) | ms/frame: {cells}  "
+          f"other {other:6.2f}")
 
 
 def main():
