@@ -119,7 +119,6 @@ def _as_uint64_bits(typingctx, value):
 _NOT_DRAWN = np.uint64(2**64 - 1)
 _F0_5 = np.float32(0.5)
 _F1 = np.float32(1.0)
-_FM0_5 = np.float32(-0.5)
 _ALPHA_MIN = np.float32(ALPHA_MIN)
 # Cephes' expf (see _vector_math's exp_neg).
 _EXP_LO = -30.0
@@ -127,12 +126,12 @@ _LOG2E = 1.44269504088896341
 _LN2_HI, _LN2_LO = 0.693359375, -2.12194440e-4
 _EXP_POLY = (1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1,
              5.0000001201e-1)
-# Columns of the per-splat parameter rows handed to the compositor (front-to-back order): 11
+# Columns of the per-splat parameter rows handed to the compositor (front-to-back order): 10
 # float32, then the pixel box of the alpha >= 1/255 ellipse (first and last row, first and last
 # column whose pixel centre it holds) as int32 bit patterns, read through an int32 view of the
-# rows, so the compositor does no float -> int work per (tile, splat) pair; one unused column
-# makes a row 64 bytes, one cache line.
-_U, _V, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _RE, _ROW0, _ROW1, _COL0, _COL1 = range(15)
+# rows, so the compositor does no float -> int work per (tile, splat) pair; two unused columns
+# make a row 64 bytes, one cache line.
+_U, _V, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _ROW0, _ROW1, _COL0, _COL1 = range(14)
 _NPARAM = 16
 
 
@@ -140,9 +139,9 @@ _NPARAM = 16
 class Prepared:
     """Projected splats in front-to-back order, ready for binning.
 
-    params (N, 16) float32 rows (u, v, conic a b c, opacity, r g b, z, the bound on d^T conic d
-    of the alpha >= 1/255 ellipse with margins, then that ellipse's pixel box as int32 bit
-    patterns: first and last pixel row and column whose centre it holds, and one unused column); rects (N, 4) int32 tile ranges
+    params (N, 16) float32 rows (u, v, conic a b c, opacity, r g b, z, then the pixel box of the
+    alpha >= 1/255 ellipse, with margins, as int32 bit patterns: first and last pixel row and
+    column whose centre it holds, and two unused columns); rects (N, 4) int32 tile ranges
     x0 x1 y0 y1 (getRect cut to that ellipse's box); order (M,) the drawn Gaussians front to back
     (rows are not moved: the tile lists index them); radii (N,) int32 (Inria's); background (3,)
     float32.
@@ -274,7 +273,6 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, log_opac
         params[np.uintp(row + _G)] = cg
         params[np.uintp(row + _B)] = cb
         params[np.uintp(row + _Z)] = pz
-        params[np.uintp(row + _RE)] = reach * (1 + 1e-3)
         # Bin only the getRect tiles that hold a pixel centre of the alpha >= 1/255 box, computed
         # in float32 exactly as the compositor computes its pixel box: the tiles dropped are the
         # ones it would skip anyway, so the image is unchanged and the tile lists get shorter.
@@ -287,6 +285,7 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, log_opac
         params[np.uintp(row + _COL0)] = _as_float32_bits(ca)
         params[np.uintp(row + _COL1)] = _as_float32_bits(cb_)
         params[np.uintp(row + _COL1 + 1)] = 0
+        params[np.uintp(row + _COL1 + 2)] = 0
         r0 = _max((x0, ca // TILE))
         r2 = _max((y0, ra // TILE))
         rects[np.uintp(i * 4)] = r0
@@ -513,23 +512,23 @@ def _vector_math(builder, module):
 
 
 @intrinsic
-def _row_pass(typingctx, state, base, x0, lanes, u, dy, qa, qb, qc, op, low, cr, cg, cb, cz):
+def _row_pass(typingctx, state, base, x0, lanes, u, dy, qa, qb, qc, op, cr, cg, cb, cz):
     """One splat over the TILE pixels of one tile row, as one vector of TILE float32 lanes.
 
     state: the tile's pixel planes (5 * TILE * TILE,) float32 (T, r, g, b, depth); base: the row's
     first pixel; x0: its centre's x; lanes: bits of the pixels to composite (live and in the
     splat's box). Per lane: power = -(a dx^2 + c dy^2) / 2 - b dx dy; alpha = min(0.99, op
-    exp(power)), 0 where power is outside [low, 0] or alpha < 1/255 (T, colour and depth then stay
-    exactly as they are); a pixel whose T would fall under 1e-4 stops before this splat. Returns
+    exp(power)), 0 where power > 0 or alpha < 1/255 (T, colour and depth then stay exactly as
+    they are; the pixels outside the alpha >= 1/255 ellipse fail the alpha test); a pixel whose T would fall under 1e-4 stops before this splat. Returns
     the bits of the pixels that stopped (int64).
     """
     f32 = types.float32
     if not (isinstance(state, types.Array) and state.dtype == f32 and state.ndim == 1
-            and all(t == f32 for t in (x0, u, dy, qa, qb, qc, op, low, cr, cg, cb, cz))):
+            and all(t == f32 for t in (x0, u, dy, qa, qb, qc, op, cr, cg, cb, cz))):
         return None
 
     def codegen(context, builder, signature, args):
-        (st, base_, x0_, lanes_, u_, dy_, qa_, qb_, qc_, op_, low_, cr_, cg_, cb_, cz_) = args
+        (st, base_, x0_, lanes_, u_, dy_, qa_, qb_, qc_, op_, cr_, cg_, cb_, cz_) = args
         vec, const, splat_, fma, vmin, exp_neg = _vector_math(builder, builder.module)
         i64 = ir.IntType(64)
         data = context.make_array(signature.args[0])(context, builder, st).data
@@ -549,8 +548,7 @@ def _row_pass(typingctx, state, base, x0, lanes, u, dy, qa, qb, qc, op, low, cr,
         alpha = vmin(const(ALPHA_MAX), builder.fmul(splat_(op_), exp_neg(vmin(power, zero))))
         bits = builder.trunc(context.cast(builder, lanes_, signature.args[3], types.int64), ir.IntType(TILE))
         keep = builder.and_(builder.bitcast(bits, ir.VectorType(ir.IntType(1), TILE)),
-                            builder.and_(builder.and_(builder.fcmp_ordered(">=", power, splat_(low_)),
-                                                      builder.fcmp_ordered("<=", power, zero)),
+                            builder.and_(builder.fcmp_ordered("<=", power, zero),
                                          builder.fcmp_ordered(">=", alpha, const(ALPHA_MIN))))
         alpha = builder.select(keep, alpha, zero)
         t_ptr = plane(_T_PLANE)
@@ -612,8 +610,6 @@ def _composite_tile(t, offsets, ids, params, boxes, grid_x, width, height, backg
         u, v, op = params[k, _U], params[k, _V], params[k, _OP]
         qa, qb, qc = params[k, _CA], params[k, _CB], params[k, _CC]
         cr, cg, cb_, cz = params[k, _R], params[k, _G], params[k, _B], params[k, _Z]
-        # power below this gives alpha < 1/255 (with a margin): those pixels are skipped.
-        low = _FM0_5 * params[k, _RE]
         stopped = False
         while rspan != 0:
             r = trailing_zeros(rspan)
@@ -622,7 +618,7 @@ def _composite_tile(t, offsets, ids, params, boxes, grid_x, width, height, backg
             if m == 0:
                 continue
             dy = v - (np.float32(i0 + r) + _F0_5)
-            stop = _row_pass(state, r * TILE, x0, m, u, dy, qa, qb, qc, op, low, cr, cg, cb_, cz)
+            stop = _row_pass(state, r * TILE, x0, m, u, dy, qa, qb, qc, op, cr, cg, cb_, cz)
             passes += 1
             if stop != 0:
                 rows[r] &= ~stop
