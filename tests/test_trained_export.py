@@ -37,6 +37,32 @@ def psnr(a, b):
     return 10 * np.log10(1.0 / max(mse, 1e-20))
 
 
+def test_nrdeform_graph_in_blocks_equals_the_module():
+    """NRDeformGraph's blocked convolutions (torch and its ONNX export) against NRDeform.from_features, for
+    counts below, at and between whole blocks, several frames, trained-like (non-zero) heads."""
+    from dwg.export.trained_graphs import export_nrdeform
+    from dwg.train.avatar.graph_modules import ROW, NRDeformGraph
+    from dwg.train.avatar.nrdeform import NRDeform, NRDeformConfig
+
+    torch.manual_seed(0)
+    net = NRDeform(NRDeformConfig(num_levels=2, log2_table_size=8, base_resolution=4, finest_resolution=8.0))
+    with torch.no_grad():
+        for prm in net.parameters():
+            prm.add_(0.3 * torch.randn_like(prm))
+    sess = _session(export_nrdeform(net))
+    for n in (2, 5, ROW, 2 * ROW + 3):
+        feats, pose = torch.randn(n, net.first.out_features), torch.randn(3, 63)
+        with torch.no_grad():
+            want = net.from_features(feats, net.pose_features(pose))
+            graph = NRDeformGraph(net)(feats, pose)
+        got = sess.run(None, {"deform_features": feats.numpy(), "body_pose": pose.numpy()})
+        for g, t, w in zip(got, graph, want):
+            assert g.shape == t.shape == w.shape == (3, n, w.shape[-1])
+            assert float(w.abs().max()) > 1e-3  # the offsets are not trivially zero
+            np.testing.assert_allclose(t.numpy(), w.numpy(), atol=1e-6, rtol=0)
+            np.testing.assert_allclose(g, w.numpy(), atol=1e-5, rtol=0)
+
+
 def check_graphs(model, asset, rng):
     """field and nrdeform graphs vs their torch modules, at the avatar's own and at random inputs."""
     from dwg.train.avatar.graph_modules import FieldGraph, NRDeformGraph
