@@ -293,8 +293,9 @@ class Avatar:
         dpos, dscale, dquat = self._run("nrdeform", {"deform_features": self.deform_features, "body_pose": x["body_pose"]},
                                         ((F, N, 3), (F, N, 3), (F, N, 4)))
         free_pos = pos[None] + dpos
-        q = quat[None] + dquat
-        free_quat = q / np.linalg.norm(q, axis=-1, keepdims=True)
+        free_quat = quat[None] + dquat
+        # |q| by einsum, divided in place: np.linalg.norm over the last axis took 4x as long (100k x 8 frames).
+        np.divide(free_quat, np.sqrt(np.einsum("fni,fni->fn", free_quat, free_quat))[..., None], out=free_quat)
         free_scale = np.maximum(scale[None] + dscale, 0.0)
         t1 = time.perf_counter()
         feeds = dict(self.feeds, **x, free_positions=np.ascontiguousarray(free_pos, np.float32),
