@@ -14,26 +14,11 @@ with one thread that thread's CPU ms (onnxruntime then computes on the calling t
 from __future__ import annotations
 
 import argparse
-import importlib.util
-import pathlib
-import subprocess
-import tempfile
 import time
 
 import numpy as np
 
-
-def _revision_module(rev: str):
-    root = pathlib.Path(__file__).resolve().parent.parent
-    src = subprocess.run(["git", "-C", str(root), "show", f"{rev}:train/avatar/graph_modules.py"], check=True,
-                         capture_output=True, text=True).stdout
-    with tempfile.TemporaryDirectory() as tmp:
-        path = pathlib.Path(tmp) / "graph_modules_baseline.py"
-        path.write_text(src)
-        spec = importlib.util.spec_from_file_location("graph_modules_baseline", path)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    return module
+from skinning import revision_module  # benchmarks/skinning.py (this folder is on the path when run as a script)
 
 
 def _session(onnx: bytes, threads: int):
@@ -67,7 +52,7 @@ def main(argv=None) -> None:
     with torch.no_grad():
         net.heads.weight.normal_(0, 0.1)
         net.heads.bias.normal_(0, 0.1)
-    base = _revision_module(args.baseline).NRDeformGraph(net).eval()
+    base = revision_module(args.baseline, "train/avatar/graph_modules.py").NRDeformGraph(net).eval()
     with torch.no_grad():
         base_onnx = _export(base, (torch.randn(6, net.first.out_features), torch.zeros(2, 63)), NRDEFORM_INPUTS,
                             NRDEFORM_OUTPUTS, ({0: Dim("free", min=2)}, {0: Dim("frames", min=1)}))

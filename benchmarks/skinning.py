@@ -76,25 +76,32 @@ def _blend_graphs(K: int) -> tuple[bytes, bytes]:
     return out[0], out[1]
 
 
-def _baseline_graph(rev: str) -> bytes:
-    """The skinning graph of revision ``rev``: its posing module, loaded from ``git show``, exported as ours."""
+def revision_module(rev: str, path: str):
+    """The Python file ``path`` (relative to the repository root) as it is in git revision ``rev``,
+    loaded from ``git show`` as a module of its own (its imports resolve against this tree)."""
     import importlib.util
     import pathlib
     import subprocess
     import tempfile
 
-    from dwg.export.skinning import skinning_graph
-
     root = pathlib.Path(__file__).resolve().parent.parent
-    src = subprocess.run(["git", "-C", str(root), "show", f"{rev}:train/avatar/posing.py"], check=True,
+    src = subprocess.run(["git", "-C", str(root), "show", f"{rev}:{path}"], check=True,
                          capture_output=True, text=True).stdout
+    name = pathlib.Path(path).stem + "_baseline"
     with tempfile.TemporaryDirectory() as tmp:
-        path = pathlib.Path(tmp) / "posing_baseline.py"
-        path.write_text(src)
-        spec = importlib.util.spec_from_file_location("posing_baseline", path)
+        file = pathlib.Path(tmp) / f"{name}.py"
+        file.write_text(src)
+        spec = importlib.util.spec_from_file_location(name, file)
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
-    return skinning_graph(module.Skinning())
+    return module
+
+
+def _baseline_graph(rev: str) -> bytes:
+    """The skinning graph of revision ``rev``: its posing module exported as ours."""
+    from dwg.export.skinning import skinning_graph
+
+    return skinning_graph(revision_module(rev, "train/avatar/posing.py").Skinning())
 
 
 def main(argv=None) -> None:
