@@ -17,8 +17,8 @@ added inside the convolution kernel and the leaky ReLU applied per block while i
 where a MatMul is followed by an Add and a LeakyRelu that each stream the whole (F, N, H)
 activation through memory; the blocks are also what its threads share out (one long image row
 ran on one thread). The three heads are one 10-channel convolution with the offsets' scales
-folded into its weights and bias. 100k Gaussians, 8 frames per call: 34 -> 25 ms per frame on 2
-threads, 62 -> 43 on one (see the commit that made it).
+folded into its weights and bias. benchmarks/nrdeform.py, 100k Gaussians, one thread: 59 -> 42 ms
+per frame at 1 frame per call, 67 -> 42 at 8 (against the MatMul graph, one run).
 """
 from __future__ import annotations
 
