@@ -56,6 +56,34 @@ def test_hash_grid_matches_direct_formula():
     np.testing.assert_allclose(got, want, atol=2e-5, rtol=1e-4)
 
 
+def test_hash_grid_int32_indices_match_the_formula_at_paper_resolutions(tmp_path):
+    """Up to a finest resolution of 4096 the hash products j * 2654435761 exceed int32; the torch formulation,
+    its ONNX export and the numba kernels (int64) must still read the same rows: with unit-scale tables a
+    wrong row moves a feature by O(1); float32 positions at 4096 cells move one by ~1e-4 against the float64
+    reference and the kernels (which interpolate in float64), and by < 1e-6 between torch and onnxruntime."""
+    import onnxruntime as ort
+
+    torch.manual_seed(0)
+    enc = HashGridEncoding(num_levels=16, features_per_level=2, log2_table_size=14, base_resolution=16,
+                           finest_resolution=4096, bound=2.0, init_scale=1.0).eval()
+    assert enc.index_dtype == torch.int32 and enc.runs == [(0, 2, False), (2, 16, True)]
+    rng = np.random.default_rng(3)
+    edge = np.float32(np.nextafter(np.float32(2.0), np.float32(0.0)))
+    corners = np.array([[a, b, c] for a in (-2, 0, 2) for b in (-2, edge, 2) for c in (-2, 2, 2.5)], np.float32)
+    x = np.concatenate([rng.uniform(-2, 2, (60, 3)).astype(np.float32), corners])  # u = 0, u = 1, just below 1
+    want = _reference_encoding(enc, x.astype(np.float64))
+    with torch.no_grad():
+        got = enc.forward_torch(torch.from_numpy(x)).numpy()
+        kernel = enc(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(got, want, atol=2e-3)
+    np.testing.assert_allclose(got, kernel, atol=2e-3)
+    path = tmp_path / "enc.onnx"
+    torch.onnx.export(enc, (torch.from_numpy(x[:8]),), str(path), dynamo=True, opset_version=18,
+                      external_data=False, input_names=["points"], dynamic_shapes={"x": {0: torch.export.Dim("n")}})
+    onnx_out = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"points": x})[0]
+    np.testing.assert_allclose(onnx_out, got, atol=1e-6, rtol=0)
+
+
 def test_level_resolutions_follow_reference_numbers():
     res = level_resolutions(16, 16, 2048 * 2.0)
     assert res[0] == 16 and res[-1] == 4096

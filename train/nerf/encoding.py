@@ -8,16 +8,17 @@ Conventions (Instant-NGP's, as tiny-cuda-nn implements them):
   lattice has R_l + 1 vertices per axis and a point sits at p = u * R_l in lattice units.
 - A level whose lattice fits the table, (R_l + 1)^3 <= T, is indexed densely
   (i + j (R_l + 1) + k (R_l + 1)^2); otherwise it is hashed,
-  (i * 1 xor j * 2654435761 xor k * 805459861) mod T. The products are exact in int64, and for a
-  power-of-two T the low bits equal those of tiny-cuda-nn's uint32 wrap-around hash.
+  (i * 1 xor j * 2654435761 xor k * 805459861) mod T. For a power-of-two T only the low bits of the
+  products count, and they equal those of tiny-cuda-nn's uint32 wrap-around hash (and of an int32 one).
 - Features are trilinearly interpolated from the 8 surrounding vertices and the levels concatenated,
   level 0 first: output (N, L * F).
 
 The torch formulation uses only ops with ONNX equivalents at opset 18 (floor, mul, BitwiseXor, BitwiseAnd,
-Where, Gather), so the module exports with torch.onnx.export(dynamo=True); export tracing always takes it.
+Gather, Concat), so the module exports with torch.onnx.export(dynamo=True); export tracing always takes it.
 """
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -74,7 +75,19 @@ class HashGridEncoding(nn.Module):
         self.register_buffer("table_sizes", torch.tensor(sizes, dtype=torch.int64), persistent=False)
         self.register_buffer("hashed", torch.tensor(hashed, dtype=torch.bool), persistent=False)
         self.register_buffer("offsets", torch.tensor(offsets, dtype=torch.int64), persistent=False)
-        self.register_buffer("primes", torch.tensor(HASH_PRIMES, dtype=torch.int64), persistent=False)
+        # Level runs of one kind, fixed here as plain ints so a trace computes each level's own index only:
+        # levels are sorted by resolution, so the dense ones are a prefix.
+        self.runs = _runs(hashed)
+        # int32 index arithmetic where it is exact: every row index is below the total row count, and a hashed
+        # level keeps only the low log2_table_size bits of its products, which a wrapping int32 product shares
+        # with the int64 one (the primes above 2^31 become their two's-complement int32 values).
+        wide = sum(sizes) >= 2**31 or self.log2_table_size > 31
+        self.index_dtype = torch.int64 if wide else torch.int32
+        primes = [p if wide else (p + 2**31) % 2**32 - 2**31 for p in HASH_PRIMES]
+        mult = [primes if h else [1, r + 1, (r + 1) ** 2] for r, h in zip(res, hashed)]
+        self.register_buffer("corner_mult", torch.tensor(mult, dtype=self.index_dtype).t().contiguous(),
+                             persistent=False)
+        self.register_buffer("index_offsets", torch.tensor(offsets, dtype=self.index_dtype), persistent=False)
         self.embeddings = nn.Parameter(
             torch.empty(sum(sizes), self.features_per_level).uniform_(-init_scale, init_scale))
         self.cpu_kernel = True  # False forces the torch formulation (tests compare the two)
@@ -99,39 +112,61 @@ class HashGridEncoding(nn.Module):
     def forward_torch(self, x: torch.Tensor) -> torch.Tensor:
         """The pure-torch formulation (any device, differentiable in x, exports to ONNX).
 
-        Level-major: every per-point array is (L, N) or (L, 3, N), so each elementwise op (and each
+        Level-major: every per-point array is (L, N), one per axis, so each elementwise op (and each
         ONNX node it exports to) runs over contiguous rows, and the 8 corners are unrolled rather
         than broadcast into (N, L, 2, 2, 2) blocks: onnxruntime ran this 2x faster than the
-        point-major layout (a trained avatar's field graph runs over every Gaussian at load)."""
+        point-major layout (a trained avatar's field graph runs over every Gaussian at load).
+        Each run of dense or hashed levels (split at construction, not at run time) computes only its
+        own index, in int32 where exact, and no Where picks between the two. Each weight is repeated
+        per feature (a Concat) before it multiplies the gathered (L, N, F) rows: onnxruntime broadcasts
+        over a size-1 last axis ten times slower than it multiplies equal shapes, and its transpose
+        optimizer turns a (L, F, N) layout back into that broadcast."""
         n = x.shape[0]
         u = ((x.float() + self.bound) / (2.0 * self.bound)).clamp(0.0, 1.0).t()  # (3, N)
-        res = self.resolutions.to(u.dtype)[:, None, None]  # (L, 1, 1)
-        pos = u[None] * res  # (L, 3, N)
-        # Clamp the lower corner so u = 1 uses the last cell with weight 1 on its far vertices.
-        base = torch.minimum(torch.floor(pos), res - 1.0)
-        frac = pos - base
-        lo = base.to(torch.int64)
-        # Per level and axis the index multiplier: the hash primes, or the dense strides 1, R+1, (R+1)^2.
-        stride = self.resolutions + 1
-        dense_mult = torch.stack([torch.ones_like(stride), stride, stride * stride], dim=-1)  # (L, 3)
-        mult = torch.where(self.hashed[:, None], self.primes[None, :], dense_mult)[:, :, None]
-        near, far = (lo * mult).unbind(1), ((lo + 1) * mult).unbind(1)  # per axis (L, N)
-        f = frac.unbind(1)
-        hashed = self.hashed[:, None]
-        # Hashed levels' tables hold exactly T = 2^log2 rows, so "mod T" is a mask of the low bits; a dense
-        # index is below its table size by construction.
-        mask = 2**self.log2_table_size - 1
-        offsets = self.offsets[:, None]
-        out = None
-        for cx, wx in ((near[0], 1.0 - f[0]), (far[0], f[0])):
-            for cy, wy in ((near[1], 1.0 - f[1]), (far[1], f[1])):
-                wxy = wx * wy
-                for cz, wz in ((near[2], 1.0 - f[2]), (far[2], f[2])):
-                    index = torch.where(hashed, torch.bitwise_and(torch.bitwise_xor(torch.bitwise_xor(cx, cy), cz), mask),
-                                        cx + cy + cz) + offsets  # (L, N)
-                    term = F.embedding(index, self.embeddings) * (wxy * wz)[..., None].to(self.embeddings.dtype)
-                    out = term if out is None else out + term  # (L, N, F)
+        parts = [self._interpolate(u, start, stop, hashed) for start, stop, hashed in self.runs]
+        out = parts[0] if len(parts) == 1 else torch.cat(parts)  # (L, N, F)
         return out.transpose(0, 1).reshape(n, self.output_dim)
+
+    def _interpolate(self, u: torch.Tensor, start: int, stop: int, hashed: bool) -> torch.Tensor:
+        """Features (stop - start, N, F) of levels start..stop-1, all dense or all hashed."""
+        res = self.resolutions[start:stop].to(u.dtype)[:, None]  # (Lr, 1)
+        mask = 2**self.log2_table_size - 1
+        near, far, frac = [], [], []
+        for axis, ua in enumerate(u.unbind(0)):  # per axis, so no (3, Lr, N) block is split into copies
+            pos = ua * res  # (Lr, N)
+            # Clamp the lower corner so u = 1 uses the last cell with weight 1 on its far vertices.
+            base = torch.minimum(torch.floor(pos), res - 1.0)
+            frac.append(pos - base)
+            # The index terms of the near and far vertex: lo * m and lo * m + m, m the hash prime or the
+            # dense stride 1, R+1, (R+1)^2.
+            mult = self.corner_mult[axis, start:stop, None]  # (Lr, 1)
+            lo = base.to(mult.dtype) * mult
+            if axis == 0 and not hashed:  # a dense level's x term carries its row offset; a hashed one adds it last
+                lo = lo + self.index_offsets[start:stop, None]
+            hi = lo + mult
+            if hashed:
+                # A hashed level's table holds exactly T = 2^log2 rows, so "mod T" is a mask of the low bits,
+                # and it can be taken per axis before the xor.
+                lo, hi = torch.bitwise_and(lo, mask), torch.bitwise_and(hi, mask)
+            near.append(lo)
+            far.append(hi)
+        # A dense index is below its table size by construction.
+        combine = torch.bitwise_xor if hashed else torch.add
+        (nx, ny, nz), (fx, fy, fz), (ux, uy, uz) = near, far, frac
+        offsets = self.index_offsets[start:stop, None]
+        emb = self.embeddings
+        out = None
+        for cy, wy in ((ny, 1.0 - uy), (fy, uy)):
+            for cz, wz in ((nz, 1.0 - uz), (fz, uz)):
+                cyz, wyz = combine(cy, cz), wy * wz
+                for cx, wx in ((nx, 1.0 - ux), (fx, ux)):
+                    index = combine(cx, cyz)
+                    if hashed:
+                        index = index + offsets
+                    weight = (wx * wyz).to(emb.dtype)[..., None]
+                    term = F.embedding(index, emb) * torch.cat([weight] * self.features_per_level, dim=-1)
+                    out = term if out is None else out + term  # (Lr, N, F)
+        return out
 
 
 def _use_cpu_kernel(x: torch.Tensor, emb: torch.Tensor) -> bool:
@@ -158,6 +193,16 @@ class _HashGridCPU(torch.autograd.Function):
         enc = ctx.enc
         g = k.hashgrid_backward(ctx.x, np.ascontiguousarray(grad.float().numpy()), ctx.rows, *enc._np, enc.bound)
         return None, torch.from_numpy(g), None
+
+
+def _runs(flags: list[bool]) -> list[tuple[int, int, bool]]:
+    """(start, stop, flag) of each run of equal consecutive flags."""
+    runs, start = [], 0
+    for flag, group in itertools.groupby(flags):
+        stop = start + len(list(group))
+        runs.append((start, stop, bool(flag)))
+        start = stop
+    return runs
 
 
 class TcnnHashGridEncoding(nn.Module):
