@@ -109,7 +109,7 @@ def baseline_kernels(rev: str):
     return mod
 
 
-def box_evaluations(prep, bins) -> tuple[int, int]:
+def box_evaluations(prep, bins, box_column=None) -> tuple[int, int]:
     """(box pixels, box rows): pixel centres inside each binned splat's alpha >= 1/255 box within
     its tile, and the tile rows those boxes cross, summed over (tile, splat) pairs: the work of a
     per-pixel compositor, and the row passes of a row-vector one, before any saturation skip."""
@@ -123,8 +123,8 @@ def box_evaluations(prep, bins) -> tuple[int, int]:
     tile = np.repeat(np.arange(offsets.size - 1), np.diff(offsets))
     p = params[ids]
     i0, j0 = (tile // gx) * TILE, (tile % gx) * TILE
-    if p.shape[1] == 16:  # the pixel box stored in the rows, as int32
-        top, bottom, left, right = p[:, 11:15].view(np.int32).T
+    if box_column is not None:  # the pixel box stored in the rows from this column on, as int32
+        top, bottom, left, right = p[:, box_column:box_column + 4].view(np.int32).T
     else:  # older revisions: the box's half-extents, in columns 10 and 11
         u, v, ex, ey = p[:, 0], p[:, 1], p[:, 10], p[:, 11]
         top, bottom, left, right = np.ceil(v - ey - 0.5), np.floor(v + ey - 0.5), np.ceil(u - ex - 0.5), np.floor(u + ex - 0.5)
@@ -155,13 +155,13 @@ def simd_peak():
 
 
 # The row pass (runtime/splat/_kernels.py _row_pass: one splat over a 16-pixel tile row) as numba
-# emits it on this Xeon: 42 vector-ALU instructions per 16-lane register (the 14 loads and 5
-# stores go to other ports), of which the arithmetic is 44 flops per pixel (a multiply-add
+# emits it on this Xeon: 41 vector-ALU and mask instructions per 16-lane register (counted in
+# its disassembly; the loads, broadcasts from memory and 5 stores go to other ports), of which the arithmetic is 44 flops per pixel (a multiply-add
 # counted as 2; compares, selects and integer ops not counted), 25 of them Cephes' expf. Golden
 # Cove issues 512-bit vector-ALU instructions on 2 ports a cycle: at 16 lanes that bounds the row
-# pass at 16 x 2 x GHz / 42 pixel evaluations per second per core (the 2 FMA ports would allow
+# pass at 16 x 2 x GHz / 41 pixel evaluations per second per core (the 2 FMA ports would allow
 # 32 flops x 2 x GHz / 44, about twice that: the bound is instruction issue, not flops).
-ROW_VECTOR_OPS = 42
+ROW_VECTOR_OPS = 41
 ROW_FLOPS = 44
 VECTOR_PORTS = 2
 
@@ -221,7 +221,7 @@ def bench_fast(scene, viewmat, K, size, repeats, kernels=(None,)):
         # Per stage, the best wall time on one thread and on all: their ratio is the stage's scaling.
         out["scaling"] = {s: (float(np.min(o[s])), float(np.min(stages[s])))
                           for s in ("project", "bin/sort", "composite", "total")}
-        out["evals"] = box_evaluations(prep, bins)
+        out["evals"] = box_evaluations(prep, bins, getattr(k, "_ROW0", None))
         if not isinstance(bins, tuple):  # today's compositor counts its row passes
             st = {}
             k.composite_splats(prep, bins, stats=st)
