@@ -11,7 +11,9 @@ static inputs are built here from the asset's arrays (one home: the USD stage), 
 """
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -165,6 +167,14 @@ class PosedGaussians:
         return int(self.means.shape[0])
 
 
+def _open_session(ort, onnx: bytes, opts, path: str, name: str):
+    try:
+        return ort.InferenceSession(bytes(onnx), opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own exception types
+        raise AssetError(f"{path}: Graphs/{name}.dwg:onnx: onnxruntime cannot load the graph "
+                         f"({str(e).splitlines()[0][:160]}); re-export the avatar") from None
+
+
 class Avatar:
     """An avatar ready to pose and render. ``timings`` accumulates seconds per stage."""
 
@@ -186,12 +196,21 @@ class Avatar:
         for name in GRAPH_INPUTS:
             if name not in asset.graphs:  # the optional field graph of trained avatars
                 continue
-            try:
-                self.sessions[name] = ort.InferenceSession(bytes(asset.graphs[name].onnx), opts,
-                                                           providers=["CPUExecutionProvider"])
-            except Exception as e:  # onnxruntime raises its own exception types
-                raise AssetError(f"{path}: Graphs/{name}.dwg:onnx: onnxruntime cannot load the graph "
-                                 f"({str(e).splitlines()[0][:160]}); re-export the avatar") from None
+            self.sessions[name] = _open_session(ort, asset.graphs[name].onnx, opts, path, name)
+        # Frames pose in groups at once, one per core, each on one-thread sessions of the per-frame
+        # graphs: frames are independent (the numbers of one call), and onnxruntime spreads the small
+        # elementwise ops of one call poorly over its threads. 100k free + 61k bound, 8 frames,
+        # 2 cores: 12.4-13.0 ms a frame in one 2-thread call, 7.0-7.9 in two 1-thread calls of 4.
+        self.frame_workers = max(1, int(threads) if threads else len(os.sched_getaffinity(0))
+                                 if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+        self.frame_sessions = {}
+        if self.frame_workers > 1:
+            single = ort.SessionOptions()
+            single.intra_op_num_threads = 1
+            single.log_severity_level = 3
+            self.frame_sessions = {name: _open_session(ort, asset.graphs[name].onnx, single, path, name)
+                                   for name in ("nrdeform", "skinning")}
+        self._pool = None
         for name, sess in self.sessions.items():
             got = tuple(i.name for i in sess.get_inputs())
             if got != GRAPH_INPUTS[name]:
@@ -244,12 +263,12 @@ class Avatar:
     def num_gaussians(self) -> int:
         return self.asset.num_free + self.asset.num_bound
 
-    def _run(self, name: str, feeds: dict, shapes: tuple) -> list:
-        """Run one graph; a foreign graph's failure (dtype, shape, rank, allocation) or outputs of the
-        wrong shape are an AssetError naming the graph. ``shapes``: expected shape per output
-        (None for a free dimension)."""
+    def _run(self, name: str, feeds: dict, shapes: tuple, sessions: dict | None = None) -> list:
+        """Run one graph (of ``sessions``, default ``self.sessions``); a foreign graph's failure
+        (dtype, shape, rank, allocation) or outputs of the wrong shape are an AssetError naming the
+        graph. ``shapes``: expected shape per output (None for a free dimension)."""
         try:
-            outs = self.sessions[name].run(None, feeds)
+            outs = (self.sessions if sessions is None else sessions)[name].run(None, feeds)
         except MemoryError:
             raise AssetError(f"{self.path}: Graphs/{name}.dwg:onnx: not enough memory to run the graph; "
                              "pose fewer frames at a time (--chunk)") from None
@@ -287,29 +306,67 @@ class Avatar:
             x[n] = np.ascontiguousarray(a)
         x["betas"] = self._betas(betas, F)
 
+        N, M = self.asset.num_free, self.asset.num_bound
+        means = np.empty((F, N + M, 3), np.float32)
+        quats = np.empty((F, N + M, 4), np.float32)
+        scales = np.empty((F, N + M, 3), np.float32)
+        # Groups of two frames or more: onnxruntime computes a one-frame batch in another order (the
+        # numbers of a larger batch to float32 rounding; up to 8e-6 in a quaternion).
+        groups = np.array_split(np.arange(F), max(1, min(F // 2, self.frame_workers)))
+        if len(groups) == 1:
+            joints, body, deform_s, skin_s = self._pose_frames(x, self.sessions, means, quats, scales)
+            self.timings["deformation"] += deform_s
+            self.timings["skinning"] += skin_s
+        else:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(max_workers=self.frame_workers - 1, thread_name_prefix="dwg-pose")
+            t0 = time.perf_counter()
+
+            def group(frames):
+                s = slice(int(frames[0]), int(frames[-1]) + 1)
+                return self._pose_frames({k: v[s] for k, v in x.items()}, self.frame_sessions, means[s], quats[s],
+                                         scales[s])
+
+            futures = [self._pool.submit(group, g) for g in groups[1:]]
+            try:
+                parts = [group(groups[0])]
+            finally:
+                parts += [f.result() for f in futures]  # the workers write into our arrays: wait for them
+            # Wall time of the groups at once, shared out as their summed stage times are.
+            wall = time.perf_counter() - t0
+            deform_s, skin_s = sum(p[2] for p in parts), sum(p[3] for p in parts)
+            self.timings["deformation"] += wall * deform_s / max(deform_s + skin_s, 1e-12)
+            self.timings["skinning"] += wall * skin_s / max(deform_s + skin_s, 1e-12)
+            joints = np.concatenate([p[0] for p in parts])
+            body = np.concatenate([p[1] for p in parts])
+        return PosedGaussians(means=means, quats=quats, scales=scales, opacities=self.opacities,
+                              colors=self.colors, sh_degree=self.asset.sh_degree, joints=joints,
+                              body_vertices=None if self.body_faces is None else body)
+
+    def _pose_frames(self, x: dict, sessions: dict, means, quats, scales):
+        """Frames of ``x`` (the graphs' inputs, checked) through ``sessions``' deformation and
+        skinning graphs into means, quats, scales (F, N + M, ...); returns (joints, body vertices,
+        deformation seconds, skinning seconds)."""
+        F = x["body_pose"].shape[0]
         t0 = time.perf_counter()
         pos, quat, scale = self._canon_free
         N, M = self.asset.num_free, self.asset.num_bound
         dpos, dscale, dquat = self._run("nrdeform", {"deform_features": self.deform_features, "body_pose": x["body_pose"]},
-                                        ((F, N, 3), (F, N, 3), (F, N, 4)))
+                                        ((F, N, 3), (F, N, 3), (F, N, 4)), sessions)
         free_pos = pos[None] + dpos
         free_quat = quat[None] + dquat
         # |q| by einsum, divided in place: np.linalg.norm over the last axis took 4x as long (100k x 8 frames).
         np.divide(free_quat, np.sqrt(np.einsum("fni,fni->fn", free_quat, free_quat))[..., None], out=free_quat)
-        free_scale = np.maximum(scale[None] + dscale, 0.0)
+        np.maximum(scale[None] + dscale, 0.0, out=scales[:, :N])
+        scales[:, N:] = self._bound_scales
         t1 = time.perf_counter()
         feeds = dict(self.feeds, **x, free_positions=np.ascontiguousarray(free_pos, np.float32),
                      free_rotations=np.ascontiguousarray(free_quat, np.float32))
         fp, fq, bp, bq, joints, body = self._run(
-            "skinning", feeds, ((F, N, 3), (F, N, 4), (F, M, 3), (F, M, 4), (F, None, 3), (F, None, 3)))
-        t2 = time.perf_counter()
-        self.timings["deformation"] += t1 - t0
-        self.timings["skinning"] += t2 - t1
-        bscale = np.broadcast_to(self._bound_scales, (F,) + self._bound_scales.shape)
-        return PosedGaussians(means=np.concatenate([fp, bp], 1), quats=np.concatenate([fq, bq], 1),
-                              scales=np.concatenate([free_scale, bscale], 1), opacities=self.opacities,
-                              colors=self.colors, sh_degree=self.asset.sh_degree, joints=joints,
-                              body_vertices=None if self.body_faces is None else body)
+            "skinning", feeds, ((F, N, 3), (F, N, 4), (F, M, 3), (F, M, 4), (F, None, 3), (F, None, 3)), sessions)
+        means[:, :N], means[:, N:] = fp, bp
+        quats[:, :N], quats[:, N:] = fq, bq
+        return joints, body, t1 - t0, time.perf_counter() - t1
 
     def _betas(self, betas, F: int) -> np.ndarray:
         """``betas`` as the graph's (F, width) input, zero-padded; ValueError naming the problem."""

@@ -138,3 +138,23 @@ def test_sink_thread_keeps_at_most_depth_frames_waiting():
     putter.join()
     w.finish()
     assert [int(f[0, 0, 0]) for f in written] == list(range(6)) and all(a is b for a, b in zip(written, frames))
+
+
+def test_frame_groups_pose_the_frames_one_call_poses(sample):
+    """Avatar.pose splits F frames into groups of two or more, one per worker, each on one-thread
+    sessions, at once: the numbers of posing all F in one call, for an uneven split and with
+    per-frame shape."""
+    avatar, motion = sample
+    avatar_path, _ = sample_paths()
+    one = Avatar.load(avatar_path, threads=1)
+    three = Avatar.load(avatar_path, threads=3)
+    assert one.frame_workers == 1 and not one.frame_sessions and three.frame_workers == 3
+    params = three.motion_params(motion, 0, 7)  # groups of 3, 2 and 2 frames
+    betas = np.random.default_rng(0).normal(scale=0.5, size=(7, 4)).astype(np.float32)
+    a, b = one.pose(params, betas), three.pose(params, betas)
+    for field in ("means", "quats", "scales", "joints", "body_vertices"):
+        x, y = getattr(a, field), getattr(b, field)
+        assert x.shape == y.shape and x.shape[0] == 7, field
+        np.testing.assert_array_equal(x, y, err_msg=field)
+    assert not np.array_equal(a.means[0], a.means[6])  # the frames differ, so a misplaced group would show
+    assert three.timings["skinning"] > 0 and three.timings["deformation"] > 0
