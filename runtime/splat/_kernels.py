@@ -61,6 +61,7 @@ def _fetch_add(typingctx, counter, index, value):
 
     return types.int64(counter, types.intp, types.int64), codegen
 
+
 @intrinsic
 def _prefetch(typingctx, array, row):
     """Ask the CPU to start loading row ``row`` of the 2D C-contiguous ``array`` into cache: the
@@ -100,7 +101,6 @@ def _as_float32_bits(typingctx, value):
         return builder.bitcast(v, ir.FloatType())
 
     return types.float32(value), codegen
-
 
 
 @intrinsic
@@ -181,7 +181,7 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, log_opac
     inf among their inputs; drawn (N,) says which ones the compositor can see (on screen, opacity
     >= 1/255 in float32); params and rects rows are meaningful for those only. keys (N,) uint64
     get each drawn splat's depth-sort key (``_depth_order_fast``: its depth's bits with the low
-    ``shift`` (uint64) replaced by its index), the others one that sorts after all of them.
+    ``shift`` (uint64) replaced by its index), the others ``_NOT_DRAWN``, which sorts after them.
     """
     gx = (width + TILE - 1) // TILE
     gy = (height + TILE - 1) // TILE
@@ -195,12 +195,15 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, log_opac
     n = opacities.shape[0]
     for i in range(n * th // n_threads, n * (th + 1) // n_threads):
         g = np.uintp(i)  # unsigned: no negative-index wrap-around in the loop
-        mx, my, mz = np.float64(means[np.uintp(i * 3)]), np.float64(means[np.uintp(i * 3 + 1)]), np.float64(means[np.uintp(i * 3 + 2)])
-        qw, qx, qy, qz = (np.float64(quats[np.uintp(i * 4)]), np.float64(quats[np.uintp(i * 4 + 1)]), np.float64(quats[np.uintp(i * 4 + 2)]),
-                          np.float64(quats[np.uintp(i * 4 + 3)]))
-        s0, s1, s2 = np.float64(scales[np.uintp(i * 3)]), np.float64(scales[np.uintp(i * 3 + 1)]), np.float64(scales[np.uintp(i * 3 + 2)])
+        i3, i4 = i * 3, i * 4  # first element of the Gaussian's row in the (N * 3,) and (N * 4,) arrays
+        mx, my, mz = (np.float64(means[np.uintp(i3)]), np.float64(means[np.uintp(i3 + 1)]),
+                      np.float64(means[np.uintp(i3 + 2)]))
+        qw, qx, qy, qz = (np.float64(quats[np.uintp(i4)]), np.float64(quats[np.uintp(i4 + 1)]),
+                          np.float64(quats[np.uintp(i4 + 2)]), np.float64(quats[np.uintp(i4 + 3)]))
+        s0, s1, s2 = (np.float64(scales[np.uintp(i3)]), np.float64(scales[np.uintp(i3 + 1)]),
+                      np.float64(scales[np.uintp(i3 + 2)]))
         o = np.float64(opacities[g])
-        cr, cg, cb = np.float64(rgb[np.uintp(i * 3)]), np.float64(rgb[np.uintp(i * 3 + 1)]), np.float64(rgb[np.uintp(i * 3 + 2)])
+        cr, cg, cb = np.float64(rgb[np.uintp(i3)]), np.float64(rgb[np.uintp(i3 + 1)]), np.float64(rgb[np.uintp(i3 + 2)])
         # x * 0 is 0 for every finite x and NaN for NaN or inf: one test for all 14 inputs.
         finite = (mx * 0 + my * 0 + mz * 0 + qw * 0 + qx * 0 + qy * 0 + qz * 0 + s0 * 0 + s1 * 0
                   + s2 * 0 + o * 0 + cr * 0 + cg * 0 + cb * 0) == 0
@@ -255,6 +258,8 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, log_opac
         shown = kept and x1 > x0 and y1 > y0
         radii[g] = _int(rad) if shown else 0
         visible = shown and np.float32(o) >= _ALPHA_MIN
+        # The keys alone would give the drawn count, but LLVM vectorised this loop 20% slower
+        # without this store (100k Gaussians, one thread: 3.2 vs 2.6 ms).
         drawn[g] = visible
         keys[g] = (((_as_uint64_bits(pz) >> shift) << shift) | g) if visible else _NOT_DRAWN
         # Outside this ellipse o exp(power) < 1/255; the margins keep rounding from dropping a pixel.
@@ -288,10 +293,10 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, log_opac
         params[np.uintp(row + _COL1 + 2)] = 0
         r0 = _max((x0, ca // TILE))
         r2 = _max((y0, ra // TILE))
-        rects[np.uintp(i * 4)] = r0
-        rects[np.uintp(i * 4 + 1)] = _max((r0, _min((x1, cb_ // TILE + 1))))
-        rects[np.uintp(i * 4 + 2)] = r2
-        rects[np.uintp(i * 4 + 3)] = _max((r2, _min((y1, rb // TILE + 1))))
+        rects[np.uintp(i4)] = r0
+        rects[np.uintp(i4 + 1)] = _max((r0, _min((x1, cb_ // TILE + 1))))
+        rects[np.uintp(i4 + 2)] = r2
+        rects[np.uintp(i4 + 3)] = _max((r2, _min((y1, rb // TILE + 1))))
     return bad
 
 
@@ -329,14 +334,14 @@ def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, h
                       depth, drawn, keys, shift)
     if sum(bad):
         check_inputs(*args)  # raises, naming the array that holds the NaN or inf
-    # drawn leaves out splats whose peak alpha (their opacity) is under 1/255: skipped everywhere.
+    # Splats whose peak alpha (their opacity) is under 1/255 are not drawn: skipped everywhere.
     order = _depth_order_fast(keys, depth, int(np.count_nonzero(drawn)), shift)
     return Prepared(params, rects, order, radii, background.astype(np.float32), width, height)
 
 
 def _depth_order_fast(keys: np.ndarray, depths: np.ndarray, count: int, shift: np.uint64) -> np.ndarray:
     """``depth_order`` of the ``count`` drawn splats, by one numpy SIMD sort of packed uint64 keys
-    (sorted in place; the projection kernel writes them).
+    (sorted in place; the projection kernel writes them, ``_NOT_DRAWN`` for the others).
 
     A key is the depth's float64 bit pattern (monotonic for positive floats: drawn depths are
     > NEAR) with its low ``shift`` bits replaced by the Gaussian's index, so sorting the keys
@@ -365,7 +370,7 @@ class Bins:
     """The splats of each screen tile, front to back.
 
     offsets (T+1,) int64: tile t's list is ids[offsets[t]:offsets[t + 1]] (tiles row-major);
-    ids (P,) int32 rows of params; params (M, 13) float32: the drawn splats' Prepared.params rows,
+    ids (P,) int32 rows of params; params (M, 16) float32: the drawn splats' Prepared.params rows,
     regrouped by the tile of their rect's corner (stable in depth order). The lists visit splats
     spread over the whole input order, so the compositor's reads of input-order rows would miss
     the cache; regrouped, one tile's splats sit in a few compact blocks.
@@ -519,8 +524,9 @@ def _row_pass(typingctx, state, base, x0, lanes, u, dy, qa, qb, qc, op, cr, cg, 
     first pixel; x0: its centre's x; lanes: bits of the pixels to composite (live and in the
     splat's box). Per lane: power = -(a dx^2 + c dy^2) / 2 - b dx dy; alpha = min(0.99, op
     exp(power)), 0 where power > 0 or alpha < 1/255 (T, colour and depth then stay exactly as
-    they are; the pixels outside the alpha >= 1/255 ellipse fail the alpha test); a pixel whose T would fall under 1e-4 stops before this splat. Returns
-    the bits of the pixels that stopped (int64).
+    they are; the pixels outside the alpha >= 1/255 ellipse fail the alpha test); a pixel whose T
+    would fall under 1e-4 stops before this splat. Returns the bits of the pixels that stopped
+    (int64).
     """
     f32 = types.float32
     if not (isinstance(state, types.Array) and state.dtype == f32 and state.ndim == 1
@@ -654,8 +660,8 @@ def _composite_worker(th, n_threads, offsets, ids, params, boxes, tiles, grid_x,
         q = _fetch_add(counter, 0, 1)
         if q >= tiles.size:
             return passes
-        passes += _composite_tile(tiles[q], offsets, ids, params, boxes, grid_x, width, height, background, image, depth,
-                                  state, rows)
+        passes += _composite_tile(tiles[q], offsets, ids, params, boxes, grid_x, width, height, background, image,
+                                  depth, state, rows)
 
 
 def composite_splats(prep: Prepared, bins: Bins, stats: dict | None = None):
@@ -711,11 +717,11 @@ _helper_lock = threading.Lock()
 
 def start_compiling():
     """On a fresh install (no numba cache index for a kernel yet), compile the projection kernel
-    (and the uint8 conversion) in a child process, into numba's disk cache, while this process goes on loading; the first
-    ``prepare_splats`` compiles the binning and compositing kernels here meanwhile, waits for the
-    child and loads the projection from the cache. This process starts compiling later (after
-    the avatar loads), so it takes the smaller share: the child is done first. Does nothing once
-    cached."""
+    (and the uint8 conversion) in a child process, into numba's disk cache, while this process goes
+    on loading; the first ``prepare_splats`` compiles the binning and compositing kernels here
+    meanwhile, waits for the child and loads the projection from the cache. This process starts
+    compiling later (after the avatar loads), so it takes the smaller share: the child is done
+    first. Does nothing once cached."""
     global _helper
     kernels = (_project_slice, _bin_count, _bin_fill, _composite_worker, _rgb8_rows)
     with _helper_lock:
