@@ -99,13 +99,8 @@ def bench_asset_and_play(sizes, frames, size):
                 from dwg.export.skinning import export_identity_deform
                 import onnxruntime as ort
 
-                identity = export_identity_deform()
-                av.sessions["nrdeform"] = ort.InferenceSession(identity, providers=["CPUExecutionProvider"])
-                if av.frame_sessions:  # the one-thread sessions that pose frame groups at once
-                    one = ort.SessionOptions()
-                    one.intra_op_num_threads = 1
-                    av.frame_sessions["nrdeform"] = ort.InferenceSession(identity, one,
-                                                                         providers=["CPUExecutionProvider"])
+                av.sessions["nrdeform"] = ort.InferenceSession(export_identity_deform(),
+                                                               providers=["CPUExecutionProvider"])
                 av.deform_features = av._canon_free[0]
                 t = time.perf_counter()
                 for f in range(frames):

@@ -11,6 +11,7 @@ static inputs are built here from the asset's arrays (one home: the USD stage), 
 """
 from __future__ import annotations
 
+import functools
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -20,6 +21,7 @@ import numpy as np
 
 from dwg.runtime.cameras import Camera, intrinsics, look_at
 from dwg.runtime.graphs import GRAPH_INPUTS, GRAPH_OUTPUTS, PARAM_SIZES, check_graphs
+from dwg.runtime.pipeline import at_once
 from dwg.runtime.rotations import quat_from_rotmat, quat_to_rotmat, triangle_frames
 from dwg.runtime.splat import splat, to_rgb8
 from dwg.usd import AssetError, AvatarAsset, PartMesh, read_avatar
@@ -167,6 +169,11 @@ class PosedGaussians:
         return int(self.means.shape[0])
 
 
+def _cores() -> int:
+    """CPU cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def _open_session(ort, onnx: bytes, opts, path: str, name: str):
     try:
         return ort.InferenceSession(bytes(onnx), opts, providers=["CPUExecutionProvider"])
@@ -197,20 +204,9 @@ class Avatar:
             if name not in asset.graphs:  # the optional field graph of trained avatars
                 continue
             self.sessions[name] = _open_session(ort, asset.graphs[name].onnx, opts, path, name)
-        # Frames pose in groups at once, one per core, each on one-thread sessions of the per-frame
-        # graphs: frames are independent (the numbers of one call), and onnxruntime spreads the small
-        # elementwise ops of one call poorly over its threads. 100k free + 61k bound, 8 frames,
-        # 2 cores: 12.4-13.0 ms a frame in one 2-thread call, 7.0-7.9 in two 1-thread calls of 4.
-        self.frame_workers = max(1, int(threads) if threads else len(os.sched_getaffinity(0))
-                                 if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
-        self.frame_sessions = {}
-        if self.frame_workers > 1:
-            single = ort.SessionOptions()
-            single.intra_op_num_threads = 1
-            single.log_severity_level = 3
-            self.frame_sessions = {name: _open_session(ort, asset.graphs[name].onnx, single, path, name)
-                                   for name in ("nrdeform", "skinning")}
-        self._pool = None
+        # Frames pose in groups at once, one per core (``_pose_groups``).
+        self.frame_workers = max(1, int(threads) if threads else _cores())
+        self._groups = None  # (thread pool, one-thread sessions), opened by the first grouped pose
         for name, sess in self.sessions.items():
             got = tuple(i.name for i in sess.get_inputs())
             if got != GRAPH_INPUTS[name]:
@@ -313,35 +309,43 @@ class Avatar:
         # Groups of two frames or more: onnxruntime computes a one-frame batch in another order (the
         # numbers of a larger batch to float32 rounding; up to 8e-6 in a quaternion).
         groups = np.array_split(np.arange(F), max(1, min(F // 2, self.frame_workers)))
-        if len(groups) == 1:
-            joints, body, deform_s, skin_s = self._pose_frames(x, self.sessions, means, quats, scales)
-            self.timings["deformation"] += deform_s
-            self.timings["skinning"] += skin_s
-        else:
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(max_workers=self.frame_workers - 1, thread_name_prefix="dwg-pose")
-            t0 = time.perf_counter()
+        pool, sessions = (None, self.sessions) if len(groups) == 1 else self._pose_groups()
 
-            def group(frames):
-                s = slice(int(frames[0]), int(frames[-1]) + 1)
-                return self._pose_frames({k: v[s] for k, v in x.items()}, self.frame_sessions, means[s], quats[s],
-                                         scales[s])
+        def group(frames):
+            s = slice(int(frames[0]), int(frames[-1]) + 1)
+            return self._pose_frames({k: v[s] for k, v in x.items()}, sessions, means[s], quats[s], scales[s])
 
-            futures = [self._pool.submit(group, g) for g in groups[1:]]
-            try:
-                parts = [group(groups[0])]
-            finally:
-                parts += [f.result() for f in futures]  # the workers write into our arrays: wait for them
-            # Wall time of the groups at once, shared out as their summed stage times are.
-            wall = time.perf_counter() - t0
-            deform_s, skin_s = sum(p[2] for p in parts), sum(p[3] for p in parts)
-            self.timings["deformation"] += wall * deform_s / max(deform_s + skin_s, 1e-12)
-            self.timings["skinning"] += wall * skin_s / max(deform_s + skin_s, 1e-12)
-            joints = np.concatenate([p[0] for p in parts])
-            body = np.concatenate([p[1] for p in parts])
+        t0 = time.perf_counter()
+        calls = [functools.partial(group, g) for g in groups]
+        parts = at_once(pool, calls)  # one group: on this thread, no pool
+        # Wall time, shared out between the stages as the groups' summed stage times are.
+        wall = time.perf_counter() - t0
+        deform_s, skin_s = sum(p[2] for p in parts), sum(p[3] for p in parts)
+        self.timings["deformation"] += wall * deform_s / max(deform_s + skin_s, 1e-12)
+        self.timings["skinning"] += wall * skin_s / max(deform_s + skin_s, 1e-12)
+        joints, body = (np.concatenate([p[k] for p in parts]) for k in (0, 1))
         return PosedGaussians(means=means, quats=quats, scales=scales, opacities=self.opacities,
                               colors=self.colors, sh_degree=self.asset.sh_degree, joints=joints,
                               body_vertices=None if self.body_faces is None else body)
+
+    def _pose_groups(self):
+        """(thread pool, one-thread sessions of the per-frame graphs) for posing frame groups at once.
+
+        Frames are independent, so groups give the numbers of one call; onnxruntime spread one
+        call's ~100 small elementwise ops poorly over its threads. 100k free + 61k bound, 8 frames,
+        2 cores: 12.4-13.0 ms a frame in one 2-thread call, 7.0-7.9 in two 1-thread calls of 4.
+        Opened on first use, so a load or one-frame posing pays nothing for them."""
+        if self._groups is None:
+            import onnxruntime as ort
+
+            one = ort.SessionOptions()
+            one.intra_op_num_threads = 1
+            one.log_severity_level = 3
+            sessions = {name: _open_session(ort, self.asset.graphs[name].onnx, one, self.path, name)
+                        for name in ("nrdeform", "skinning")}
+            pool = ThreadPoolExecutor(max_workers=self.frame_workers - 1, thread_name_prefix="dwg-pose")
+            self._groups = (pool, sessions)
+        return self._groups
 
     def _pose_frames(self, x: dict, sessions: dict, means, quats, scales):
         """Frames of ``x`` (the graphs' inputs, checked) through ``sessions``' deformation and

@@ -18,6 +18,19 @@ _POLL = 0.05  # seconds between checks of the other side's state while a queue i
 _DONE = object()
 
 
+def at_once(pool, calls: list) -> list:
+    """``[call() for call in calls]``, run at once: the first on this thread, the others on
+    ``pool``'s threads (they overlap where the work releases the GIL: numba ``nogil`` kernels,
+    onnxruntime). Returns or raises only after every call has ended, since the calls may be
+    writing into the caller's arrays."""
+    futures = [pool.submit(call) for call in calls[1:]]
+    try:
+        first = calls[0]()
+    finally:
+        rest = [f.result() for f in futures]
+    return [first] + rest
+
+
 def _put(q: queue.Queue, item, stop: threading.Event) -> bool:
     """Put ``item`` unless ``stop`` is set first; False when it was not put."""
     while not stop.is_set():

@@ -20,6 +20,7 @@ pixel; a splat that misses the rows and columns still compositing costs one test
 from __future__ import annotations
 
 import atexit
+import functools
 import math
 import os
 import subprocess
@@ -41,6 +42,7 @@ from numba.cpython.builtins import min_vararg as _min
 from numba.cpython.unsafe.numbers import trailing_zeros
 from numba.extending import intrinsic
 
+from dwg.runtime.pipeline import at_once
 from dwg.runtime.splat._checks import check_inputs
 from dwg.runtime.splat._conventions import (ALPHA_MAX, ALPHA_MIN, BLUR, FOV_CLAMP, NEAR, T_MIN, TILE,
                                             eval_sh)
@@ -804,13 +806,7 @@ def _on_threads(kernel, n_threads, *args, per_thread=()):
 
     if n_threads == 1:
         return [call(0)]
-    pool = _worker_pool(n_threads - 1)
-    futures = [pool.submit(call, th) for th in range(1, n_threads)]
-    try:
-        first = call(0)
-    finally:
-        rest = [f.result() for f in futures]  # the workers write into our arrays: wait for them
-    return [first] + rest
+    return at_once(_worker_pool(n_threads - 1), [functools.partial(call, th) for th in range(n_threads)])
 
 
 def _worker_pool(size: int) -> ThreadPoolExecutor:
