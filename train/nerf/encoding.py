@@ -72,9 +72,7 @@ class HashGridEncoding(nn.Module):
         for size in sizes[:-1]:
             offsets.append(offsets[-1] + size)
         self.register_buffer("resolutions", torch.tensor(res, dtype=torch.int64), persistent=False)
-        self.register_buffer("table_sizes", torch.tensor(sizes, dtype=torch.int64), persistent=False)
         self.register_buffer("hashed", torch.tensor(hashed, dtype=torch.bool), persistent=False)
-        self.register_buffer("offsets", torch.tensor(offsets, dtype=torch.int64), persistent=False)
         # Level runs of one kind, fixed here as plain ints so a trace computes each level's own index only:
         # levels are sorted by resolution, so the dense ones are a prefix.
         self.runs = _runs(hashed)
