@@ -127,7 +127,8 @@ def box_evaluations(prep, bins, box_column=None) -> tuple[int, int]:
         top, bottom, left, right = p[:, box_column:box_column + 4].view(np.int32).T
     else:  # older revisions: the box's half-extents, in columns 10 and 11
         u, v, ex, ey = p[:, 0], p[:, 1], p[:, 10], p[:, 11]
-        top, bottom, left, right = np.ceil(v - ey - 0.5), np.floor(v + ey - 0.5), np.ceil(u - ex - 0.5), np.floor(u + ex - 0.5)
+        top, bottom = np.ceil(v - ey - 0.5), np.floor(v + ey - 0.5)
+        left, right = np.ceil(u - ex - 0.5), np.floor(u + ex - 0.5)
     i1, j1 = np.minimum(i0 + TILE, prep.height) - 1, np.minimum(j0 + TILE, prep.width) - 1
     rows = np.minimum(i1, bottom) - np.maximum(i0, top) + 1
     cols = np.minimum(j1, right) - np.maximum(j0, left) + 1
@@ -156,9 +157,9 @@ def simd_peak():
 
 # The row pass (runtime/splat/_kernels.py _row_pass: one splat over a 16-pixel tile row) as numba
 # emits it on this Xeon: 41 vector-ALU and mask instructions per 16-lane register (counted in
-# its disassembly; the loads, broadcasts from memory and 5 stores go to other ports), of which the arithmetic is 44 flops per pixel (a multiply-add
-# counted as 2; compares, selects and integer ops not counted), 25 of them Cephes' expf. Golden
-# Cove issues 512-bit vector-ALU instructions on 2 ports a cycle: at 16 lanes that bounds the row
+# its disassembly; the loads, broadcasts from memory and 5 stores go to other ports), of which
+# the arithmetic is 44 flops per pixel (a multiply-add counted as 2; compares, selects and
+# integer ops not counted), 25 of them Cephes' expf. Golden Cove issues 512-bit vector-ALU instructions on 2 ports a cycle: at 16 lanes that bounds the row
 # pass at 16 x 2 x GHz / 41 pixel evaluations per second per core (the 2 FMA ports would allow
 # 32 flops x 2 x GHz / 44, about twice that: the bound is instruction issue, not flops).
 ROW_VECTOR_OPS = 41
