@@ -17,27 +17,30 @@ from dwg.train.avatar.graph_modules import FieldGraph, NRDeformGraph
 from .skinning import _export
 
 
-class _HalfTables(torch.nn.Module):
-    """A hash grid whose tables are stored in float16 and used in float32."""
+class _StoredTables(torch.nn.Module):
+    """A hash grid whose table is stored as its feature planes (``HashGridEncoding.forward_torch``),
+    one graph constant each, in float32 or float16 (``half``: half the size; used in float32)."""
 
-    def __init__(self, encoding):
+    def __init__(self, encoding, half: bool):
         super().__init__()
         self.inner = encoding
         self.output_dim = int(encoding.output_dim)
-        self.register_buffer("half_table", encoding.embeddings.detach().half())
+        planes = encoding.embeddings.detach().t()
+        self.num_planes = int(planes.shape[0])
+        for f in range(self.num_planes):
+            self.register_buffer(f"plane_{f}", planes[f].contiguous().to(torch.float16 if half else torch.float32))
         del encoding.embeddings
 
     def forward(self, x):
-        self.inner.embeddings = self.half_table.float()
-        return self.inner(x)
+        return self.inner.forward_torch(x, [getattr(self, f"plane_{f}").float() for f in range(self.num_planes)])
 
 
-def halve_field_tables(model) -> "torch.nn.Module":
-    """A copy of ``model`` (an H3GA) whose field graph stores its hash tables (Stage I's field and
-    NRDeform's encoding) in float16."""
+def stored_field_tables(model, half: bool = False) -> "torch.nn.Module":
+    """A copy of ``model`` (an H3GA) whose hash tables (Stage I's field and NRDeform's encoding) are
+    stored as the field graph keeps them: feature planes, in float16 with ``half``."""
     m = copy.deepcopy(model)
-    m.field.encoding = _HalfTables(m.field.encoding)
-    m.nrdeform.encoding = _HalfTables(m.nrdeform.encoding)
+    m.field.encoding = _StoredTables(m.field.encoding, half)
+    m.nrdeform.encoding = _StoredTables(m.nrdeform.encoding, half)
     return m
 
 
@@ -45,7 +48,7 @@ def export_field(model, half: bool = False) -> bytes:
     """ONNX bytes of ``FieldGraph(model)`` (dynamic in the number of points)."""
     from torch.export import Dim
 
-    module = FieldGraph(halve_field_tables(model) if half else model).eval()
+    module = FieldGraph(stored_field_tables(model, half)).eval()
     x = model.free_positions.detach()[:8].clone()
     with torch.no_grad():
         return _export(module, (x,), FIELD_INPUTS, FIELD_OUTPUTS, ({0: Dim("points", min=2)},))

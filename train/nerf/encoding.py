@@ -23,7 +23,6 @@ import math
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from dwg.usd.errors import DwgError
@@ -107,7 +106,7 @@ class HashGridEncoding(nn.Module):
             return _HashGridCPU.apply(x, self.embeddings, self)
         return self.forward_torch(x)
 
-    def forward_torch(self, x: torch.Tensor) -> torch.Tensor:
+    def forward_torch(self, x: torch.Tensor, planes=None) -> torch.Tensor:
         """The pure-torch formulation (any device, differentiable in x, exports to ONNX).
 
         Level-major: every per-point array is (L, N), one per axis, so each elementwise op (and each
@@ -115,18 +114,22 @@ class HashGridEncoding(nn.Module):
         than broadcast into (N, L, 2, 2, 2) blocks: onnxruntime ran this 2x faster than the
         point-major layout (a trained avatar's field graph runs over every Gaussian at load).
         Each run of dense or hashed levels (split at construction, not at run time) computes only its
-        own index, in int32 where exact, and no Where picks between the two. Each weight is repeated
-        per feature (a Concat) before it multiplies the gathered (L, N, F) rows: onnxruntime broadcasts
-        over a size-1 last axis ten times slower than it multiplies equal shapes, and its transpose
-        optimizer turns a (L, F, N) layout back into that broadcast."""
+        own index, in int32 where exact, and no Where picks between the two. Each feature is gathered
+        from its own plane of the table (``planes``: F tensors (rows,), default the columns of the
+        embeddings; an exporter passes them as tensors of their own, so that no slicing of the
+        table is left for onnxruntime to fold at load) into
+        (L, N) rows: a gather of single floats from a flat table is onnxruntime's GatherElements, 5x
+        faster per row than its Gather of (rows, F) records (1.1M lookups in a 46 MB table, one
+        thread: 11 vs 55 ms), and the weights multiply rows of their own shape."""
         n = x.shape[0]
+        planes = self.embeddings.t().unbind(0) if planes is None else tuple(planes)
         u = ((x.float() + self.bound) / (2.0 * self.bound)).clamp(0.0, 1.0).t()  # (3, N)
-        parts = [self._interpolate(u, start, stop, hashed) for start, stop, hashed in self.runs]
-        out = parts[0] if len(parts) == 1 else torch.cat(parts)  # (L, N, F)
-        return out.transpose(0, 1).reshape(n, self.output_dim)
+        parts = [self._interpolate(u, planes, start, stop, hashed) for start, stop, hashed in self.runs]
+        out = parts[0] if len(parts) == 1 else torch.cat(parts, 1)  # (F, L, N)
+        return out.permute(2, 1, 0).reshape(n, self.output_dim)
 
-    def _interpolate(self, u: torch.Tensor, start: int, stop: int, hashed: bool) -> torch.Tensor:
-        """Features (stop - start, N, F) of levels start..stop-1, all dense or all hashed."""
+    def _interpolate(self, u: torch.Tensor, planes: tuple, start: int, stop: int, hashed: bool) -> torch.Tensor:
+        """Features (F, stop - start, N) of levels start..stop-1, all dense or all hashed."""
         res = self.resolutions[start:stop].to(u.dtype)[:, None]  # (Lr, 1)
         mask = 2**self.log2_table_size - 1
         near, far, frac = [], [], []
@@ -152,8 +155,7 @@ class HashGridEncoding(nn.Module):
         combine = torch.bitwise_xor if hashed else torch.add
         (nx, ny, nz), (fx, fy, fz), (ux, uy, uz) = near, far, frac
         offsets = self.index_offsets[start:stop, None]
-        emb = self.embeddings
-        out = None
+        out = [None] * self.features_per_level  # (Lr, N) per feature
         for cy, wy in ((ny, 1.0 - uy), (fy, uy)):
             for cz, wz in ((nz, 1.0 - uz), (fz, uz)):
                 cyz, wyz = combine(cy, cz), wy * wz
@@ -161,10 +163,12 @@ class HashGridEncoding(nn.Module):
                     index = combine(cx, cyz)
                     if hashed:
                         index = index + offsets
-                    weight = (wx * wyz).to(emb.dtype)[..., None]
-                    term = F.embedding(index, emb) * torch.cat([weight] * self.features_per_level, dim=-1)
-                    out = term if out is None else out + term  # (Lr, N, F)
-        return out
+                    weight = (wx * wyz).to(planes[0].dtype)
+                    flat = index.reshape(-1).long()  # torch.gather takes int64 indices
+                    for f, plane in enumerate(planes):
+                        term = torch.gather(plane, 0, flat).reshape(index.shape) * weight
+                        out[f] = term if out[f] is None else out[f] + term
+        return torch.stack(out)
 
 
 def _use_cpu_kernel(x: torch.Tensor, emb: torch.Tensor) -> bool:
