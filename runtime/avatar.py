@@ -169,9 +169,24 @@ class PosedGaussians:
         return int(self.means.shape[0])
 
 
+# Fewest Gaussians per part when the field graph's work is shared out between cores.
+_FIELD_PART = 4096
+# Gaussian-frames per call of a trained NRDeform graph, and the fewest Gaussians a call takes (Avatar._deform).
+_DEFORM_ROWS = 4096
+_DEFORM_MIN_BLOCK = 256
+
+
 def _cores() -> int:
     """CPU cores this process may run on."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _one_thread(ort):
+    """Session options of a one-thread session: onnxruntime computes on the calling thread."""
+    one = ort.SessionOptions()
+    one.intra_op_num_threads = 1
+    one.log_severity_level = 3
+    return one
 
 
 def _open_session(ort, onnx: bytes, opts, path: str, name: str):
@@ -200,13 +215,17 @@ class Avatar:
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.sessions = {}
         check_graphs(asset.graphs, path)
+        self.trained = "field" in asset.graphs  # Stage II trained its NRDeform (else the identity)
         for name in GRAPH_INPUTS:
             if name not in asset.graphs:  # the optional field graph of trained avatars
                 continue
-            self.sessions[name] = _open_session(ort, asset.graphs[name].onnx, opts, path, name)
-        # Frames pose in groups at once, one per core (``_pose_groups``).
+            # The field graph runs once, at load, in parts at once on one-thread runs (_deform_features).
+            self.sessions[name] = _open_session(ort, asset.graphs[name].onnx, _one_thread(ort) if name == "field"
+                                                else opts, path, name)
+        # Frames pose in groups at once, one per core (``_pose_groups``); the field's parts likewise.
         self.frame_workers = max(1, int(threads) if threads else _cores())
-        self._groups = None  # (thread pool, one-thread sessions), opened by the first grouped pose
+        self._pool = None  # frame_workers - 1 threads for the calls run at once, opened on first use
+        self._group_sessions = None  # one-thread sessions, opened by the first grouped pose
         for name, sess in self.sessions.items():
             got = tuple(i.name for i in sess.get_inputs())
             if got != GRAPH_INPUTS[name]:
@@ -237,9 +256,16 @@ class Avatar:
         """NRDeform's per-Gaussian static input, once per avatar: the field graph's features at the
         canonical free positions (trained avatars), else the positions themselves (identity deform)."""
         pos = self._canon_free[0]
-        if "field" not in self.sessions:
+        if not self.trained:
             return pos
-        return self._run("field", {"positions": pos}, ((len(pos), None), (len(pos), 3), (len(pos),)))[0]
+        # One part per core, on one session (onnxruntime runs a session from several threads at once).
+        # 300k Gaussians, 2 cores: 0.78-0.86 s in two one-thread runs, 1.04-1.29 s in one two-thread
+        # run (its GatherElements, most of the graph, runs on one thread).
+        parts = np.array_split(pos, self.frame_workers if len(pos) >= _FIELD_PART * self.frame_workers else 1)
+        calls = [functools.partial(self._run, "field", {"positions": p}, ((len(p), None), (len(p), 3), (len(p),)))
+                 for p in parts]
+        outs = at_once(self._workers() if len(calls) > 1 else None, calls)
+        return outs[0][0] if len(outs) == 1 else np.concatenate([o[0] for o in outs])
 
     @classmethod
     def load(cls, path, threads: int | None = None) -> "Avatar":
@@ -313,7 +339,8 @@ class Avatar:
 
         def group(frames):
             s = slice(int(frames[0]), int(frames[-1]) + 1)
-            return self._pose_frames({k: v[s] for k, v in x.items()}, sessions, means[s], quats[s], scales[s])
+            return self._pose_frames({k: v[s] for k, v in x.items()}, sessions, means[s], quats[s], scales[s],
+                                     spread=len(groups) == 1)
 
         t0 = time.perf_counter()
         calls = [functools.partial(group, g) for g in groups]
@@ -335,42 +362,67 @@ class Avatar:
         call's ~100 small elementwise ops poorly over its threads. 100k free + 61k bound, 8 frames,
         2 cores: 12.4-13.0 ms a frame in one 2-thread call, 7.0-7.9 in two 1-thread calls of 4.
         Opened on first use, so a load or one-frame posing pays nothing for them."""
-        if self._groups is None:
+        if self._group_sessions is None:
             import onnxruntime as ort
 
-            one = ort.SessionOptions()
-            one.intra_op_num_threads = 1
-            one.log_severity_level = 3
-            sessions = {name: _open_session(ort, self.asset.graphs[name].onnx, one, self.path, name)
-                        for name in ("nrdeform", "skinning")}
-            pool = ThreadPoolExecutor(max_workers=self.frame_workers - 1, thread_name_prefix="dwg-pose")
-            self._groups = (pool, sessions)
-        return self._groups
+            self._group_sessions = {name: _open_session(ort, self.asset.graphs[name].onnx, _one_thread(ort),
+                                                        self.path, name) for name in ("nrdeform", "skinning")}
+        return self._workers(), self._group_sessions
 
-    def _pose_frames(self, x: dict, sessions: dict, means, quats, scales):
+    def _workers(self) -> ThreadPoolExecutor:
+        """The pool (frame_workers - 1 threads) of the calls ``at_once`` runs beside this thread."""
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=self.frame_workers - 1, thread_name_prefix="dwg-pose")
+        return self._pool
+
+    def _pose_frames(self, x: dict, sessions: dict, means, quats, scales, spread: bool = False):
         """Frames of ``x`` (the graphs' inputs, checked) through ``sessions``' deformation and
         skinning graphs into means, quats, scales (F, N + M, ...); returns (joints, body vertices,
-        deformation seconds, skinning seconds)."""
+        deformation seconds, skinning seconds). ``spread``: a trained NRDeform's blocks are shared
+        out between the workers (the frames are one group)."""
         F = x["body_pose"].shape[0]
         t0 = time.perf_counter()
-        pos, quat, scale = self._canon_free
         N, M = self.asset.num_free, self.asset.num_bound
-        dpos, dscale, dquat = self._run("nrdeform", {"deform_features": self.deform_features, "body_pose": x["body_pose"]},
-                                        ((F, N, 3), (F, N, 3), (F, N, 4)), sessions)
-        free_pos = pos[None] + dpos
-        free_quat = quat[None] + dquat
-        # |q| by einsum, divided in place: np.linalg.norm over the last axis took 4x as long (100k x 8 frames).
-        np.divide(free_quat, np.sqrt(np.einsum("fni,fni->fn", free_quat, free_quat))[..., None], out=free_quat)
-        np.maximum(scale[None] + dscale, 0.0, out=scales[:, :N])
+        free_pos = np.empty((F, N, 3), np.float32)
+        free_quat = np.empty((F, N, 4), np.float32)
+        out = (x["body_pose"], free_pos, free_quat, scales)
+        if spread and self.trained and self.frame_workers > 1:
+            pool, one = self._pose_groups()
+            cuts = np.linspace(0, N, self.frame_workers + 1).astype(int)
+            at_once(pool, [functools.partial(self._deform, lo, hi, one, *out) for lo, hi in zip(cuts[:-1], cuts[1:])])
+        else:
+            self._deform(0, N, sessions, *out)
         scales[:, N:] = self._bound_scales
         t1 = time.perf_counter()
-        feeds = dict(self.feeds, **x, free_positions=np.ascontiguousarray(free_pos, np.float32),
-                     free_rotations=np.ascontiguousarray(free_quat, np.float32))
+        feeds = dict(self.feeds, **x, free_positions=free_pos, free_rotations=free_quat)
         fp, fq, bp, bq, joints, body = self._run(
             "skinning", feeds, ((F, N, 3), (F, N, 4), (F, M, 3), (F, M, 4), (F, None, 3), (F, None, 3)), sessions)
         means[:, :N], means[:, N:] = fp, bp
         quats[:, :N], quats[:, N:] = fq, bq
         return joints, body, t1 - t0, time.perf_counter() - t1
+
+    def _deform(self, lo: int, hi: int, sessions: dict, body_pose, free_pos, free_quat, scales):
+        """Free Gaussians lo..hi through ``sessions``' nrdeform graph, the offsets added to their
+        canonical positions, rotations (normalised) and scales in free_pos, free_quat, scales.
+
+        A trained NRDeform runs over blocks of about _DEFORM_ROWS Gaussian-frames, each through all
+        its layers while its activations (4096 x 64 floats) stay in cache; over all 100k at once each
+        layer streamed 25 MB through memory (one thread, 100k Gaussians, CPU ms per frame: one frame
+        a call 53 -> 34, four 50 -> 34). A template's identity graph has no activations: one call."""
+        F = body_pose.shape[0]
+        block = max(_DEFORM_MIN_BLOCK, _DEFORM_ROWS // F) if self.trained else max(hi - lo, 1)
+        pos, quat, scale = self._canon_free
+        for a in range(lo, hi, block):
+            b = min(hi, a + block)
+            dpos, dscale, dquat = self._run("nrdeform", {"deform_features": self.deform_features[a:b],
+                                                         "body_pose": body_pose},
+                                            ((F, b - a, 3), (F, b - a, 3), (F, b - a, 4)), sessions)
+            np.add(pos[a:b], dpos, out=free_pos[:, a:b])
+            q = free_quat[:, a:b]
+            np.add(quat[a:b], dquat, out=q)
+            # |q| by einsum, divided in place: np.linalg.norm over the last axis took 4x as long.
+            np.divide(q, np.sqrt(np.einsum("fni,fni->fn", q, q))[..., None], out=q)
+            np.maximum(scale[a:b] + dscale, 0.0, out=scales[:, a:b])
 
     def _betas(self, betas, F: int) -> np.ndarray:
         """``betas`` as the graph's (F, width) input, zero-padded; ValueError naming the problem."""

@@ -335,3 +335,33 @@ def test_betas_reshape_a_trained_avatar(exported, tmp_path):
     # unturned joints (collar/shoulder) are off by up to ~1 cm for a 27 cm reshape (the hands carry
     # the learnt hand betas, which the plain body model does not).
     assert np.quantile(err[~hands], 0.99) < 1e-2 and err[~hands].max() < 3e-2
+
+
+def test_nrdeform_blocks_and_field_parts_change_no_number(exported, tmp_path, monkeypatch):
+    """A trained avatar's field runs in parts, one per core, and its NRDeform over blocks of Gaussians
+    (a one-frame pose shares the blocks out between the cores): the numbers of one call over all
+    Gaussians, for uneven parts and blocks."""
+    import dwg.runtime.avatar as avatar_module
+    from dwg.runtime import Avatar
+    from dwg.usd import write_avatar
+
+    model, asset = exported
+    path = tmp_path / "blocks.usdz"
+    write_avatar(asset, path)
+    N = model.num_free
+    monkeypatch.setattr(avatar_module, "_DEFORM_ROWS", 10 * N)  # one call over all Gaussians and frames
+    whole = Avatar.load(path, threads=1)
+    poses = [_poses(2)[1], {k: np.repeat(v, 2, 0) for k, v in _poses(2)[1].items()}]  # 1 frame, 2 frames
+    want = [whole.pose(p) for p in poses]
+    block = N // 4 + 3
+    monkeypatch.setattr(avatar_module, "_DEFORM_ROWS", block)
+    monkeypatch.setattr(avatar_module, "_DEFORM_MIN_BLOCK", 1)
+    monkeypatch.setattr(avatar_module, "_FIELD_PART", N // 5)
+    cut = Avatar.load(path, threads=3)
+    assert N > 3 * (N // 5) > 0 and N // block >= 3  # three parts, and blocks in each third
+    np.testing.assert_array_equal(whole.deform_features, cut.deform_features)
+    for p, a in zip(poses, want):
+        b = cut.pose(p)
+        assert float(np.abs(a.means[0, :N] - asset.free.positions).max()) > 1e-4  # NRDeform and skinning moved them
+        for name in ("means", "quats", "scales"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
