@@ -89,16 +89,25 @@ def static_feeds(asset: AvatarAsset) -> dict:
     bodyf = _mesh_feeds([body], S, E, J)
     if asset.body is None:
         free_shapedirs = np.zeros((S, N, 3), np.float32)
-    else:  # the body's shapedirs at each free Gaussian's binding point
-        corners = bodyf["shapedirs"][:, body.faces[asset.free.body_triangles]]  # (S, N, 3 corners, 3)
-        free_shapedirs = np.einsum("nk,snkc->snc", asset.free.body_barycentrics, corners)
+    else:  # the body's shapedirs at each free Gaussian's binding point, corner by corner into one array
+        # (a fresh (S, N, 3, 3) block of corners cost a 300k avatar's load ~0.2 s, mostly page faults)
+        corners = body.faces[asset.free.body_triangles]  # (N, 3)
+        bary = asset.free.body_barycentrics.astype(np.float32)
+        free_shapedirs, term = np.empty((S, N, 3), np.float32), np.empty((S, N, 3), np.float32)
+        for k in range(3):
+            np.take(bodyf["shapedirs"], corners[:, k], axis=1, out=term if k else free_shapedirs)
+            if k:
+                term *= bary[:, k, None]
+                free_shapedirs += term
+            else:
+                free_shapedirs *= bary[:, 0, None]
     used, tri_index = np.unique(asset.bound.triangles, return_inverse=True)
     canon = triangle_frames(pts[tris[asset.bound.triangles]].astype(np.float64))
     local = np.swapaxes(canon, -1, -2) @ quat_to_rotmat(asset.bound.orientations.astype(np.float64))
     jsd = asset.skeleton.joint_shapedirs
     return {
         "free_weights": _dense(asset.free.joint_indices, asset.free.joint_weights, J),
-        "free_shapedirs": np.ascontiguousarray(free_shapedirs, np.float32),
+        "free_shapedirs": free_shapedirs,
         "rest_joints": asset.skeleton.rest_joints.astype(np.float32),
         "joint_shapedirs": np.ascontiguousarray(np.concatenate(
             [jsd, np.zeros((J, 3, S - jsd.shape[2]), np.float32)], 2), np.float32),
