@@ -6,7 +6,9 @@ smoothing: benchmarks/stage2_build.py).
   float16 field tables (``dwg-export --half-field``), and the field graph's float16 error.
 - play: seconds per posed + splatted 512x512 frame with the trained NRDeform on, and NRDeform's share
   (the "deformation" timing), vs the same avatar with the identity deformer (the reference: a
-  template avatar's per-frame cost).
+  template avatar's per-frame cost), one frame per call; and "play fps", dwg-play's own loop on the
+  avatar (benchmarks/play.py ``run_clip``: chunks of 8 frames posed ahead, an mp4 encoded on its own
+  thread) over ``--play-frames`` of the sample motion, frames per second after the first frame.
 - step: seconds per Stage II step at 512 with the stand-in guidance or real-size random-weight SD 1.5
   UNet + ControlNet (``--models sd15``, the layout of benchmarks/train_step.py).
 
@@ -16,6 +18,7 @@ smoothing: benchmarks/stage2_build.py).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import tempfile
 import time
@@ -51,16 +54,21 @@ def synthetic_model(n_free: int, body, seed: int = 0):
     return H3GA(body, field, pts.numpy(), W8.numpy(), nrd, pose, transl, ("left_hand", "right_hand")).eval()
 
 
-def bench_asset_and_play(sizes, frames, size):
+def bench_asset_and_play(sizes, frames, size, play_frames):
+    from play import run_clip  # benchmarks/play.py (this folder is on the path when run as a script)
+
+    from dwg.export.skinning import export_identity_deform
     from dwg.export.trained_avatar import trained_avatar
     from dwg.export.trained_graphs import export_field
     from dwg.runtime import Avatar
+    from dwg.runtime.graphs import GRAPH_INTERFACES
+    from dwg.runtime.play import sample_paths
     from dwg.train.body import load_body_model
-    from dwg.usd import write_avatar
+    from dwg.usd import GraphRecord, write_avatar
 
     body = load_body_model()
     print(f"{'free':>8} {'tables':>7} {'MB':>7} {'load s':>7} {'field err':>9} | {'frame s':>8} {'fps':>6} "
-          f"{'nrdeform s':>10} {'share':>6} | {'identity frame s':>16}")
+          f"{'nrdeform s':>10} {'share':>6} | {'identity frame s':>16} | {'play fps':>8}")
     rng = np.random.default_rng(0)
     for n in sizes:
         model = synthetic_model(n, body)
@@ -84,30 +92,30 @@ def bench_asset_and_play(sizes, frames, size):
                     err = max(float(np.abs(p - q).max()) for p, q in zip(a, b))
                 poses = {"body_pose": (0.3 * rng.standard_normal((frames, 63))).astype(np.float32),
                          "global_orient": np.zeros((frames, 3), np.float32)}
-                cam = av.front_camera(size)
-                av.pose({k: v[:1] for k, v in poses.items()})  # warm-up (kernels compile)
-                av.render(av.pose({k: v[:1] for k, v in poses.items()}), 0, cam)
-                av.timings = dict.fromkeys(av.timings, 0.0)
-                t = time.perf_counter()
-                for f in range(frames):
-                    posed = av.pose({k: v[f:f + 1] for k, v in poses.items()})
-                    av.render(posed, 0, cam)
-                frame = (time.perf_counter() - t) / frames
-                nrd = av.timings["deformation"] / frames
                 # Reference: the same avatar with the identity deformer (a template avatar's frame).
-                del av.sessions["field"]
-                from dwg.export.skinning import export_identity_deform
-                import onnxruntime as ort
-
-                av.sessions["nrdeform"] = ort.InferenceSession(export_identity_deform(),
-                                                               providers=["CPUExecutionProvider"])
-                av.deform_features = av._canon_free[0]
-                t = time.perf_counter()
-                for f in range(frames):
-                    av.render(av.pose({k: v[f:f + 1] for k, v in poses.items()}), 0, cam)
-                ident = (time.perf_counter() - t) / frames
+                ident = Avatar(dataclasses.replace(asset, graphs={
+                    "skinning": asset.graphs["skinning"],
+                    "nrdeform": GraphRecord(export_identity_deform(), GRAPH_INTERFACES["nrdeform"])}), path)
+                frame, nrd = _frame_seconds(av, poses, size)
+                ident_frame, _ = _frame_seconds(ident, poses, size)
+                # dwg-play's own loop (posing a chunk ahead, encoding on its own threads), steady rate.
+                _, stages = run_clip(path, sample_paths()[1], play_frames, size)
                 print(f"{n:>8} {'fp16' if half else 'fp32':>7} {mb:>7.1f} {load:>7.2f} {err:>9.2e} | {frame:>8.3f} "
-                      f"{1 / frame:>6.1f} {nrd:>10.3f} {nrd / frame:>6.0%} | {ident:>16.3f}")
+                      f"{1 / frame:>6.1f} {nrd:>10.3f} {nrd / frame:>6.0%} | {ident_frame:>16.3f} | "
+                      f"{stages['steady fps']:>8.1f}")
+
+
+def _frame_seconds(avatar, poses, size):
+    """(seconds per posed + splatted frame, one frame per call; NRDeform's seconds of it)."""
+    cam = avatar.front_camera(size)
+    one = lambda f: {k: v[f:f + 1] for k, v in poses.items()}  # noqa: E731
+    avatar.render(avatar.pose(one(0)), 0, cam)  # warm-up (kernels compile, sessions open)
+    avatar.timings = dict.fromkeys(avatar.timings, 0.0)
+    frames = len(poses["body_pose"])
+    t = time.perf_counter()
+    for f in range(frames):
+        avatar.render(avatar.pose(one(f)), 0, cam)
+    return (time.perf_counter() - t) / frames, avatar.timings["deformation"] / frames
 
 
 def bench_step(models: str, steps: int, resolution: int):
@@ -147,6 +155,7 @@ def main(argv=None):
     ap.add_argument("--what", nargs="+", default=["asset"], choices=["asset", "step"])
     ap.add_argument("--free", type=int, nargs="+", default=[100_000, 300_000])
     ap.add_argument("--frames", type=int, default=4)
+    ap.add_argument("--play-frames", type=int, default=60, help="frames of the dwg-play row (the sample motion)")
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--models", default="standin", choices=["standin", "sd15"])
     ap.add_argument("--steps", type=int, default=2)
@@ -154,7 +163,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     if "asset" in args.what:
-        bench_asset_and_play(args.free, args.frames, args.size)
+        bench_asset_and_play(args.free, args.frames, args.size, args.play_frames)
     if "step" in args.what:
         bench_step(args.models, args.steps, args.size)
 
