@@ -14,7 +14,7 @@ from __future__ import annotations
 import functools
 import os
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 
 import numpy as np
@@ -225,17 +225,44 @@ class Avatar:
         self.sessions = {}
         check_graphs(asset.graphs, path)
         self.trained = "field" in asset.graphs  # Stage II trained its NRDeform (else the identity)
-        for name in GRAPH_INPUTS:
-            if name not in asset.graphs:  # the optional field graph of trained avatars
-                continue
-            # The field graph runs once, at load, in parts at once on one-thread runs (_deform_features).
-            self.sessions[name] = _open_session(ort, asset.graphs[name].onnx, _one_thread(ort) if name == "field"
-                                                else opts, path, name)
         # Frames pose in groups at once, one per core (``_pose_groups``); the field's parts likewise.
         self.frame_workers = max(1, int(threads) if threads else _cores())
         self._pool = None  # frame_workers - 1 threads for the calls run at once, opened on first use
         self._group_sessions = None  # one-thread sessions, opened by the first grouped pose
-        for name, sess in self.sessions.items():
+        # The skinning graph's static inputs are built on a worker while the sessions open (300k
+        # Gaussians: ~0.3 s each, mostly page faults and onnxruntime's graph setup, which overlap).
+        feeds = self._workers().submit(static_feeds, asset) if self.frame_workers > 1 else None
+        try:
+            self._open_sessions(ort, opts)
+            self._canon_free = (asset.free.positions.astype(np.float32), asset.free.orientations.astype(np.float32),
+                                asset.free.scales.astype(np.float32))
+            self.deform_features = self._deform_features()  # its second part waits for the feeds' worker
+            self.feeds = static_feeds(asset) if feeds is None else feeds.result()
+        except np.linalg.LinAlgError:
+            raise AssetError(f"{path}: Skeleton.bindTransforms: a bind matrix is singular; re-export the avatar") from None
+        finally:
+            if feeds is not None and not feeds.cancel():
+                wait([feeds])  # a failed load returns once its worker is idle again
+        self.num_expression = int(self.feeds["part_exprdirs"].shape[0])
+        self.num_shapes = len(asset.shape_names)
+        # (Fb, 3) int32 triangles of the posed body mesh (PosedGaussians.body_vertices), None without one.
+        self.body_faces = None if asset.body is None else asset.body.faces.astype(np.int32)
+        self.opacities = np.concatenate([asset.free.opacities, asset.bound.opacities]).astype(np.float32)
+        self.colors = np.concatenate([asset.free.sh, asset.bound.sh]).astype(np.float32)
+        self._bound_scales = asset.bound.scales.astype(np.float32)
+        # Canonical box of the free Gaussians (lo, hi) (3,) each: the cameras frame it every frame.
+        self.bounds = (asset.free.positions.min(0), asset.free.positions.max(0))
+        self.timings = {"deformation": 0.0, "skinning": 0.0, "splat": 0.0}
+
+    def _open_sessions(self, ort, opts) -> None:
+        """One session per graph of the asset, each checked against this player's interface."""
+        path = self.path
+        for name in GRAPH_INPUTS:
+            if name not in self.asset.graphs:  # the optional field graph of trained avatars
+                continue
+            # The field graph runs once, at load, in parts at once on one-thread runs (_deform_features).
+            self.sessions[name] = sess = _open_session(ort, self.asset.graphs[name].onnx,
+                                                       _one_thread(ort) if name == "field" else opts, path, name)
             got = tuple(i.name for i in sess.get_inputs())
             if got != GRAPH_INPUTS[name]:
                 raise AssetError(f"{path}: Graphs/{name}.dwg:onnx: inputs {got} differ from this player's "
@@ -243,23 +270,6 @@ class Avatar:
             if len(sess.get_outputs()) != len(GRAPH_OUTPUTS[name]):
                 raise AssetError(f"{path}: Graphs/{name}.dwg:onnx: {len(sess.get_outputs())} outputs, this player "
                                  f"reads {len(GRAPH_OUTPUTS[name])}; re-export the avatar with this dwg")
-        try:
-            self.feeds = static_feeds(asset)
-        except np.linalg.LinAlgError:
-            raise AssetError(f"{path}: Skeleton.bindTransforms: a bind matrix is singular; re-export the avatar") from None
-        self.num_expression = int(self.feeds["part_exprdirs"].shape[0])
-        self.num_shapes = len(asset.shape_names)
-        # (Fb, 3) int32 triangles of the posed body mesh (PosedGaussians.body_vertices), None without one.
-        self.body_faces = None if asset.body is None else asset.body.faces.astype(np.int32)
-        self.opacities = np.concatenate([asset.free.opacities, asset.bound.opacities]).astype(np.float32)
-        self.colors = np.concatenate([asset.free.sh, asset.bound.sh]).astype(np.float32)
-        self._canon_free = (asset.free.positions.astype(np.float32), asset.free.orientations.astype(np.float32),
-                            asset.free.scales.astype(np.float32))
-        self._bound_scales = asset.bound.scales.astype(np.float32)
-        self.deform_features = self._deform_features()
-        # Canonical box of the free Gaussians (lo, hi) (3,) each: the cameras frame it every frame.
-        self.bounds = (asset.free.positions.min(0), asset.free.positions.max(0))
-        self.timings = {"deformation": 0.0, "skinning": 0.0, "splat": 0.0}
 
     def _deform_features(self) -> np.ndarray:
         """NRDeform's per-Gaussian static input, once per avatar: the field graph's features at the

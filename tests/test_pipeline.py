@@ -159,3 +159,32 @@ def test_frame_groups_pose_the_frames_one_call_poses(sample):
         np.testing.assert_array_equal(x, y, err_msg=field)
     assert not np.array_equal(a.means[0], a.means[6])  # the frames differ, so a misplaced group would show
     assert three.timings["skinning"] > 0 and three.timings["deformation"] > 0
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_failed_load_is_one_asset_error_and_leaves_no_thread_behind(threads):
+    """Avatar builds its static inputs on a worker while the sessions open: a singular bind matrix
+    is still the one AssetError line, so is a graph that fails to open, and failed loads leave no
+    worker threads running."""
+    import dataclasses
+    import gc
+
+    from dwg.usd import AssetError, GraphRecord, read_avatar
+
+    asset = read_avatar(sample_paths()[0])
+    bind = asset.skeleton.bind_transforms.copy()
+    bind[3, :3, :3] = 0.0
+    singular = dataclasses.replace(asset, skeleton=dataclasses.replace(asset.skeleton, bind_transforms=bind))
+    broken = dataclasses.replace(asset, graphs=dict(
+        asset.graphs, skinning=GraphRecord(b"not onnx", asset.graphs["skinning"].interface_version)))
+    before = threading.active_count()
+    for _ in range(3):
+        with pytest.raises(AssetError, match=r"^singular\.usdz: Skeleton\.bindTransforms: a bind matrix is singular"):
+            Avatar(singular, "singular.usdz", threads=threads)
+        with pytest.raises(AssetError, match=r"^broken\.usdz: Graphs/skinning\.dwg:onnx: onnxruntime cannot load"):
+            Avatar(broken, "broken.usdz", threads=threads)
+    gc.collect()
+    deadline = time.monotonic() + 5.0
+    while threading.active_count() > before and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert threading.active_count() <= before
