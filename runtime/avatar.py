@@ -239,7 +239,8 @@ class Avatar:
             self.deform_features = self._deform_features()  # its second part waits for the feeds' worker
             self.feeds = static_feeds(asset) if feeds is None else feeds.result()
         except np.linalg.LinAlgError:
-            raise AssetError(f"{path}: Skeleton.bindTransforms: a bind matrix is singular; re-export the avatar") from None
+            raise AssetError(f"{path}: Skeleton.bindTransforms: a bind matrix is singular; "
+                             "re-export the avatar") from None
         finally:
             if feeds is not None and not feeds.cancel():
                 wait([feeds])  # a failed load returns once its worker is idle again

@@ -14,7 +14,8 @@ Conventions (Instant-NGP's, as tiny-cuda-nn implements them):
   level 0 first: output (N, L * F).
 
 The torch formulation uses only ops with ONNX equivalents at opset 18 (floor, mul, BitwiseXor, BitwiseAnd,
-Gather, Concat), so the module exports with torch.onnx.export(dynamo=True); export tracing always takes it.
+gather as GatherElements, Concat), so the module exports with torch.onnx.export(dynamo=True); export tracing
+always takes it.
 """
 from __future__ import annotations
 
@@ -42,7 +43,7 @@ def level_resolutions(num_levels: int, base_resolution: int, finest_resolution: 
 class HashGridEncoding(nn.Module):
     """Instant-NGP hash grid: points (N, 3) in [-bound, bound]^3 -> features (N, num_levels * features).
 
-    All levels' tables are stored in one parameter ``embeddings`` (sum of table sizes, F); ``offsets[l]``
+    All levels' tables are stored in one parameter ``embeddings`` (sum of table sizes, F); ``index_offsets[l]``
     is where level l's rows start. Level table size is min(T, (R_l + 1)^3).
     """
 
