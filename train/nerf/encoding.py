@@ -116,12 +116,12 @@ class HashGridEncoding(nn.Module):
         point-major layout (a trained avatar's field graph runs over every Gaussian at load).
         Each run of dense or hashed levels (split at construction, not at run time) computes only its
         own index, in int32 where exact, and no Where picks between the two. Each feature is gathered
-        from its own plane of the table (``planes``: F tensors (rows,), default the columns of the
-        embeddings; an exporter passes them as tensors of their own, so that no slicing of the
-        table is left for onnxruntime to fold at load) into
-        (L, N) rows: a gather of single floats from a flat table is onnxruntime's GatherElements, 5x
-        faster per row than its Gather of (rows, F) records (1.1M lookups in a 46 MB table, one
-        thread: 11 vs 55 ms), and the weights multiply rows of their own shape."""
+        from its own plane of the table into (L, N) rows: a gather of single floats from a flat table
+        is onnxruntime's GatherElements, 5x faster per lookup than its Gather of (rows, F) records
+        (1.1M lookups in a 46 MB table, one thread: 11 vs 55 ms), and the weights multiply rows of
+        their own shape. ``planes``: F tensors (rows,), default the columns of the embeddings; an
+        exporter passes them as tensors of their own, so no slicing of the table is left for
+        onnxruntime to fold when it opens the graph."""
         n = x.shape[0]
         planes = self.embeddings.t().unbind(0) if planes is None else tuple(planes)
         u = ((x.float() + self.bound) / (2.0 * self.bound)).clamp(0.0, 1.0).t()  # (3, N)
