@@ -225,10 +225,10 @@ class Avatar:
         self.sessions = {}
         check_graphs(asset.graphs, path)
         self.trained = "field" in asset.graphs  # Stage II trained its NRDeform (else the identity)
-        # Frames pose in groups at once, one per core (``_pose_groups``); the field's parts likewise.
+        # Frames pose in groups at once, one per core (``_one_thread_sessions``); the field's parts likewise.
         self.frame_workers = max(1, int(threads) if threads else _cores())
         self._pool = None  # frame_workers - 1 threads for the calls run at once, opened on first use
-        self._group_sessions = None  # one-thread sessions, opened by the first grouped pose
+        self._group_sessions = {}  # name -> one-thread session, opened on first use (_one_thread_sessions)
         # The skinning graph's static inputs are built on a worker while the sessions open (300k
         # Gaussians: ~0.3 s each, mostly page faults and onnxruntime's graph setup, which overlap).
         feeds = self._workers().submit(static_feeds, asset) if self.frame_workers > 1 else None
@@ -355,7 +355,8 @@ class Avatar:
         # Groups of two frames or more: onnxruntime computes a one-frame batch in another order (the
         # numbers of a larger batch to float32 rounding; up to 8e-6 in a quaternion).
         groups = np.array_split(np.arange(F), max(1, min(F // 2, self.frame_workers)))
-        pool, sessions = (None, self.sessions) if len(groups) == 1 else self._pose_groups()
+        pool, sessions = ((None, self.sessions) if len(groups) == 1
+                          else (self._workers(), self._one_thread_sessions("nrdeform", "skinning")))
 
         def group(frames):
             s = slice(int(frames[0]), int(frames[-1]) + 1)
@@ -375,19 +376,22 @@ class Avatar:
                               colors=self.colors, sh_degree=self.asset.sh_degree, joints=joints,
                               body_vertices=None if self.body_faces is None else body)
 
-    def _pose_groups(self):
-        """(thread pool, one-thread sessions of the per-frame graphs) for posing frame groups at once.
+    def _one_thread_sessions(self, *names) -> dict:
+        """One-thread sessions of the per-frame graphs ``names``, for posing frame groups (or one
+        frame's NRDeform blocks) at once, one per core.
 
         Frames are independent, so groups give the numbers of one call; onnxruntime spread one
         call's ~100 small elementwise ops poorly over its threads. 100k free + 61k bound, 8 frames,
         2 cores: 12.4-13.0 ms a frame in one 2-thread call, 7.0-7.9 in two 1-thread calls of 4.
-        Opened on first use, so a load or one-frame posing pays nothing for them."""
-        if self._group_sessions is None:
+        Each opens on first use, so a load pays nothing for them."""
+        missing = [n for n in names if n not in self._group_sessions]
+        if missing:
             import onnxruntime as ort
 
-            self._group_sessions = {name: _open_session(ort, self.asset.graphs[name].onnx, _one_thread(ort),
-                                                        self.path, name) for name in ("nrdeform", "skinning")}
-        return self._workers(), self._group_sessions
+            for name in missing:
+                self._group_sessions[name] = _open_session(ort, self.asset.graphs[name].onnx, _one_thread(ort),
+                                                           self.path, name)
+        return self._group_sessions
 
     def _workers(self) -> ThreadPoolExecutor:
         """The pool (frame_workers - 1 threads) of the calls ``at_once`` runs beside this thread."""
@@ -407,7 +411,7 @@ class Avatar:
         free_quat = np.empty((F, N, 4), np.float32)
         out = (x["body_pose"], free_pos, free_quat, scales)
         if spread and self.trained and self.frame_workers > 1:
-            pool, one = self._pose_groups()
+            pool, one = self._workers(), self._one_thread_sessions("nrdeform")
             cuts = np.linspace(0, N, self.frame_workers + 1).astype(int)
             at_once(pool, [functools.partial(self._deform, lo, hi, one, *out) for lo, hi in zip(cuts[:-1], cuts[1:])])
         else:

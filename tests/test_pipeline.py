@@ -152,7 +152,8 @@ def test_frame_groups_pose_the_frames_one_call_poses(sample):
     params = three.motion_params(motion, 0, 7)  # groups of 3, 2 and 2 frames
     betas = np.random.default_rng(0).normal(scale=0.5, size=(7, 4)).astype(np.float32)
     a, b = one.pose(params, betas), three.pose(params, betas)
-    assert one._group_sessions is None and three._group_sessions is not None  # only the second posed in groups
+    # only the second posed in groups
+    assert not one._group_sessions and set(three._group_sessions) == {"nrdeform", "skinning"}
     for field in ("means", "quats", "scales", "joints", "body_vertices"):
         x, y = getattr(a, field), getattr(b, field)
         assert x.shape == y.shape and x.shape[0] == 7, field
