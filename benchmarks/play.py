@@ -32,6 +32,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import types
 
 import numpy as np
 
@@ -112,18 +113,13 @@ def splat_kernels(module):
         yield
         return
     import dwg.runtime.splat._kernels  # noqa: F401
-    if not hasattr(module, "Bins"):
+    old, module = module, types.SimpleNamespace(**vars(module))  # adapted below to today's splat()
+    if not hasattr(old, "Bins"):
         # Revisions before the regrouping binning: bin_splats returned (offsets, ids), which their
         # composite_splats took as two arguments; today's splat() passes the one result on.
-        import types
-        old = module
-        module = types.SimpleNamespace(**vars(old))
         module.composite_splats = lambda prep, bins: old.composite_splats(prep, *bins)
-    if not hasattr(module, "to_rgb8"):
+    if not hasattr(old, "to_rgb8"):
         # Revisions before the numba uint8 conversion: the frame was converted by numpy.
-        import types
-        old = module
-        module = types.SimpleNamespace(**vars(old))
         module.to_rgb8 = lambda rgba, image=None: (np.clip(
             rgba[..., :3] if image is None else rgba[..., :3] + (1.0 - rgba[..., 3:4]) * image, 0.0, 1.0)
             * 255.0 + 0.5).astype(np.uint8)
