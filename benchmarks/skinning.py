@@ -1,4 +1,5 @@
-"""Skinning graph time per frame for a large avatar, and the free Gaussians' weight blend done two ways.
+"""Skinning time per frame for a large avatar (the skinning graph and the free Gaussians' blocks), and
+the free Gaussians' weight blend done two ways.
 
     .venv/bin/python benchmarks/skinning.py [--free 100000] [--frames 1] [--threads 2] [--repeats 10]
                                             [--baseline REV]
@@ -6,10 +7,15 @@
 The avatar is the template of the built-in free body with ``--free`` free Gaussians (and its
 61k mesh-bound ones). Printed side by side in one run, since this machine's speed drifts:
 
-- ``skinning graph``: the whole graph (shape, pose correctives, body mesh included) as this tree's
-  ``dwg.export.skinning.export_skinning`` exports it, ms per frame;
-- ``skinning graph @REV`` (with ``--baseline REV``): the same for git revision REV's
-  ``train/avatar/posing.py`` (its ``Skinning`` exported the same way), its outputs checked against ours;
+- ``skinning, as the player runs it``: this tree's ``skinning`` graph, then ``free_skinning`` on each
+  block of free Gaussians (``dwg.runtime.avatar.free_blocks``: the joints a block uses only), one
+  after the other on one session each, ms per frame; then the two parts alone, and the free graph
+  over all Gaussians in one call with all 55 dense weight columns (what the blocks replace);
+- ``Avatar.pose``: the player's own pose of ``--frames`` frames with ``--threads`` workers (skinning
+  graph, then the blocks shared out between one-thread sessions), identity deformation included;
+- ``skinning graph @REV`` (with ``--baseline REV``): git revision REV's ``train/avatar/posing.py``
+  ``Skinning`` exported the same way (one graph; before 3 it also skinned the free Gaussians, fed
+  dense weights), its outputs checked against ours;
 - ``blend: dense matmul`` vs ``blend: top-K gathers``: the step that blends the skinning transforms
   per free Gaussian, as one (12 F, 55) x (55, N) product with the transposed weights (what the graph
   does) or as K gathers of the joints' transforms with their weights (the sparse alternative), each
@@ -37,12 +43,12 @@ def _session(onnx: bytes, threads: int):
     return ort.InferenceSession(onnx, opts, providers=["CPUExecutionProvider"])
 
 
-def _ms(sess, feeds, repeats) -> tuple[float, float]:
-    """(wall, this thread's CPU) ms per run."""
-    sess.run(None, feeds)
+def _ms(fn, repeats) -> tuple[float, float]:
+    """(wall, this thread's CPU) ms per call of ``fn()``."""
+    fn()
     t, c = time.perf_counter(), time.thread_time()
     for _ in range(repeats):
-        sess.run(None, feeds)
+        fn()
     return (time.perf_counter() - t) / repeats * 1000.0, (time.thread_time() - c) / repeats * 1000.0
 
 
@@ -97,13 +103,6 @@ def revision_module(rev: str, path: str):
     return module
 
 
-def _baseline_graph(rev: str) -> bytes:
-    """The skinning graph of revision ``rev``: its posing module exported as ours."""
-    from dwg.export.skinning import skinning_graph
-
-    return skinning_graph(revision_module(rev, "train/avatar/posing.py").Skinning())
-
-
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--free", type=int, default=100000)
@@ -113,9 +112,9 @@ def main(argv=None) -> None:
     p.add_argument("--baseline", metavar="REV", help="also time git revision REV's skinning graph (e.g. main)")
     args = p.parse_args(argv)
 
-    from dwg.export.skinning import export_skinning, skinning_inputs
+    from dwg.export.skinning import export_free_skinning, export_skinning, skinning_inputs
     from dwg.export.template_avatar import template_avatar
-    from dwg.runtime.graphs import SKINNING_OUTPUTS
+    from dwg.runtime.avatar import _FREE_BLOCK, Avatar, dense_weights, free_blocks, free_shapedirs
     from dwg.runtime.play import sample_paths
     from dwg.train.body import load_body_model
     from dwg.usd import read_avatar
@@ -123,42 +122,80 @@ def main(argv=None) -> None:
     graphs = read_avatar(sample_paths()[0]).graphs
     asset = template_avatar(load_body_model(None, num_expression=10), num_free=args.free, seed=0, graphs=graphs)
     rng = np.random.default_rng(0)
-    feeds = {k: v.numpy() for k, v in skinning_inputs(asset, frames=args.frames).items()}
+    F, N = args.frames, asset.num_free
+    feeds = {k: v.numpy() for k, v in skinning_inputs(asset, frames=F).items()}
     for k in ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "betas"):
         feeds[k] = (0.3 * rng.normal(size=feeds[k].shape)).astype(np.float32)
-    skin = _session(export_skinning(), args.threads)
-    base = None if args.baseline is None else _session(_baseline_graph(args.baseline), args.threads)
-    if base is not None:  # the same outputs (q and -q are the same rotation)
-        for name, a, b in zip(SKINNING_OUTPUTS, skin.run(None, feeds), base.run(None, feeds)):
-            err = np.abs(a - b).max(-1)
-            err = np.minimum(err, np.abs(a + b).max(-1)) if "rotations" in name else err
-            assert a.shape == b.shape and err.max() < 1e-4, (name, err.max())
+    skin, free = _session(export_skinning(), args.threads), _session(export_free_skinning(), args.threads)
+    blocks = free_blocks(asset, _FREE_BLOCK)
+    J = len(asset.skeleton.joint_names)
+    positions = np.repeat(asset.free.positions[None].astype(np.float32), F, 0)
+    rotations = np.repeat(asset.free.orientations[None].astype(np.float32), F, 0)
+    W = dense_weights(asset.free.joint_indices, asset.free.joint_weights, J)
+    dirs = free_shapedirs(asset, feeds["betas"].shape[1])
+    transforms = skin.run(None, feeds)[4]
+
+    def free_feeds(lo, hi, joints, weights, shapedirs):
+        return {"skinning_transforms": np.ascontiguousarray(transforms[:, joints]), "transl": feeds["transl"],
+                "betas": feeds["betas"], "free_positions": positions[:, lo:hi], "free_rotations": rotations[:, lo:hi],
+                "free_weights": weights, "free_shapedirs": shapedirs}
+
+    block_feeds = [free_feeds(b.lo, b.hi, b.joints, b.weights, b.shapedirs) for b in blocks]
+    dense_feeds = free_feeds(0, N, np.arange(J), W, dirs)
+
+    def blocks_only():
+        return [free.run(None, f) for f in block_feeds]
+
+    def player():
+        skin.run(None, feeds)
+        return blocks_only()
+
+    avatar = Avatar(asset, threads=args.threads)
+    params = {k: feeds[k] for k in ("global_orient", "body_pose", "left_hand_pose", "right_hand_pose")}
+    ours = np.concatenate([o[0] for o in blocks_only()], 1), np.concatenate([o[1] for o in blocks_only()], 1)
+    got = avatar.pose(params, betas=feeds["betas"])
+    assert np.abs(got.means[:, :N] - ours[0]).max() < 1e-5  # the player's pose is what is timed here
+    runs = {"skinning, as the player runs it": player, "  skinning graph alone": lambda: skin.run(None, feeds),
+            f"  free blocks alone ({len(blocks)})": blocks_only,
+            "  free: one call, 55 dense columns": lambda: free.run(None, dense_feeds),
+            f"Avatar.pose ({args.threads} workers)": lambda: avatar.pose(params, betas=feeds["betas"])}
+    if args.baseline is not None:
+        module = revision_module(args.baseline, "train/avatar/posing.py").Skinning()
+        from dwg.export.skinning import skinning_graph
+
+        base = _session(skinning_graph(module), args.threads)
+        extra = {"free_positions": positions, "free_rotations": rotations, "free_weights": W, "free_shapedirs": dirs}
+        base_feeds = {i.name: dict(feeds, **extra)[i.name] for i in base.get_inputs()}
+        outs = base.run(None, base_feeds)
+        if "free_weights" in base_feeds:  # it skinned the free Gaussians first: the same numbers
+            for a, b in zip(ours, outs[:2]):  # (q and -q are the same rotation)
+                err = np.minimum(np.abs(a - b).max(-1), np.abs(a + b).max(-1))
+                assert a.shape == b.shape and err.max() < 1e-4, err.max()
+        runs[f"skinning graph @{args.baseline}"] = lambda: base.run(None, base_feeds)
 
     K = asset.free.joint_indices.shape[1]
     dense_g, topk_g = _blend_graphs(K)
-    S = rng.normal(size=(args.frames, 55, 12)).astype(np.float32)
-    S_rows = np.ascontiguousarray(S.transpose(2, 0, 1).reshape(12 * args.frames, 55))
-    dense = (_session(dense_g, args.threads), {"weights": feeds["free_weights"], "transforms": S_rows})
+    S = rng.normal(size=(F, 55, 12)).astype(np.float32)
+    S_rows = np.ascontiguousarray(S.transpose(2, 0, 1).reshape(12 * F, 55))
+    dense, dense_in = _session(dense_g, args.threads), {"weights": W, "transforms": S_rows}
     idx = asset.free.joint_indices.astype(np.int64)
-    topk = (_session(topk_g, args.threads), {"indices": idx, "weights": asset.free.joint_weights, "transforms": S})
-    ref = np.take_along_axis(feeds["free_weights"], idx, 1)
-    assert np.allclose(ref, asset.free.joint_weights)  # the same weights both ways
+    topk, topk_in = _session(topk_g, args.threads), {"indices": idx, "weights": asset.free.joint_weights, "transforms": S}
+    assert np.allclose(np.take_along_axis(W, idx, 1), asset.free.joint_weights)  # the same weights both ways
+    runs.update({"blend: dense matmul": lambda: dense.run(None, dense_in),
+                 "blend: top-K gathers": lambda: topk.run(None, topk_in)})
 
-    print(f"{asset.num_free} free + {asset.num_bound} bound Gaussians, {asset.body.points.shape[0]} body vertices, "
-          f"{args.frames} frame(s) per call, {args.threads} threads, K = {K}")
-    rows = {"skinning graph": []}
-    if base is not None:
-        rows[f"skinning graph @{args.baseline}"] = []
-    rows.update({"blend: dense matmul": [], "blend: top-K gathers": []})
-    runs = {"skinning graph": (skin, feeds), f"skinning graph @{args.baseline}": (base, feeds),
-            "blend: dense matmul": dense, "blend: top-K gathers": topk}
+    used = np.mean([len(b.joints) for b in blocks])
+    print(f"{N} free + {asset.num_bound} bound Gaussians, {asset.body.points.shape[0]} body vertices, "
+          f"{F} frame(s) per call, {args.threads} threads, K = {K}; {len(blocks)} free blocks of "
+          f"~{_FREE_BLOCK} using {used:.1f} joints on average")
+    rows = {name: [] for name in runs}
     for _ in range(3):  # interleaved rounds: drift hits all rows alike
-        for name in rows:
-            rows[name].append(np.array(_ms(*runs[name], args.repeats)) / args.frames)
+        for name, fn in runs.items():
+            rows[name].append(np.array(_ms(fn, args.repeats)) / F)
     for name, ms in rows.items():
         wall, cpu = np.min(ms, 0)
         cpu = f", CPU {cpu:6.2f}" if args.threads == 1 else ""
-        print(f"  {name:28s} {wall:8.2f} ms/frame{cpu} (best of 3; wall {', '.join(f'{m[0]:.1f}' for m in ms)})")
+        print(f"  {name:36s} {wall:8.2f} ms/frame{cpu} (best of 3; wall {', '.join(f'{m[0]:.1f}' for m in ms)})")
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ import torch
 def synthetic_model(n_free: int, body, seed: int = 0):
     """An H3GA with n_free Gaussians scattered around the canonical body, a paper-size random field
     and NRDeform (random heads, so the offsets are not zero), hands bound."""
+    from dwg.runtime.avatar import skinning_order
     from dwg.train.avatar.h3ga import H3GA
     from dwg.train.avatar.nrdeform import NRDeform, NRDeformConfig
     from dwg.train.canonical import canonical_placement
@@ -51,7 +52,9 @@ def synthetic_model(n_free: int, body, seed: int = 0):
     nrd = NRDeform(NRDeformConfig(), centre=tuple(-transl))
     with torch.no_grad():
         nrd.heads.weight.normal_(0, 0.1, generator=g)
-    return H3GA(body, field, pts.numpy(), W8.numpy(), nrd, pose, transl, ("left_hand", "right_hand")).eval()
+    order = skinning_order(W8.numpy())  # as Stage II stores them
+    return H3GA(body, field, pts.numpy()[order], W8.numpy()[order], nrd, pose, transl,
+                ("left_hand", "right_hand")).eval()
 
 
 def bench_asset_and_play(sizes, frames, size, play_frames):
@@ -94,7 +97,7 @@ def bench_asset_and_play(sizes, frames, size, play_frames):
                          "global_orient": np.zeros((frames, 3), np.float32)}
                 # Reference: the same avatar with the identity deformer (a template avatar's frame).
                 ident = Avatar(dataclasses.replace(asset, graphs={
-                    "skinning": asset.graphs["skinning"],
+                    "skinning": asset.graphs["skinning"], "free_skinning": asset.graphs["free_skinning"],
                     "nrdeform": GraphRecord(export_identity_deform(), GRAPH_INTERFACES["nrdeform"])}), path)
                 frame, nrd = _frame_seconds(av, poses, size)
                 ident_frame, _ = _frame_seconds(ident, poses, size)

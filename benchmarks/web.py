@@ -19,6 +19,7 @@ Also writes benchmarks/figures/web_page.png (a screenshot of the page playing th
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import tempfile
@@ -36,14 +37,12 @@ def influences(avatar, motion):
     from dwg.runtime.avatar import Avatar
     p = motion.params(0, motion.num_frames, avatar.num_expression)
     full = avatar.pose(p)
-    W = avatar.feeds["free_weights"]
-    idx = np.argsort(-W, 1)[:, :4]
-    kept = np.take_along_axis(W, idx, 1)
-    W4 = np.zeros_like(W)
-    np.put_along_axis(W4, idx, kept / kept.sum(1, keepdims=True), 1)
-    cut = Avatar(avatar.asset, avatar.path)
-    cut.feeds = dict(avatar.feeds, free_weights=W4)
-    four = cut.pose(p)
+    free = avatar.asset.free
+    idx = np.argsort(-free.joint_weights, 1)[:, :4]
+    kept = np.take_along_axis(free.joint_weights, idx, 1)
+    four_free = dataclasses.replace(free, joint_indices=np.take_along_axis(free.joint_indices, idx, 1),
+                                    joint_weights=kept / kept.sum(1, keepdims=True))
+    four = Avatar(dataclasses.replace(avatar.asset, free=four_free), avatar.path).pose(p)
     N = avatar.asset.num_free
     d = np.linalg.norm(full.means[:, :N] - four.means[:, :N], axis=-1) * 1000
     cam = avatar.front_camera(512)

@@ -2,13 +2,17 @@
 
 The modules themselves live in ``dwg.train.avatar.posing``, where Stage II trains through them.
 
-Two graphs, both pure functions of their inputs (every per-Gaussian array is a graph *input*: its
+Three graphs, all pure functions of their inputs (every per-Gaussian array is a graph *input*: its
 one home is the USD stage, see ``dwg.usd.schema``):
 
 ``skinning`` (inputs ``dwg.runtime.graphs.SKINNING_INPUTS``, outputs ``SKINNING_OUTPUTS``)
-    F frames of SMPL-X parameters and shape coefficients -> posed free Gaussians, posed mesh-bound
-    Gaussians, 144 joints, posed template body vertices. What it computes, and in which precision,
-    is documented with the module it freezes, ``dwg.train.avatar.posing.Skinning``.
+    F frames of SMPL-X parameters and shape coefficients -> posed mesh-bound Gaussians, 144 joints,
+    posed template body vertices, the joints' skinning transforms. What it computes, and in which
+    precision, is documented with the module it freezes, ``dwg.train.avatar.posing.Skinning``.
+
+``free_skinning`` (inputs ``FREE_SKINNING_INPUTS``, outputs ``FREE_SKINNING_OUTPUTS``)
+    Those transforms (of any subset of joints) and a block of deformed free Gaussians with their
+    weights on that subset -> the block's posed free Gaussians (``posing.FreeSkinning``).
 
 ``nrdeform`` (inputs ``NRDEFORM_INPUTS``, outputs ``NRDEFORM_OUTPUTS``)
     Per-Gaussian static features ``deform_features`` (N, D; a template avatar's runtime feeds its
@@ -16,7 +20,7 @@ one home is the USD stage, see ``dwg.usd.schema``):
     then normalised). Until Stage II trains one it is the identity (all offsets zero); a trained one
     is ``dwg.export.trained_graphs.export_nrdeform``, with its ``field`` graph.
 
-Both are stored with their interface version (``dwg.runtime.graphs.GRAPH_INTERFACES``):
+Each is stored with its interface version (``dwg.runtime.graphs.GRAPH_INTERFACES``):
 ``default_graphs`` gives the records of a template avatar.
 """
 from __future__ import annotations
@@ -30,10 +34,11 @@ import numpy as np
 import torch
 
 from dwg.runtime.graphs import (
-    GRAPH_INTERFACES, NRDEFORM_INPUTS, NRDEFORM_OUTPUTS, PARAM_SIZES, SKINNING_INPUTS, SKINNING_OUTPUTS,
+    FREE_SKINNING_INPUTS, FREE_SKINNING_OUTPUTS, GRAPH_INTERFACES, NRDEFORM_INPUTS, NRDEFORM_OUTPUTS, PARAM_SIZES,
+    SKINNING_INPUTS, SKINNING_OUTPUTS,
 )
 from dwg.runtime.smplx_tables import SMPLX_PARENTS
-from dwg.train.avatar.posing import IdentityDeform, Skinning
+from dwg.train.avatar.posing import FreeSkinning, IdentityDeform, Skinning
 from dwg.usd import GraphRecord
 
 OPSET = 18
@@ -41,8 +46,7 @@ OPSET = 18
 
 def skinning_inputs(asset, params: dict | None = None, frames: int = 2, betas=None) -> dict:
     """Torch tensors for every skinning input: the asset's static feeds (as the runtime builds them),
-    its canonical free Gaussians repeated per frame (identity deformation), ``params`` (zeros if None)
-    and ``betas`` ((F, B) or (B,), zeros if None)."""
+    ``params`` (zeros if None) and ``betas`` ((F, B) or (B,), zeros if None)."""
     from dwg.runtime.avatar import static_feeds
     feeds = static_feeds(asset)
     E, S = feeds["part_exprdirs"].shape[0], feeds["part_shapedirs"].shape[0]
@@ -60,10 +64,26 @@ def skinning_inputs(asset, params: dict | None = None, frames: int = 2, betas=No
             v = np.concatenate([v, np.zeros((frames, E), np.float32)], 1)[:, :E]
         x[n] = torch.as_tensor(np.ascontiguousarray(v))
     x["betas"] = torch.as_tensor(b)
-    x["free_positions"] = torch.as_tensor(asset.free.positions.astype(np.float32))[None].repeat(frames, 1, 1)
-    x["free_rotations"] = torch.as_tensor(asset.free.orientations.astype(np.float32))[None].repeat(frames, 1, 1)
     x.update({k: torch.as_tensor(v) for k, v in feeds.items()})
     return {n: x[n] for n in SKINNING_INPUTS}
+
+
+def pose_torch(asset, params: dict | None = None, frames: int = 2, betas=None) -> tuple:
+    """The torch modules' pose of ``asset`` (identity deformation): ``Skinning`` on
+    :func:`skinning_inputs`, then ``FreeSkinning`` on all free Gaussians with their dense weights ->
+    posed free positions, rotations, bound positions, rotations, joints, body vertices, the reference
+    the runtime's graphs are held to."""
+    from dwg.runtime.avatar import dense_weights, free_shapedirs
+    x = skinning_inputs(asset, params, frames, betas)
+    bp, bq, joints, body, transforms = Skinning()(*x.values())
+    F = transforms.shape[0]
+    free = asset.free
+    fp, fq = FreeSkinning()(transforms, x["transl"], x["betas"],
+                            torch.as_tensor(free.positions.astype(np.float32))[None].repeat(F, 1, 1),
+                            torch.as_tensor(free.orientations.astype(np.float32))[None].repeat(F, 1, 1),
+                            torch.as_tensor(dense_weights(free.joint_indices, free.joint_weights, transforms.shape[1])),
+                            torch.as_tensor(free_shapedirs(asset, x["betas"].shape[1])))
+    return fp, fq, bp, bq, joints, body
 
 
 def _export(module, args, input_names, output_names, dynamic_shapes) -> bytes:
@@ -85,7 +105,9 @@ def _export(module, args, input_names, output_names, dynamic_shapes) -> bytes:
     return buf.getvalue()
 
 
-def _example_inputs(frames=2, n=7, m=5, v=11, e=6, sh=4, p=13, vb=9, J=55):
+def _example_inputs(frames=2, m=5, v=11, e=6, sh=4, p=13, vb=9, J=55, names=SKINNING_INPUTS, n=7):
+    """Small random tensors for the inputs ``names``: the skinning graph's, and the free Gaussians'
+    (``free_positions`` ... ``free_shapedirs``, n of them) that graphs before interface 3 also took."""
     g = torch.Generator().manual_seed(0)
     C = 9 * (J - 1)
     shapes = dict(PARAM_SIZES, expression=e, transl=3, betas=sh)
@@ -93,7 +115,8 @@ def _example_inputs(frames=2, n=7, m=5, v=11, e=6, sh=4, p=13, vb=9, J=55):
     q = torch.randn(frames, n, 4, generator=g)
     w = torch.rand(n, J, generator=g)
     x.update(free_positions=torch.randn(frames, n, 3, generator=g), free_rotations=q / q.norm(dim=-1, keepdim=True),
-             free_weights=w / w.sum(1, keepdim=True), free_shapedirs=torch.randn(sh, n, 3, generator=g), rest_joints=torch.randn(J, 3, generator=g),
+             free_weights=w / w.sum(1, keepdim=True), free_shapedirs=torch.randn(sh, n, 3, generator=g))
+    x.update(rest_joints=torch.randn(J, 3, generator=g),
              joint_shapedirs=torch.randn(J, 3, sh, generator=g), bind_inverse=torch.eye(4).repeat(J, 1, 1),
              keypoints=torch.randn(p, 3, generator=g), keypoint_weights=torch.full((p, J), 1.0 / J),
              bound_triangles=torch.randint(0, v, (8, 3), generator=g),
@@ -105,7 +128,7 @@ def _example_inputs(frames=2, n=7, m=5, v=11, e=6, sh=4, p=13, vb=9, J=55):
                   f"{prefix}_shapedirs": torch.randn(sh, nv, 3, generator=g),
                   f"{prefix}_posedirs": torch.randn(C, 3 * nc, generator=g),
                   f"{prefix}_posedir_index": torch.randint(0, nc, (nv,), generator=g)})
-    return [x[k] for k in SKINNING_INPUTS]
+    return [x[k] for k in names]
 
 
 @functools.lru_cache(maxsize=None)
@@ -118,15 +141,20 @@ def export_skinning(parents: tuple = tuple(int(p) for p in SMPLX_PARENTS)) -> by
 
 def skinning_graph(module: torch.nn.Module, num_joints: int = len(SMPLX_PARENTS)) -> bytes:
     """ONNX bytes of any module with the skinning interface (``export_skinning``'s module, or another
-    revision's for a benchmark to compare), exported as ``export_skinning`` does."""
+    revision's for a benchmark to compare, whose inputs are read from its forward), exported as
+    ``export_skinning`` does. Another interface's outputs are named output_0, output_1, ..."""
+    import inspect
+
     from torch.export import Dim
-    args = _example_inputs(J=num_joints)
+    names = tuple(inspect.signature(module.forward).parameters)
+    args = _example_inputs(J=num_joints, names=names)
     f, n, m, e, sh, p = (Dim("frames", min=1), Dim("free", min=2), Dim("bound", min=2), Dim("expressions", min=1),
                          Dim("shapes", min=1), Dim("keypoints", min=1))
     frame_only = {0: f}
     dyn = {name: frame_only for name in SKINNING_INPUTS[:8]}
-    dyn.update(expression={0: f, 1: e}, transl=frame_only, betas={0: f, 1: sh}, free_positions={0: f, 1: n},
-               free_rotations={0: f, 1: n}, free_weights={0: n}, free_shapedirs={0: sh, 1: n}, rest_joints=None, joint_shapedirs={2: sh}, bind_inverse=None,
+    dyn.update(expression={0: f, 1: e}, transl=frame_only, betas={0: f, 1: sh}, rest_joints=None,
+               joint_shapedirs={2: sh}, bind_inverse=None, free_positions={0: f, 1: n}, free_rotations={0: f, 1: n},
+               free_weights={0: n}, free_shapedirs={0: sh, 1: n},
                keypoints={0: p}, keypoint_weights={0: p}, bound_triangles={0: Dim("triangles", min=2)},
                bound_triangle_index={0: m}, bound_barycentrics={0: m}, bound_local_rotations={0: m})
     for prefix in ("part", "body"):
@@ -134,8 +162,27 @@ def skinning_graph(module: torch.nn.Module, num_joints: int = len(SMPLX_PARENTS)
         dyn.update({f"{prefix}_points": {0: v}, f"{prefix}_weights": {0: v}, f"{prefix}_exprdirs": {0: e, 1: v},
                     f"{prefix}_shapedirs": {0: sh, 1: v}, f"{prefix}_posedirs": {1: 3 * c},
                     f"{prefix}_posedir_index": {0: v}})
-    dyn = tuple(dyn[name] for name in SKINNING_INPUTS)
-    return _export(module, args, SKINNING_INPUTS, SKINNING_OUTPUTS, dyn)
+    if names == SKINNING_INPUTS:
+        outputs = SKINNING_OUTPUTS
+    else:
+        with torch.no_grad():
+            outputs = tuple(f"output_{i}" for i in range(len(module(*args))))
+    return _export(module, args, names, outputs, tuple(dyn[name] for name in names))
+
+
+@functools.lru_cache(maxsize=None)
+def export_free_skinning() -> bytes:
+    """ONNX bytes of :class:`FreeSkinning`, dynamic in frames, Gaussians, joints and shape coefficients."""
+    from torch.export import Dim
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(2, 7, 4, generator=g)
+    w = torch.rand(7, 5, generator=g)
+    args = (torch.randn(2, 5, 12, generator=g), torch.randn(2, 3, generator=g), torch.randn(2, 4, generator=g),
+            torch.randn(2, 7, 3, generator=g), q / q.norm(dim=-1, keepdim=True), w / w.sum(1, keepdim=True),
+            torch.randn(4, 7, 3, generator=g))
+    f, n, j, sh = Dim("frames", min=1), Dim("free", min=2), Dim("joints", min=2), Dim("shapes", min=1)
+    dyn = ({0: f, 1: j}, {0: f}, {0: f, 1: sh}, {0: f, 1: n}, {0: f, 1: n}, {0: n, 1: j}, {0: sh, 1: n})
+    return _export(FreeSkinning(), args, FREE_SKINNING_INPUTS, FREE_SKINNING_OUTPUTS, dyn)
 
 
 @functools.lru_cache(maxsize=None)
@@ -149,4 +196,5 @@ def export_identity_deform() -> bytes:
 def default_graphs() -> dict:
     """The graph records of an avatar Stage II has not trained: skinning and the identity NRDeform."""
     return {"skinning": GraphRecord(export_skinning(), GRAPH_INTERFACES["skinning"]),
+            "free_skinning": GraphRecord(export_free_skinning(), GRAPH_INTERFACES["free_skinning"]),
             "nrdeform": GraphRecord(export_identity_deform(), GRAPH_INTERFACES["nrdeform"])}

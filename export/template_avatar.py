@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dwg.runtime.avatar import sparse_correctives
+from dwg.runtime.avatar import skinning_order, sparse_correctives
 from dwg.runtime.rotations import quat_from_rotmat, triangle_frames
 from dwg.runtime.smplx_tables import SMPLX_JOINT_NAMES, SMPLX_PARENTS
 from dwg.runtime.splat import SH_C0
@@ -137,6 +137,8 @@ def template_avatar(model, num_free: int = 20000, seed: int = 0, prompt: str = "
         part_faces[parts.face_ids[name]] = True
     free_faces = faces[~part_faces]
     tid, bary = sample_surface(verts, free_faces, num_free, rng)
+    order = skinning_order(np.einsum("nk,nkj->nj", bary, W[free_faces[tid]]))  # the player's blocks
+    tid, bary = tid[order], bary[order]
     corners = verts[free_faces[tid]]  # (N, 3, 3)
     pos = np.einsum("nk,nkc->nc", bary, corners)
     w = np.einsum("nk,nkj->nj", bary, W[free_faces[tid]])

@@ -136,12 +136,12 @@ def trained_avatar(model, prompt: str = "", half_field: bool = False, graphs: di
         betas=np.zeros(0, np.float32), shape_names=tuple(f"shape{s:03d}" for s in range(shapedirs.shape[2])))
     assert M == len(asset.bound)
     if not graphs:
-        from dwg.export.skinning import export_skinning
+        from dwg.export.skinning import export_free_skinning, export_skinning
         from dwg.export.trained_graphs import export_field, export_nrdeform
         from dwg.runtime.graphs import GRAPH_INTERFACES
         from dwg.usd import GraphRecord
 
-        onnx = {"skinning": export_skinning(), "nrdeform": export_nrdeform(model.nrdeform),
+        onnx = {"skinning": export_skinning(), "free_skinning": export_free_skinning(), "nrdeform": export_nrdeform(model.nrdeform),
                 "field": export_field(model, half=half_field)}
         asset.graphs = {name: GraphRecord(b, GRAPH_INTERFACES[name]) for name, b in onnx.items()}
     return asset

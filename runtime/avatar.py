@@ -27,7 +27,8 @@ from dwg.runtime.splat import splat, to_rgb8
 from dwg.usd import AssetError, AvatarAsset, PartMesh, read_avatar
 
 
-def _dense(idx: np.ndarray, w: np.ndarray, J: int) -> np.ndarray:
+def dense_weights(idx: np.ndarray, w: np.ndarray, J: int) -> np.ndarray:
+    """Sparse skin weights (V, K) joint indices and weights -> dense (V, J) float32."""
     out = np.zeros((idx.shape[0], J), np.float32)
     np.add.at(out, (np.repeat(np.arange(idx.shape[0]), idx.shape[1]), idx.ravel()), w.ravel())
     return out
@@ -57,63 +58,53 @@ def corrective_feeds(meshes, C: int, dtype=np.float32) -> tuple[np.ndarray, np.n
     return np.concatenate(blocks, 1).reshape(C, -1), np.concatenate(index)
 
 
+def _widened(a: np.ndarray, k: int) -> np.ndarray:
+    """Blend shapes (E, V, 3) zero-padded to the graph's width k."""
+    return a if a.shape[0] == k else np.concatenate([a, np.zeros((k - a.shape[0],) + a.shape[1:], np.float32)])
+
+
 def _mesh_feeds(parts, S: int, E: int, J: int) -> dict:
     """points, dense weights, expression / shape offsets and pose correctives of ``parts`` concatenated."""
-    width = lambda a, k: a if a.shape[0] == k else np.concatenate(  # noqa: E731  (pad to the graph's width)
-        [a, np.zeros((k - a.shape[0],) + a.shape[1:], np.float32)])
     posedirs, index = corrective_feeds([(len(p.points), p.corrective_vertices, p.correctives) for p in parts],
                                        9 * (J - 1))
     return {
         "points": np.concatenate([p.points for p in parts]).astype(np.float32),
-        "weights": np.concatenate([_dense(p.joint_indices, p.joint_weights, J) for p in parts]),
-        "exprdirs": np.ascontiguousarray(width(np.concatenate([p.expression_offsets for p in parts], 1), E), np.float32),
-        "shapedirs": np.ascontiguousarray(width(np.concatenate([p.shape_offsets for p in parts], 1), S), np.float32),
+        "weights": np.concatenate([dense_weights(p.joint_indices, p.joint_weights, J) for p in parts]),
+        "exprdirs": np.ascontiguousarray(_widened(np.concatenate([p.expression_offsets for p in parts], 1), E), np.float32),
+        "shapedirs": np.ascontiguousarray(_widened(np.concatenate([p.shape_offsets for p in parts], 1), S), np.float32),
         "posedirs": posedirs, "posedir_index": index,
     }
+
+
+def _widths(asset: AvatarAsset) -> tuple[int, int, int]:
+    """(J, E, S): joints, and the graphs' expression and shape widths (at least one: a zero blend
+    shape changes nothing)."""
+    return len(asset.skeleton.joint_names), max(1, len(asset.expression_names)), max(1, len(asset.shape_names))
 
 
 def static_feeds(asset: AvatarAsset) -> dict:
     """The skinning graph's per-avatar inputs, derived from the asset's arrays (float32 / int64).
 
-    Expression and shape widths are at least one (a zero blend shape changes nothing). An asset
-    without a Body part gets a stand-in triangle at the origin that nothing is bound to."""
-    J = len(asset.skeleton.joint_names)
-    E, S = max(1, len(asset.expression_names)), max(1, len(asset.shape_names))
+    An asset without a Body part gets a stand-in triangle at the origin that nothing is bound to."""
+    J, E, S = _widths(asset)
     pts, tris = asset.part_triangles()
     body = asset.body
     parts = _mesh_feeds([p for p in asset.parts if p is not body], S, E, J)
-    N = asset.num_free
     if body is None:
         body = PartMesh("Body", np.zeros((3, 3), np.float32), np.array([[0, 1, 2]], np.int32),
                         np.zeros((3, 1), np.int32), np.ones((3, 1), np.float32), np.zeros((0, 3, 3), np.float32))
     bodyf = _mesh_feeds([body], S, E, J)
-    if asset.body is None:
-        free_shapedirs = np.zeros((S, N, 3), np.float32)
-    else:  # the body's shapedirs at each free Gaussian's binding point, corner by corner into one array
-        # (a fresh (S, N, 3, 3) block of corners cost a 300k avatar's load ~0.2 s, mostly page faults)
-        corners = body.faces[asset.free.body_triangles]  # (N, 3)
-        bary = asset.free.body_barycentrics.astype(np.float32)
-        free_shapedirs, term = np.empty((S, N, 3), np.float32), np.empty((S, N, 3), np.float32)
-        for k in range(3):
-            np.take(bodyf["shapedirs"], corners[:, k], axis=1, out=term if k else free_shapedirs)
-            if k:
-                term *= bary[:, k, None]
-                free_shapedirs += term
-            else:
-                free_shapedirs *= bary[:, 0, None]
     used, tri_index = np.unique(asset.bound.triangles, return_inverse=True)
     canon = triangle_frames(pts[tris[asset.bound.triangles]].astype(np.float64))
     local = np.swapaxes(canon, -1, -2) @ quat_to_rotmat(asset.bound.orientations.astype(np.float64))
     jsd = asset.skeleton.joint_shapedirs
     return {
-        "free_weights": _dense(asset.free.joint_indices, asset.free.joint_weights, J),
-        "free_shapedirs": free_shapedirs,
         "rest_joints": asset.skeleton.rest_joints.astype(np.float32),
         "joint_shapedirs": np.ascontiguousarray(np.concatenate(
             [jsd, np.zeros((J, 3, S - jsd.shape[2]), np.float32)], 2), np.float32),
         "bind_inverse": np.linalg.inv(asset.skeleton.bind_transforms).astype(np.float32),
         "keypoints": asset.skeleton.keypoints.astype(np.float32),
-        "keypoint_weights": _dense(asset.skeleton.keypoint_joint_indices, asset.skeleton.keypoint_joint_weights, J),
+        "keypoint_weights": dense_weights(asset.skeleton.keypoint_joint_indices, asset.skeleton.keypoint_joint_weights, J),
         **{f"part_{k}": v for k, v in parts.items()},
         "bound_triangles": tris[used].astype(np.int64),
         "bound_triangle_index": tri_index.reshape(-1).astype(np.int64),
@@ -121,6 +112,73 @@ def static_feeds(asset: AvatarAsset) -> dict:
         "bound_local_rotations": quat_from_rotmat(local).astype(np.float32),
         **{f"body_{k}": v for k, v in bodyf.items()},
     }
+
+
+def free_shapedirs(asset: AvatarAsset, S: int | None = None) -> np.ndarray:
+    """(S, N, 3) float32: the body's shape directions at each free Gaussian's binding point (the
+    barycentric blend of its triangle's corners; zeros without a body mesh), S the graph's width."""
+    S = _widths(asset)[2] if S is None else S
+    N, body = asset.num_free, asset.body
+    if body is None:
+        return np.zeros((S, N, 3), np.float32)
+    dirs = np.ascontiguousarray(_widened(body.shape_offsets, S), np.float32)
+    # Corner by corner into one array (a fresh (S, N, 3, 3) block of corners cost a 300k avatar's
+    # load ~0.2 s, mostly page faults).
+    corners = body.faces[asset.free.body_triangles]  # (N, 3)
+    bary = asset.free.body_barycentrics.astype(np.float32)
+    out, term = np.empty((S, N, 3), np.float32), np.empty((S, N, 3), np.float32)
+    for k in range(3):
+        np.take(dirs, corners[:, k], axis=1, out=term if k else out)
+        if k:
+            term *= bary[:, k, None]
+            out += term
+        else:
+            out *= bary[:, 0, None]
+    return out
+
+
+def skinning_order(weights: np.ndarray) -> np.ndarray:
+    """(N,) the order to store free Gaussians in, given their skin weights (N, J): by strongest joint,
+    then second strongest (stable), so that a block of consecutive Gaussians (``free_blocks``) uses a
+    few joints. Exporters and Stage II store them so; the player takes any order.
+
+    100k free Gaussians of the free body's template in blocks of 8192: ~27 joints a block as sampled
+    over the surface, ~5 in this order."""
+    strongest = np.argsort(-np.asarray(weights), axis=1, kind="stable")[:, :2]
+    return np.lexsort((strongest[:, 1], strongest[:, 0]))
+
+
+@dataclass
+class FreeBlock:
+    """Free Gaussians lo..hi as the free_skinning graph takes them: the joints their weights use
+    (at least two), their weights on those joints (n, J') and their shape directions (S, n, 3)."""
+
+    lo: int
+    hi: int
+    joints: np.ndarray
+    weights: np.ndarray
+    shapedirs: np.ndarray
+
+
+def free_blocks(asset: AvatarAsset, size: int) -> list[FreeBlock]:
+    """The asset's free Gaussians cut into blocks of ``size`` (the last up to twice that), each with
+    only the joints its weights use: a block reads those few weight columns instead of 55."""
+    idx, w, dirs = asset.free.joint_indices, asset.free.joint_weights, free_shapedirs(asset)
+    J, N = len(asset.skeleton.joint_names), asset.num_free
+    cuts = list(range(0, N, size))[:max(1, N // size)] + [N]
+    out = []
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        bi, bw = idx[lo:hi], w[lo:hi]
+        used = np.zeros(J, bool)
+        used[bi[bw != 0]] = True
+        used[np.flatnonzero(~used)[:max(0, 2 - used.sum())]] = True  # the graph takes two joints or more
+        joints = np.flatnonzero(used)
+        column = np.where(bw != 0, (np.cumsum(used) - 1)[bi], 0)  # each influence's column (zeros: any)
+        rows = np.repeat(np.arange(hi - lo), bi.shape[1])
+        weights = np.bincount(rows * len(joints) + column.ravel(), bw.ravel().astype(np.float64),
+                              (hi - lo) * len(joints)).astype(np.float32).reshape(hi - lo, len(joints))
+        out.append(FreeBlock(lo, hi, joints.astype(np.int64), weights, np.ascontiguousarray(dirs[:, lo:hi])))
+    return out
 
 
 def hand_mean(asset: AvatarAsset):
@@ -183,6 +241,11 @@ _FIELD_PART = 4096
 # Gaussian-frames per call of a trained NRDeform graph, and the fewest Gaussians a call takes (Avatar._deform).
 _DEFORM_ROWS = 4096
 _DEFORM_MIN_BLOCK = 256
+# Free Gaussians per call of the free_skinning graph (free_blocks): their ~40 intermediate rows stay
+# in cache. 100k free Gaussians, one thread, against all in one call with dense weights: 11.8 -> 7.3
+# ms a frame at one frame a call, -> 5.6 at four. Fixed, so that a frame's numbers do not depend on
+# how many frames a call poses.
+_FREE_BLOCK = 8192
 
 
 def _cores() -> int:
@@ -229,15 +292,16 @@ class Avatar:
         self.frame_workers = max(1, int(threads) if threads else _cores())
         self._pool = None  # frame_workers - 1 threads for the calls run at once, opened on first use
         self._group_sessions = {}  # name -> one-thread session, opened on first use (_one_thread_sessions)
-        # The skinning graph's static inputs are built on a worker while the sessions open (300k
+        # The skinning graphs' static inputs are built on a worker while the sessions open (300k
         # Gaussians: ~0.3 s each, mostly page faults and onnxruntime's graph setup, which overlap).
-        feeds = self._workers().submit(static_feeds, asset) if self.frame_workers > 1 else None
+        load = lambda: (static_feeds(asset), free_blocks(asset, _FREE_BLOCK))  # noqa: E731
+        feeds = self._workers().submit(load) if self.frame_workers > 1 else None
         try:
             self._open_sessions(ort, opts)
             self._canon_free = (asset.free.positions.astype(np.float32), asset.free.orientations.astype(np.float32),
                                 asset.free.scales.astype(np.float32))
             self.deform_features = self._deform_features()  # its second part waits for the feeds' worker
-            self.feeds = static_feeds(asset) if feeds is None else feeds.result()
+            self.feeds, self._free_blocks = load() if feeds is None else feeds.result()
         except np.linalg.LinAlgError:
             raise AssetError(f"{path}: Skeleton.bindTransforms: a bind matrix is singular; "
                              "re-export the avatar") from None
@@ -251,6 +315,10 @@ class Avatar:
         self.opacities = np.concatenate([asset.free.opacities, asset.bound.opacities]).astype(np.float32)
         self.colors = np.concatenate([asset.free.sh, asset.bound.sh]).astype(np.float32)
         self._bound_scales = asset.bound.scales.astype(np.float32)
+        # A template's NRDeform returns zero offsets (checked once here), so posing skips it.
+        self._identity_deform = not self.trained and self._returns_zeros()
+        # The graphs a frame runs: skinning first, then per block of free Gaussians the rest.
+        self._per_frame_graphs = ("skinning", "free_skinning") + (() if self._identity_deform else ("nrdeform",))
         # Canonical box of the free Gaussians (lo, hi) (3,) each: the cameras frame it every frame.
         self.bounds = (asset.free.positions.min(0), asset.free.positions.max(0))
         self.timings = {"deformation": 0.0, "skinning": 0.0, "splat": 0.0}
@@ -356,7 +424,7 @@ class Avatar:
         # numbers of a larger batch to float32 rounding; up to 8e-6 in a quaternion).
         groups = np.array_split(np.arange(F), max(1, min(F // 2, self.frame_workers)))
         pool, sessions = ((None, self.sessions) if len(groups) == 1
-                          else (self._workers(), self._one_thread_sessions("nrdeform", "skinning")))
+                          else (self._workers(), self._one_thread_sessions(*self._per_frame_graphs)))
 
         def group(frames):
             s = slice(int(frames[0]), int(frames[-1]) + 1)
@@ -399,46 +467,79 @@ class Avatar:
             self._pool = ThreadPoolExecutor(max_workers=self.frame_workers - 1, thread_name_prefix="dwg-pose")
         return self._pool
 
-    def _pose_frames(self, x: dict, sessions: dict, means, quats, scales, spread: bool = False):
-        """Frames of ``x`` (the graphs' inputs, checked) through ``sessions``' deformation and
-        skinning graphs into means, quats, scales (F, N + M, ...); returns (joints, body vertices,
-        deformation seconds, skinning seconds). ``spread``: a trained NRDeform's blocks are shared
-        out between the workers (the frames are one group)."""
-        F = x["body_pose"].shape[0]
-        t0 = time.perf_counter()
-        N, M = self.asset.num_free, self.asset.num_bound
-        free_pos = np.empty((F, N, 3), np.float32)
-        free_quat = np.empty((F, N, 4), np.float32)
-        out = (x["body_pose"], free_pos, free_quat, scales)
-        if spread and self.trained and self.frame_workers > 1:
-            pool, one = self._workers(), self._one_thread_sessions("nrdeform")
-            cuts = np.linspace(0, N, self.frame_workers + 1).astype(int)
-            at_once(pool, [functools.partial(self._deform, lo, hi, one, *out) for lo, hi in zip(cuts[:-1], cuts[1:])])
-        else:
-            self._deform(0, N, sessions, *out)
-        scales[:, N:] = self._bound_scales
-        t1 = time.perf_counter()
-        feeds = dict(self.feeds, **x, free_positions=free_pos, free_rotations=free_quat)
-        fp, fq, bp, bq, joints, body = self._run(
-            "skinning", feeds, ((F, N, 3), (F, N, 4), (F, M, 3), (F, M, 4), (F, None, 3), (F, None, 3)), sessions)
-        means[:, :N], means[:, N:] = fp, bp
-        quats[:, :N], quats[:, N:] = fq, bq
-        return joints, body, t1 - t0, time.perf_counter() - t1
+    def _returns_zeros(self) -> bool:
+        """Whether the nrdeform graph gives zero offsets for every free Gaussian in the rest pose and
+        in a random one (a template's identity graph does)."""
+        pose = np.random.default_rng(0).normal(0.0, 0.5, (2, 63)).astype(np.float32)
+        pose[0] = 0
+        N = self.asset.num_free
+        outs = self._run("nrdeform", {"deform_features": self.deform_features, "body_pose": pose},
+                         ((2, N, 3), (2, N, 3), (2, N, 4)))
+        return all(not np.any(o) for o in outs)
 
-    def _deform(self, lo: int, hi: int, sessions: dict, body_pose, free_pos, free_quat, scales):
-        """Free Gaussians lo..hi through ``sessions``' nrdeform graph, the offsets added to their
-        canonical positions, rotations (normalised) and scales in free_pos, free_quat, scales.
+    def _pose_frames(self, x: dict, sessions: dict, means, quats, scales, spread: bool = False):
+        """Frames of ``x`` (the graphs' inputs, checked) through ``sessions``' graphs into means, quats,
+        scales (F, N + M, ...); returns (joints, body vertices, deformation seconds, skinning seconds).
+        ``spread``: the free Gaussians' blocks are shared out between the workers (the frames are one
+        group)."""
+        F = x["body_pose"].shape[0]
+        N, M = self.asset.num_free, self.asset.num_bound
+        t0 = time.perf_counter()
+        bp, bq, joints, body, transforms = self._run(
+            "skinning", dict(self.feeds, **x), ((F, M, 3), (F, M, 4), (F, None, 3), (F, None, 3), (F, None, 12)),
+            sessions)
+        means[:, N:], quats[:, N:] = bp, bq
+        scales[:, N:] = self._bound_scales
+        skin_s = time.perf_counter() - t0
+        blocks = self._free_blocks
+        run = functools.partial(self._pose_blocks, x=x, transforms=transforms, means=means, quats=quats, scales=scales)
+        if spread and self.frame_workers > 1 and len(blocks) > 1:
+            one = self._one_thread_sessions(*self._per_frame_graphs[1:])
+            shares = [g for g in np.array_split(np.arange(len(blocks)), self.frame_workers) if len(g)]
+            parts = at_once(self._workers(), [functools.partial(run, [blocks[i] for i in g], sessions=one)
+                                              for g in shares])
+        else:
+            parts = [run(blocks, sessions=sessions)]
+        return joints, body, sum(p[0] for p in parts), skin_s + sum(p[1] for p in parts)
+
+    def _pose_blocks(self, blocks, sessions: dict, x: dict, transforms, means, quats, scales) -> tuple[float, float]:
+        """Free Gaussians of ``blocks``: deformed (into scales), then skinned (into means and quats);
+        returns (deformation seconds, skinning seconds)."""
+        F = transforms.shape[0]
+        deform_s = skin_s = 0.0
+        for b in blocks:
+            t0 = time.perf_counter()
+            pos, quat = self._deform(b.lo, b.hi, sessions, x["body_pose"], scales)
+            t1 = time.perf_counter()
+            n = b.hi - b.lo
+            fp, fq = self._run("free_skinning", {
+                "skinning_transforms": np.take(transforms, b.joints, axis=1), "transl": x["transl"],
+                "betas": x["betas"], "free_positions": pos, "free_rotations": quat, "free_weights": b.weights,
+                "free_shapedirs": b.shapedirs}, ((F, n, 3), (F, n, 4)), sessions)
+            means[:, b.lo:b.hi], quats[:, b.lo:b.hi] = fp, fq
+            deform_s, skin_s = deform_s + t1 - t0, skin_s + time.perf_counter() - t1
+        return deform_s, skin_s
+
+    def _deform(self, lo: int, hi: int, sessions: dict, body_pose, scales) -> tuple[np.ndarray, np.ndarray]:
+        """Free Gaussians lo..hi deformed by ``sessions``' nrdeform graph: returns their positions (F, n, 3)
+        and rotations (F, n, 4) (offsets added to the canonical ones, rotations normalised) and writes
+        their scales into ``scales``. A template's identity graph is not run (``_identity_deform``).
 
         A trained NRDeform runs over blocks of about _DEFORM_ROWS Gaussian-frames, each through all
         its layers while its activations (4096 x 64 floats) stay in cache; over all 100k at once each
         layer streamed 25 MB through memory (one thread, 100k Gaussians, CPU ms per frame: one frame
-        a call 53 -> 34, four 50 -> 34). A template's identity graph has no activations: one call."""
+        a call 53 -> 34, four 50 -> 34)."""
         F = body_pose.shape[0]
+        pos, quat, scale = (a[lo:hi] for a in self._canon_free)
+        if self._identity_deform:
+            scales[:, lo:hi] = scale
+            return np.repeat(pos[None], F, 0), np.repeat(quat[None], F, 0)
+        free_pos = np.empty((F, hi - lo, 3), np.float32)
+        free_quat = np.empty((F, hi - lo, 4), np.float32)
         block = max(_DEFORM_MIN_BLOCK, _DEFORM_ROWS // F) if self.trained else max(hi - lo, 1)
-        pos, quat, scale = self._canon_free
-        for a in range(lo, hi, block):
-            b = min(hi, a + block)
-            dpos, dscale, dquat = self._run("nrdeform", {"deform_features": self.deform_features[a:b],
+        for a in range(0, hi - lo, block):
+            b = min(hi - lo, a + block)
+            dpos, dscale, dquat = self._run("nrdeform", {"deform_features": self.deform_features[lo + a:lo + b],
                                                          "body_pose": body_pose},
                                             ((F, b - a, 3), (F, b - a, 3), (F, b - a, 4)), sessions)
             np.add(pos[a:b], dpos, out=free_pos[:, a:b])
@@ -446,7 +547,8 @@ class Avatar:
             np.add(quat[a:b], dquat, out=q)
             # |q| by einsum, divided in place: np.linalg.norm over the last axis took 4x as long.
             np.divide(q, np.sqrt(np.einsum("fni,fni->fn", q, q))[..., None], out=q)
-            np.maximum(scale[a:b] + dscale, 0.0, out=scales[:, a:b])
+            np.maximum(scale[a:b] + dscale, 0.0, out=scales[:, lo + a:lo + b])
+        return free_pos, free_quat
 
     def _betas(self, betas, F: int) -> np.ndarray:
         """``betas`` as the graph's (F, width) input, zero-padded; ValueError naming the problem."""

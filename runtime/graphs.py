@@ -10,10 +10,16 @@ outputs or their meaning.
 The graphs hold no per-avatar array: the static inputs are derived from the asset's arrays at
 load time (``dwg.runtime.avatar.static_feeds``) and fed on every call.
 
-- ``skinning`` (``SKINNING_INPUTS`` -> ``SKINNING_OUTPUTS``): per-frame SMPL-X parameters (F, n),
-  shape coefficients ``betas`` (F, S) added to the avatar's own shape, the deformed free Gaussians
-  (F, N, 3) / (F, N, 4), then ``STATIC_INPUTS``; it returns the posed free and mesh-bound
-  Gaussians, the 144 SMPL-X output joints (F, 144, 3) and the posed template body vertices (F, Vb, 3).
+- ``skinning`` (``SKINNING_INPUTS`` -> ``SKINNING_OUTPUTS``; interface 3): per-frame SMPL-X parameters
+  (F, n), shape coefficients ``betas`` (F, S) added to the avatar's own shape, then ``STATIC_INPUTS``;
+  it returns the posed mesh-bound Gaussians, the 144 SMPL-X output joints (F, 144, 3), the posed
+  template body vertices (F, Vb, 3) and the joints' skinning transforms (F, 55, 12) (canonical ->
+  posed, row-major 3 x 4, before ``transl``).
+- ``free_skinning`` (``FREE_SKINNING_INPUTS`` -> ``FREE_SKINNING_OUTPUTS``; interface 1): skinning
+  transforms (F, J', 12) of any J' joints, ``transl``, ``betas``, a block of n deformed free Gaussians
+  (F, n, 3) / (F, n, 4), their weights (n, J') on those joints and shape directions (S, n, 3) -> the
+  block's posed positions and rotations. The player calls it per block of Gaussians with the joints
+  the block's weights use (``dwg.runtime.avatar.FreeBlock``).
 - ``nrdeform`` (``NRDEFORM_INPUTS`` -> ``NRDEFORM_OUTPUTS``; interface 2): per-Gaussian static features
   ``deform_features`` (N, D) and ``body_pose`` (F, 63) -> per-frame position, scale and rotation
   offsets of the free Gaussians. A trained NRDeform takes as features its first layer's position share
@@ -35,25 +41,31 @@ PARAM_SIZES = (
     ("left_hand_pose", 45), ("right_hand_pose", 45),
 )
 PARAM_INPUTS = tuple(n for n, _ in PARAM_SIZES) + ("expression", "transl")
-STATIC_INPUTS = ("free_weights", "free_shapedirs", "rest_joints", "joint_shapedirs", "bind_inverse", "keypoints", "keypoint_weights", "part_points", "part_weights",
+STATIC_INPUTS = ("rest_joints", "joint_shapedirs", "bind_inverse", "keypoints", "keypoint_weights", "part_points", "part_weights",
                  "part_exprdirs", "part_shapedirs", "part_posedirs", "part_posedir_index", "bound_triangles",
                  "bound_triangle_index", "bound_barycentrics", "bound_local_rotations", "body_points", "body_weights",
                  "body_exprdirs", "body_shapedirs", "body_posedirs", "body_posedir_index")
-SKINNING_INPUTS = PARAM_INPUTS + ("betas", "free_positions", "free_rotations") + STATIC_INPUTS
-SKINNING_OUTPUTS = ("posed_free_positions", "posed_free_rotations", "posed_bound_positions",
-                    "posed_bound_rotations", "joints", "posed_body_vertices")
+SKINNING_INPUTS = PARAM_INPUTS + ("betas",) + STATIC_INPUTS
+SKINNING_OUTPUTS = ("posed_bound_positions", "posed_bound_rotations", "joints", "posed_body_vertices",
+                    "skinning_transforms")
+FREE_SKINNING_INPUTS = ("skinning_transforms", "transl", "betas", "free_positions", "free_rotations", "free_weights",
+                        "free_shapedirs")
+FREE_SKINNING_OUTPUTS = ("posed_free_positions", "posed_free_rotations")
 NRDEFORM_INPUTS = ("deform_features", "body_pose")
 NRDEFORM_OUTPUTS = ("position_offsets", "scale_offsets", "rotation_offsets")
 FIELD_INPUTS = ("positions",)
 FIELD_OUTPUTS = ("deform_features", "colours", "opacities")
 # Inputs each graph must take, by the name the package stores it under (/Avatar/Graphs/<name>).
-GRAPH_INPUTS = {"skinning": SKINNING_INPUTS, "nrdeform": NRDEFORM_INPUTS, "field": FIELD_INPUTS}
-GRAPH_OUTPUTS = {"skinning": SKINNING_OUTPUTS, "nrdeform": NRDEFORM_OUTPUTS, "field": FIELD_OUTPUTS}
+GRAPH_INPUTS = {"skinning": SKINNING_INPUTS, "free_skinning": FREE_SKINNING_INPUTS, "nrdeform": NRDEFORM_INPUTS,
+                "field": FIELD_INPUTS}
+GRAPH_OUTPUTS = {"skinning": SKINNING_OUTPUTS, "free_skinning": FREE_SKINNING_OUTPUTS, "nrdeform": NRDEFORM_OUTPUTS,
+                 "field": FIELD_OUTPUTS}
 # The registry: graph name -> the interface version this dwg reads (and its exporter writes).
-# nrdeform 2: its static input is "deform_features" (was the canonical "positions").
-GRAPH_INTERFACES = {"skinning": 2, "nrdeform": 2, "field": 1}
+# nrdeform 2: its static input is "deform_features" (was the canonical "positions"). skinning 3: the free
+# Gaussians moved to free_skinning, the skinning transforms became an output.
+GRAPH_INTERFACES = {"skinning": 3, "free_skinning": 1, "nrdeform": 2, "field": 1}
 # Graphs every avatar carries; the others in GRAPH_INTERFACES are optional ("field": trained avatars).
-REQUIRED_GRAPHS = ("skinning", "nrdeform")
+REQUIRED_GRAPHS = ("skinning", "free_skinning", "nrdeform")
 
 
 def check_graphs(graphs: dict, path: str = "<avatar>") -> None:

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from dwg.export.cli import main as export_main
-from dwg.export.skinning import skinning_inputs
+from dwg.export.skinning import pose_torch
 from dwg.export.template_avatar import template_avatar
-from dwg.train.avatar.posing import Skinning, forward_kinematics, rodrigues
-from dwg.runtime.avatar import Avatar
+from dwg.train.avatar.posing import forward_kinematics, rodrigues
+from dwg.runtime.avatar import Avatar, dense_weights, free_blocks, free_shapedirs
 from dwg.runtime.graphs import PARAM_SIZES
 from dwg.train.body import load_body_model
 from dwg.train.body.model import batch_rodrigues, kinematic_chain, skin_points
@@ -64,7 +64,7 @@ def test_onnx_matches_torch(exported):
     betas = np.random.default_rng(5).normal(size=(4, 10)).astype(np.float32)
     posed = avatar.pose(params, betas=betas)
     with torch.no_grad():
-        fp, fq, bp, bq, joints, body = (t.numpy() for t in Skinning()(*skinning_inputs(asset, params, betas=betas).values()))
+        fp, fq, bp, bq, joints, body = (t.numpy() for t in pose_torch(asset, params, betas=betas))
     N = asset.num_free
     assert np.abs(posed.body_vertices - body).max() < 1e-5
     assert np.abs(posed.means[:, :N] - fp).max() < 1e-5
@@ -73,6 +73,35 @@ def test_onnx_matches_torch(exported):
     assert qerr(posed.quats[:, :N], fq) < 1e-5
     assert qerr(posed.quats[:, N:], bq) < 1e-5
     assert np.allclose(np.linalg.norm(posed.quats, axis=-1), 1, atol=1e-5)
+
+
+def test_free_blocks_hold_the_dense_weights_and_the_stored_order_needs_few_joints(exported):
+    """Each block of free Gaussians carries exactly its rows of the dense weights on the joints it uses
+    (two at least) and its shape directions; blocks tile the Gaussians. The template stores them by
+    strongest joint, so a block uses far fewer joints than the same Gaussians shuffled."""
+    import dataclasses
+
+    asset, _ = exported
+    N = asset.num_free
+    dense = dense_weights(asset.free.joint_indices, asset.free.joint_weights, 55)
+    dirs = free_shapedirs(asset)
+    blocks = free_blocks(asset, 64)
+    assert [b.lo for b in blocks] == list(range(0, 64 * len(blocks), 64)) and blocks[-1].hi == N
+    assert N // 64 == len(blocks) and blocks[-1].hi - blocks[-1].lo < 128
+    for b in blocks:
+        rows = np.zeros((b.hi - b.lo, 55), np.float32)
+        rows[:, b.joints] = b.weights
+        assert len(b.joints) >= 2 and np.array_equal(b.joints, np.unique(b.joints))
+        np.testing.assert_allclose(rows, dense[b.lo:b.hi], rtol=0, atol=1e-7)
+        np.testing.assert_array_equal(b.shapedirs, dirs[:, b.lo:b.hi])
+    shuffled = np.random.default_rng(0).permutation(N)
+    free = dataclasses.replace(asset.free, joint_indices=asset.free.joint_indices[shuffled],
+                               joint_weights=asset.free.joint_weights[shuffled],
+                               body_triangles=asset.free.body_triangles[shuffled],
+                               body_barycentrics=asset.free.body_barycentrics[shuffled])
+    mixed = free_blocks(dataclasses.replace(asset, free=free), 64)
+    used = lambda bs: np.mean([len(b.joints) for b in bs])  # noqa: E731
+    assert 1.5 * used(blocks) < used(mixed), (used(blocks), used(mixed))
 
 
 def test_player_matches_the_body_layer(body, exported):
@@ -86,7 +115,7 @@ def test_player_matches_the_body_layer(body, exported):
     posed = avatar.pose(params)
     with torch.no_grad():
         out = body(**{k: torch.as_tensor(v) for k, v in params.items()})
-        W = torch.as_tensor(avatar.feeds["free_weights"])
+        W = torch.as_tensor(dense_weights(asset.free.joint_indices, asset.free.joint_weights, 55))
         free, _ = skin_points(torch.as_tensor(asset.free.positions), W, out.transforms)
     verts = out.vertices.numpy()
     vid = np.concatenate([body.parts.vertex_ids[n] for n in ("left_hand", "right_hand", "face")])

@@ -7,11 +7,12 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from dwg.export.skinning import _example_inputs, export_skinning
+from dwg.export.skinning import _example_inputs, export_free_skinning, export_skinning
 from dwg.export.template_avatar import template_avatar
 from dwg.runtime.avatar import Avatar
-from dwg.runtime.graphs import PARAM_SIZES, SKINNING_INPUTS, SKINNING_OUTPUTS
-from dwg.train.avatar.posing import Skinning
+from dwg.runtime.graphs import (FREE_SKINNING_INPUTS, FREE_SKINNING_OUTPUTS, PARAM_SIZES, SKINNING_INPUTS,
+                                SKINNING_OUTPUTS)
+from dwg.train.avatar.posing import FreeSkinning, Skinning
 from dwg.train.body import load_body_model
 from dwg.usd import write_avatar
 
@@ -154,6 +155,32 @@ def test_graph_matches_torch_on_random_inputs():
         if "rotations" in name:  # q and -q are the same rotation
             err = np.minimum(err, np.abs(g + w).max(-1))
         assert g.shape == w.shape and err.max() < 1e-5 * max(1.0, np.abs(w).max()), name
+
+
+def test_free_graph_matches_torch_and_a_block_of_used_joints_is_the_dense_sum():
+    """free_skinning on random inputs agrees with FreeSkinning to 1e-5; and a block fed only the joints
+    its weights use (their transforms and weight columns) gives the posing of all 55 dense columns."""
+    rng = np.random.default_rng(3)
+    F, n, J, S = 3, 40, 55, 4
+    q = rng.normal(size=(F, n, 4))
+    x = {"skinning_transforms": rng.normal(size=(F, J, 12)), "transl": rng.normal(size=(F, 3)),
+         "betas": rng.normal(size=(F, S)), "free_positions": rng.normal(size=(F, n, 3)),
+         "free_rotations": q / np.linalg.norm(q, axis=-1, keepdims=True), "free_weights": np.zeros((n, J)),
+         "free_shapedirs": 0.1 * rng.normal(size=(S, n, 3))}
+    used = np.array([0, 3, 9, 30])
+    x["free_weights"][:, used] = rng.dirichlet(np.ones(len(used)), n)
+    x = {k: v.astype(np.float32) for k, v in x.items()}
+    sess = ort.InferenceSession(export_free_skinning(), providers=["CPUExecutionProvider"])
+    got = sess.run(None, x)
+    with torch.no_grad():
+        want = [t.numpy() for t in FreeSkinning()(*(torch.as_tensor(x[k]) for k in FREE_SKINNING_INPUTS))]
+    block = sess.run(None, dict(x, skinning_transforms=np.ascontiguousarray(x["skinning_transforms"][:, used]),
+                                free_weights=np.ascontiguousarray(x["free_weights"][:, used])))
+    for name, g, w, b in zip(FREE_SKINNING_OUTPUTS, got, want, block):
+        assert g.shape == w.shape == b.shape == ((F, n, 3) if "positions" in name else (F, n, 4))
+        assert np.abs(g - w).max() < 1e-5 * max(1.0, np.abs(w).max()), name
+        assert np.abs(b - g).max() < 1e-5 * max(1.0, np.abs(g).max()), name
+    assert np.abs(got[0] - x["free_positions"]).max() > 0.1  # it moved them
 
 
 def test_dwg_play_betas_interpolate_over_the_clip(tmp_path, capsys):

@@ -154,7 +154,7 @@ def test_smoke_train_export_play(smoke_run, tmp_path, capsys):
     assert export_main(["--run", str(smoke_run), "-o", str(usdz), "--ply", str(ply)]) == 0
     assert ply.stat().st_size > 0
     asset = read_avatar(usdz)
-    assert set(asset.graphs) == {"skinning", "nrdeform", "field"}
+    assert set(asset.graphs) == {"skinning", "free_skinning", "nrdeform", "field"}
     from dwg.runtime.graphs import GRAPH_INTERFACES
     assert {n: g.interface_version for n, g in asset.graphs.items()} == {n: GRAPH_INTERFACES[n] for n in asset.graphs}
     model, _ = load_avatar(smoke_run, load_body_model())
@@ -339,8 +339,9 @@ def test_betas_reshape_a_trained_avatar(exported, tmp_path):
 
 def test_nrdeform_blocks_and_field_parts_change_no_number(exported, tmp_path, monkeypatch):
     """A trained avatar's field runs in parts, one per core, and its NRDeform over blocks of Gaussians
-    (a one-frame pose shares the blocks out between the cores): the numbers of one call over all
-    Gaussians, for uneven parts and blocks."""
+    inside the free Gaussians' blocks (a one-frame pose shares those out between the cores): the
+    numbers of one call over each free block, for uneven parts and blocks; and free blocks of other
+    sizes (other joints per block) give the same numbers to float32 rounding."""
     import dwg.runtime.avatar as avatar_module
     from dwg.runtime import Avatar
     from dwg.usd import write_avatar
@@ -349,16 +350,24 @@ def test_nrdeform_blocks_and_field_parts_change_no_number(exported, tmp_path, mo
     path = tmp_path / "blocks.usdz"
     write_avatar(asset, path)
     N = model.num_free
-    monkeypatch.setattr(avatar_module, "_DEFORM_ROWS", 10 * N)  # one call over all Gaussians and frames
+    monkeypatch.setattr(avatar_module, "_DEFORM_ROWS", 10 * N)  # one NRDeform call per free block
+    one_block = Avatar.load(path, threads=1)
+    monkeypatch.setattr(avatar_module, "_FREE_BLOCK", N // 3)  # three free blocks, one per worker
     whole = Avatar.load(path, threads=1)
+    assert len(one_block._free_blocks) == 1 and len(whole._free_blocks) == 3
+    two = {k: np.concatenate([a, b]) for (k, a), b in zip(_poses(3)[1].items(), _poses(3)[2].values())}
+    for p in (_poses(2)[1], two):
+        a, b = one_block.pose(p), whole.pose(p)
+        for name in ("means", "quats", "scales"):
+            np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=2e-6, err_msg=name)
     poses = [_poses(2)[1], {k: np.repeat(v, 2, 0) for k, v in _poses(2)[1].items()}]  # 1 frame, 2 frames
     want = [whole.pose(p) for p in poses]
-    block = N // 4 + 3
+    block = N // 12 + 3
     monkeypatch.setattr(avatar_module, "_DEFORM_ROWS", block)
     monkeypatch.setattr(avatar_module, "_DEFORM_MIN_BLOCK", 1)
     monkeypatch.setattr(avatar_module, "_FIELD_PART", N // 5)
     cut = Avatar.load(path, threads=3)
-    assert N > 3 * (N // 5) > 0 and N // block >= 3  # three parts, and blocks in each third
+    assert N > 3 * (N // 5) > 0 and N // block >= 9  # three parts, and NRDeform blocks in each free block
     np.testing.assert_array_equal(whole.deform_features, cut.deform_features)
     for p, a in zip(poses, want):
         b = cut.pose(p)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dwg.runtime.avatar import skinning_order
 from dwg.train.avatar.extraction import ExtractionConfig, extract_free_points
 from dwg.train.avatar.h3ga import H3GA
 from dwg.train.avatar.lbs import barycentric_weights, keep_strongest, smooth_weights
@@ -148,8 +149,10 @@ def build_h3ga(cfg: Stage2Config, field_module, body, canonical_pose=None, canon
     W = smooth_weights(W0, ext.positions, ext.near.sq_distance, cfg.lbs.passes, cfg.lbs.k, cfg.lbs.min_distance,
                        device=device)
     W = keep_strongest(W, FREE_INFLUENCES)
+    order = skinning_order(W)  # the order the asset stores them in (the player skins them in blocks)
     nrd = NRDeform(cfg.nrdeform, centre=pelvis)
-    model = H3GA(body, field_module, ext.positions, W, nrd, pose, canonical_transl, cfg.parts, cfg.init_scale)
+    model = H3GA(body, field_module, ext.positions[order], W[order], nrd, pose, canonical_transl, cfg.parts,
+                 cfg.init_scale)
     stats = {"threshold": ext.threshold, "above_threshold": ext.above_threshold,
              "dropped_near_parts": ext.dropped_near_parts, "free": model.num_free, "bound": model.num_bound}
     return model.to(device), stats

@@ -1,6 +1,6 @@
 """The avatar asset schema: one ``.usdz`` package holding a whole animatable Gaussian avatar.
 
-Layout of the package (format version 3): one entry, the stage; the graphs live inside it, so
+Layout of the package (format version 4): one entry, the stage; the graphs live inside it, so
 usd-core's validators find nothing to report (a usdz may hold only USD and media files)::
 
     avatar.usdc                      the stage (metersPerUnit 1, upAxis Y, defaultPrim /Avatar)
@@ -51,7 +51,7 @@ import numpy as np
 
 from dwg.usd.errors import AssetError
 
-FORMAT_VERSION = 3  # 3: optional "field" graph; nrdeform (interface 2) takes (deform_features, body_pose)
+FORMAT_VERSION = 4  # 3: optional "field" graph, nrdeform 2; 4: the free Gaussians skinned by a graph of their own
 # Free Gaussians keep their K strongest joint influences, renormalised to sum to one.
 FREE_INFLUENCES = 8
 ROOT_PATH = "/Avatar"

@@ -35,7 +35,7 @@ from importlib import resources
 
 import numpy as np
 
-from dwg.runtime.avatar import motion_params, static_feeds
+from dwg.runtime.avatar import dense_weights, motion_params, static_feeds
 from dwg.runtime.graphs import PARAM_SIZES
 from dwg.runtime.motion import load_motion, resample
 from dwg.runtime.play import sample_paths
@@ -72,7 +72,7 @@ def web_arrays(asset: AvatarAsset) -> tuple[dict, dict, dict]:
     if J > 255:
         raise AssetError(f"Skeleton.joints: {J} joints do not fit the page's uint8 joint indices; use <= 255")
     feeds = static_feeds(asset)
-    free_idx, free_w = _top_k(feeds["free_weights"])
+    free_idx, free_w = _top_k(dense_weights(asset.free.joint_indices, asset.free.joint_weights, J))
     part_idx, part_w = _top_k(feeds["part_weights"])
     f16 = np.float16
     arrays = {

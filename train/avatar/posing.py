@@ -1,11 +1,14 @@
 """The avatar's posing as torch modules: forward kinematics, linear blend skinning of free Gaussians,
-Gaussians bound to triangles, and the two graph modules the exporter freezes (``Skinning``,
-``IdentityDeform``). Stage II trains through the very same functions, so what is exported is what was
-trained.
+Gaussians bound to triangles, and the graph modules the exporter freezes (``Skinning``,
+``FreeSkinning``, ``IdentityDeform``). Stage II trains through the very same functions, so what is
+exported is what was trained.
 
 ``Skinning`` (inputs ``dwg.runtime.graphs.SKINNING_INPUTS``, outputs ``SKINNING_OUTPUTS``, interface
-version ``GRAPH_INTERFACES["skinning"]``): F frames of SMPL-X parameters and shape coefficients -> posed free
-Gaussians, posed mesh-bound Gaussians, 144 joints, posed template body vertices.
+version ``GRAPH_INTERFACES["skinning"]``): F frames of SMPL-X parameters and shape coefficients -> posed
+mesh-bound Gaussians, 144 joints, posed template body vertices, and the skinning transforms that
+``FreeSkinning`` (``FREE_SKINNING_INPUTS`` -> ``FREE_SKINNING_OUTPUTS``) applies to the free Gaussians.
+The free Gaussians are a graph of their own so that a player can skin them in blocks that stay in
+cache, each block reading only the weight columns of the joints it uses (see ``FreeSkinning``).
 
 - Shape (``betas``, S coefficients added to the avatar's own shape): the rest joints move by
   J_regressor @ shapedirs (``joint_shapedirs`` (J, 3, S)), the bind transforms with them; part and
@@ -19,9 +22,10 @@ Gaussians, posed mesh-bound Gaussians, 144 joints, posed template body vertices.
   the skinning transform of joint j is S_j = G_j B_j^-1 with G_j the posed joint-to-world
   transform and B_j the bind (canonical) one, so canonical points map straight to posed space.
   ``transl`` is added last.
-- Free Gaussians: linear blend skinning with weights W (N, 55), one matrix product (12 F, 55) x (55, N)
+- Free Gaussians: linear blend skinning with weights W (N, J'), one matrix product (12 F, J') x (J', N)
   of the flattened skinning transforms with the transposed weights for all F frames (measured faster
-  in onnxruntime than gathering the top-K: see benchmarks/skinning.py). The orientation is rotated by
+  in onnxruntime than gathering the top-K: see benchmarks/skinning.py); J' is all 55 joints or any
+  subset with their weight columns (the same sum without the zero terms). The orientation is rotated by
   the blended linear part L, turned into the nearest-rotation quaternion by Shepperd's construction
   on L (the branch with the largest diagonal term) and normalised; exact when L is a rotation, a
   close and continuous stand-in for the polar factor where weights mix joints.
@@ -32,8 +36,8 @@ Gaussians, posed mesh-bound Gaussians, 144 joints, posed template body vertices.
   an entry, broadcasting an (N, 1) factor, or selecting with Where took 10 to 40 times longer per
   element (for 100k free + 61k bound Gaussians on one onnxruntime thread the whole graph measured
   44 ms per frame in that layout, 16 ms in this one: benchmarks/skinning.py ``--baseline``; of the
-  16, the weight product reads 22 MB of dense weights, ~4 ms). Shepperd's branch is therefore
-  chosen by 0/1 factors, not Where.
+  16, the weight product read 22 MB of dense weights, ~4 ms, which the free graph's blocks of used
+  joints no longer read). Shepperd's branch is therefore chosen by 0/1 factors, not Where.
 - Mesh-bound Gaussians: a Gaussian sits at its barycentrics on its triangle and turns with the
   triangle's frame (e1 along edge v0->v1, e3 the normal, e2 = e3 x e1) times its local rotation.
   The frame's quaternion is taken once per triangle, then the triangle's quaternion and corners are
@@ -297,7 +301,7 @@ class Skinning(nn.Module):
         self.parents = [int(p) for p in parents]
 
     def forward(self, global_orient, body_pose, jaw_pose, leye_pose, reye_pose, left_hand_pose, right_hand_pose,
-                expression, transl, betas, free_positions, free_rotations, free_weights, free_shapedirs, rest_joints, joint_shapedirs, bind_inverse, keypoints, keypoint_weights,
+                expression, transl, betas, rest_joints, joint_shapedirs, bind_inverse, keypoints, keypoint_weights,
                 part_points, part_weights, part_exprdirs, part_shapedirs, part_posedirs, part_posedir_index,
                 bound_triangles, bound_triangle_index, bound_barycentrics, bound_local_rotations, body_points,
                 body_weights, body_exprdirs, body_shapedirs, body_posedirs, body_posedir_index):
@@ -319,11 +323,6 @@ class Skinning(nn.Module):
         tr = components(t)
         body = interleave(transform_rows(blended_rows(body_weights, S), components(body), tr))
 
-        # free_shapedirs: the body's shapedirs blended at each Gaussian's binding point (one product
-        # here instead of three gathers per Gaussian per frame).
-        free = free_positions + blend_offsets(betas, free_shapedirs)
-        free_pos, free_rot = skin_gaussians(free_weights, S, free, free_rotations, t)
-
         keys = interleave(transform_rows(blended_rows(keypoint_weights, S), components(keypoints), tr))
         joints = torch.cat([G[:, :, :3, 3].to(torch.float32) + t, keys], 1)
 
@@ -333,7 +332,27 @@ class Skinning(nn.Module):
         verts = interleave(transform_rows(blended_rows(part_weights.to(d), S64), verts))  # (F, Vp, 3), transl last
         bound_pos, bound_rot = triangle_gaussians(verts, bound_triangles, bound_triangle_index, bound_barycentrics,
                                                   bound_local_rotations, t)
-        return free_pos, free_rot, bound_pos, bound_rot, joints, body
+        return bound_pos, bound_rot, joints, body, S.reshape(F, -1, 12)
+
+
+class FreeSkinning(nn.Module):
+    """The free Gaussians' graph: skinning transforms (F, J', 12) (``Skinning``'s, row-major 3 x 4, of
+    J' joints), transl (F, 3), betas (F, S), deformed canonical Gaussians (F, n, 3) / (F, n, 4) wxyz,
+    their weights (n, J') on those joints and shape directions (S, n, 3) -> posed positions (F, n, 3)
+    and rotations (F, n, 4).
+
+    free_shapedirs: the body's shapedirs blended at each Gaussian's binding point (one product here
+    instead of three gathers per Gaussian per frame), so clothing follows a wider or taller body.
+    Any block of Gaussians may be passed with any joints that carry all of its weights: a player
+    passes blocks of a few thousand (their ~40 intermediate rows stay in cache) with the few joints
+    each block uses, instead of all N against 55 dense columns."""
+
+    def forward(self, skinning_transforms, transl, betas, free_positions, free_rotations, free_weights,
+                free_shapedirs):
+        F, J = skinning_transforms.shape[:2]
+        free = free_positions + blend_offsets(betas, free_shapedirs)
+        return skin_gaussians(free_weights, skinning_transforms.reshape(F, J, 3, 4), free, free_rotations,
+                              transl[:, None, :])
 
 
 class IdentityDeform(nn.Module):
