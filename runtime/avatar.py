@@ -446,7 +446,7 @@ class Avatar:
 
     def _one_thread_sessions(self, *names) -> dict:
         """One-thread sessions of the per-frame graphs ``names``, for posing frame groups (or one
-        frame's NRDeform blocks) at once, one per core.
+        frame's blocks of free Gaussians) at once, one per core.
 
         Frames are independent, so groups give the numbers of one call; onnxruntime spread one
         call's ~100 small elementwise ops poorly over its threads. 100k free + 61k bound, 8 frames,
