@@ -179,7 +179,8 @@ def main(argv=None) -> None:
     S_rows = np.ascontiguousarray(S.transpose(2, 0, 1).reshape(12 * F, 55))
     dense, dense_in = _session(dense_g, args.threads), {"weights": W, "transforms": S_rows}
     idx = asset.free.joint_indices.astype(np.int64)
-    topk, topk_in = _session(topk_g, args.threads), {"indices": idx, "weights": asset.free.joint_weights, "transforms": S}
+    topk = _session(topk_g, args.threads)
+    topk_in = {"indices": idx, "weights": asset.free.joint_weights, "transforms": S}
     assert np.allclose(np.take_along_axis(W, idx, 1), asset.free.joint_weights)  # the same weights both ways
     runs.update({"blend: dense matmul": lambda: dense.run(None, dense_in),
                  "blend: top-K gathers": lambda: topk.run(None, topk_in)})

@@ -141,7 +141,8 @@ def trained_avatar(model, prompt: str = "", half_field: bool = False, graphs: di
         from dwg.runtime.graphs import GRAPH_INTERFACES
         from dwg.usd import GraphRecord
 
-        onnx = {"skinning": export_skinning(), "free_skinning": export_free_skinning(), "nrdeform": export_nrdeform(model.nrdeform),
+        onnx = {"skinning": export_skinning(), "free_skinning": export_free_skinning(),
+                "nrdeform": export_nrdeform(model.nrdeform),
                 "field": export_field(model, half=half_field)}
         asset.graphs = {name: GraphRecord(b, GRAPH_INTERFACES[name]) for name, b in onnx.items()}
     return asset

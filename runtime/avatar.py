@@ -70,8 +70,10 @@ def _mesh_feeds(parts, S: int, E: int, J: int) -> dict:
     return {
         "points": np.concatenate([p.points for p in parts]).astype(np.float32),
         "weights": np.concatenate([dense_weights(p.joint_indices, p.joint_weights, J) for p in parts]),
-        "exprdirs": np.ascontiguousarray(_widened(np.concatenate([p.expression_offsets for p in parts], 1), E), np.float32),
-        "shapedirs": np.ascontiguousarray(_widened(np.concatenate([p.shape_offsets for p in parts], 1), S), np.float32),
+        "exprdirs": np.ascontiguousarray(_widened(np.concatenate([p.expression_offsets for p in parts], 1), E),
+                                         np.float32),
+        "shapedirs": np.ascontiguousarray(_widened(np.concatenate([p.shape_offsets for p in parts], 1), S),
+                                          np.float32),
         "posedirs": posedirs, "posedir_index": index,
     }
 
@@ -104,7 +106,8 @@ def static_feeds(asset: AvatarAsset) -> dict:
             [jsd, np.zeros((J, 3, S - jsd.shape[2]), np.float32)], 2), np.float32),
         "bind_inverse": np.linalg.inv(asset.skeleton.bind_transforms).astype(np.float32),
         "keypoints": asset.skeleton.keypoints.astype(np.float32),
-        "keypoint_weights": dense_weights(asset.skeleton.keypoint_joint_indices, asset.skeleton.keypoint_joint_weights, J),
+        "keypoint_weights": dense_weights(asset.skeleton.keypoint_joint_indices,
+                                          asset.skeleton.keypoint_joint_weights, J),
         **{f"part_{k}": v for k, v in parts.items()},
         "bound_triangles": tris[used].astype(np.int64),
         "bound_triangle_index": tri_index.reshape(-1).astype(np.int64),
@@ -143,7 +146,7 @@ def skinning_order(weights: np.ndarray) -> np.ndarray:
     few joints. Exporters and Stage II store them so; the player takes any order.
 
     100k free Gaussians of the free body's template in blocks of 8192: ~27 joints a block as sampled
-    over the surface, ~5 in this order."""
+    over the surface, ~10 in this order."""
     strongest = np.argsort(-np.asarray(weights), axis=1, kind="stable")[:, :2]
     return np.lexsort((strongest[:, 1], strongest[:, 0]))
 

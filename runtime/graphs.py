@@ -41,10 +41,11 @@ PARAM_SIZES = (
     ("left_hand_pose", 45), ("right_hand_pose", 45),
 )
 PARAM_INPUTS = tuple(n for n, _ in PARAM_SIZES) + ("expression", "transl")
-STATIC_INPUTS = ("rest_joints", "joint_shapedirs", "bind_inverse", "keypoints", "keypoint_weights", "part_points", "part_weights",
-                 "part_exprdirs", "part_shapedirs", "part_posedirs", "part_posedir_index", "bound_triangles",
-                 "bound_triangle_index", "bound_barycentrics", "bound_local_rotations", "body_points", "body_weights",
-                 "body_exprdirs", "body_shapedirs", "body_posedirs", "body_posedir_index")
+STATIC_INPUTS = ("rest_joints", "joint_shapedirs", "bind_inverse", "keypoints", "keypoint_weights", "part_points",
+                 "part_weights", "part_exprdirs", "part_shapedirs", "part_posedirs", "part_posedir_index",
+                 "bound_triangles", "bound_triangle_index", "bound_barycentrics", "bound_local_rotations",
+                 "body_points", "body_weights", "body_exprdirs", "body_shapedirs", "body_posedirs",
+                 "body_posedir_index")
 SKINNING_INPUTS = PARAM_INPUTS + ("betas",) + STATIC_INPUTS
 SKINNING_OUTPUTS = ("posed_bound_positions", "posed_bound_rotations", "joints", "posed_body_vertices",
                     "skinning_transforms")
