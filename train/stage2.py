@@ -38,7 +38,8 @@ class LBSConfig:
 
     k: int = 30  # neighbours per Gaussian in the smoothing
     # Smoothing passes. The authors run 5000; each pass costs K x 55 multiply-adds per updated
-    # Gaussian (300k Gaussians: 5e8 per pass, 0.6 s on one CPU core), so 5000 passes are ~2.5e12.
+    # Gaussian (300k Gaussians: 5e8 per pass), so 5000 passes are ~2.5e12 (benchmarks/stage2_build.py,
+    # 300k scattered around the free body, 159k of them updated: 83 ms a pass on a 2-core CPU).
     # Measured on 20k Gaussians scattered 3 cm around the free body: after 100 passes the weights are
     # within 1.6e-2 (total variation, worst Gaussian) of 5000 passes, after 300 within 1e-4; a cloud
     # reaching further from the skin (loose clothes) propagates over more hops and needs more.
