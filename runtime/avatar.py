@@ -537,6 +537,8 @@ class Avatar:
         if self._identity_deform:
             scales[:, lo:hi] = scale
             return np.repeat(pos[None], F, 0), np.repeat(quat[None], F, 0)
+        from dwg.runtime._deform_kernels import apply_offsets
+
         free_pos = np.empty((F, hi - lo, 3), np.float32)
         free_quat = np.empty((F, hi - lo, 4), np.float32)
         block = max(_DEFORM_MIN_BLOCK, _DEFORM_ROWS // F) if self.trained else max(hi - lo, 1)
@@ -545,12 +547,7 @@ class Avatar:
             dpos, dscale, dquat = self._run("nrdeform", {"deform_features": self.deform_features[lo + a:lo + b],
                                                          "body_pose": body_pose},
                                             ((F, b - a, 3), (F, b - a, 3), (F, b - a, 4)), sessions)
-            np.add(pos[a:b], dpos, out=free_pos[:, a:b])
-            q = free_quat[:, a:b]
-            np.add(quat[a:b], dquat, out=q)
-            # |q| by einsum, divided in place: np.linalg.norm over the last axis took 4x as long.
-            np.divide(q, np.sqrt(np.einsum("fni,fni->fn", q, q))[..., None], out=q)
-            np.maximum(scale[a:b] + dscale, 0.0, out=scales[:, lo + a:lo + b])
+            apply_offsets(pos, quat, scale, dpos, dscale, dquat, a, free_pos, free_quat, scales, lo)
         return free_pos, free_quat
 
     def _betas(self, betas, F: int) -> np.ndarray:

@@ -374,3 +374,31 @@ def test_nrdeform_blocks_and_field_parts_change_no_number(exported, tmp_path, mo
         assert float(np.abs(a.means[0, :N] - asset.free.positions).max()) > 1e-4  # NRDeform and skinning moved them
         for name in ("means", "quats", "scales"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_offsets_kernel_is_numpys_formula():
+    """The runtime's one-pass offsets kernel against the formula in numpy (float64): positions add,
+    rotations add and normalise, scales add and clamp at zero, written at the block's rows only."""
+    from dwg.runtime._deform_kernels import apply_offsets
+
+    rng = np.random.default_rng(4)
+    F, n, b, first, row = 3, 50, 20, 17, 5
+    pos, scale = rng.normal(size=(n, 3)).astype(np.float32), rng.uniform(0, 0.01, (n, 3)).astype(np.float32)
+    quat = rng.normal(size=(n, 4)).astype(np.float32)
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    dpos, dquat = rng.normal(size=(F, b, 3)).astype(np.float32), 0.3 * rng.normal(size=(F, b, 4)).astype(np.float32)
+    dscale = rng.uniform(-0.01, 0.01, (F, b, 3)).astype(np.float32)  # some scales go negative: clamped
+    out_pos, out_quat = np.full((F, n, 3), 7.0, np.float32), np.full((F, n, 4), 7.0, np.float32)
+    out_scale = np.full((F, row + n, 3), 7.0, np.float32)
+    apply_offsets(pos, quat, scale, dpos, dscale, dquat, first, out_pos, out_quat, out_scale, row)
+    g = slice(first, first + b)
+    q = quat[g].astype(np.float64) + dquat
+    np.testing.assert_allclose(out_pos[:, g], pos[g] + dpos.astype(np.float64), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(out_quat[:, g], q / np.linalg.norm(q, axis=-1, keepdims=True), rtol=0, atol=1e-6)
+    want = np.maximum(scale[g].astype(np.float64) + dscale, 0)
+    assert (want == 0).any() and (want > 0).any()
+    np.testing.assert_allclose(out_scale[:, row + first:row + first + b], want, rtol=0, atol=1e-8)
+    for out, rows in ((out_pos, g), (out_quat, g), (out_scale, slice(row + first, row + first + b))):
+        rest = np.ones(out.shape[1], bool)
+        rest[rows] = False
+        assert (out[:, rest] == 7.0).all()  # nothing outside the block's rows

@@ -1,5 +1,5 @@
 """The fast path of ``dwg.runtime.splat.splat``: numba projection, one depth sort, numba tile
-binning and per-tile compositing. The only module of the package that imports numba.
+binning and per-tile compositing. The splatter's only module that imports numba.
 
 A numba per-Gaussian projection (the same float64 formulas as the reference, written as scalars;
 it also counts NaN and inf inputs), one depth sort per frame (numpy's SIMD sort of packed
