@@ -297,7 +297,9 @@ class Avatar:
         self._group_sessions = {}  # name -> one-thread session, opened on first use (_one_thread_sessions)
         # The skinning graphs' static inputs are built on a worker while the sessions open (300k
         # Gaussians: ~0.3 s each, mostly page faults and onnxruntime's graph setup, which overlap).
-        load = lambda: (static_feeds(asset), free_blocks(asset, _FREE_BLOCK))  # noqa: E731
+        def load():
+            return static_feeds(asset), free_blocks(asset, _FREE_BLOCK)
+
         feeds = self._workers().submit(load) if self.frame_workers > 1 else None
         try:
             self._open_sessions(ort, opts)
