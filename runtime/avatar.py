@@ -322,8 +322,8 @@ class Avatar:
         self._bound_scales = asset.bound.scales.astype(np.float32)
         # A template's NRDeform returns zero offsets (checked once here), so posing skips it.
         self._identity_deform = not self.trained and self._returns_zeros()
-        # The graphs a frame runs: skinning first, then per block of free Gaussians the rest.
-        self._per_frame_graphs = ("skinning", "free_skinning") + (() if self._identity_deform else ("nrdeform",))
+        # The graphs each block of free Gaussians runs (after the skinning graph).
+        self._block_graphs = ("free_skinning",) + (() if self._identity_deform else ("nrdeform",))
         # Canonical box of the free Gaussians (lo, hi) (3,) each: the cameras frame it every frame.
         self.bounds = (asset.free.positions.min(0), asset.free.positions.max(0))
         self.timings = {"deformation": 0.0, "skinning": 0.0, "splat": 0.0}
@@ -429,7 +429,7 @@ class Avatar:
         # numbers of a larger batch to float32 rounding; up to 8e-6 in a quaternion).
         groups = np.array_split(np.arange(F), max(1, min(F // 2, self.frame_workers)))
         pool, sessions = ((None, self.sessions) if len(groups) == 1
-                          else (self._workers(), self._one_thread_sessions(*self._per_frame_graphs)))
+                          else (self._workers(), self._one_thread_sessions("skinning", *self._block_graphs)))
 
         def group(frames):
             s = slice(int(frames[0]), int(frames[-1]) + 1)
@@ -499,7 +499,7 @@ class Avatar:
         blocks = self._free_blocks
         run = functools.partial(self._pose_blocks, x=x, transforms=transforms, means=means, quats=quats, scales=scales)
         if spread and self.frame_workers > 1 and len(blocks) > 1:
-            one = self._one_thread_sessions(*self._per_frame_graphs[1:])
+            one = self._one_thread_sessions(*self._block_graphs)
             shares = [g for g in np.array_split(np.arange(len(blocks)), self.frame_workers) if len(g)]
             parts = at_once(self._workers(), [functools.partial(run, [blocks[i] for i in g], sessions=one)
                                               for g in shares])

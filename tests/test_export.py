@@ -100,8 +100,8 @@ def test_free_blocks_hold_the_dense_weights_and_the_stored_order_needs_few_joint
                                body_triangles=asset.free.body_triangles[shuffled],
                                body_barycentrics=asset.free.body_barycentrics[shuffled])
     mixed = free_blocks(dataclasses.replace(asset, free=free), 64)
-    used = lambda bs: np.mean([len(b.joints) for b in bs])  # noqa: E731
-    assert 1.5 * used(blocks) < used(mixed), (used(blocks), used(mixed))
+    used, shuffled_used = (np.mean([len(b.joints) for b in bs]) for bs in (blocks, mixed))
+    assert 1.5 * used < shuffled_used, (used, shuffled_used)
 
 
 def test_player_matches_the_body_layer(body, exported):
