@@ -14,10 +14,10 @@ ellipsoid-union body (1.9 m tall) with scales 0.005-0.02 m, seen from 2.4 m with
 With ``--baseline REV`` the fast path of git revision REV (its runtime/splat/_kernels.py, loaded
 from git into this process) runs next to today's, repeats interleaved, so their ratio holds on a
 machine whose speed drifts. The composite stage's throughput on one core is printed as box
-pixels (pixel centres inside a splat's alpha >= 1/255 box, per tile it is binned to) and row lanes
-(16 per tile row such a box crosses: what the row-vector compositor evaluates before skipping the
-rows already done) per second, next to the row pass's bound on this CPU (lanes x clock x vector
-ops per cycle / the row pass's vector ops). Today's "bin/sort" includes the rows' regrouping by
+pixels (pixel centres inside a splat's alpha >= 1/255 box, per tile it is binned to) and lane
+evaluations (16 per 4x4 pixel block the compositor evaluates a splat over, after skipping the
+blocks and pixels already done) per second, next to the block pass's bound on this CPU (lanes x
+clock x vector ops per cycle / the block pass's vector ops). Today's "bin/sort" includes the rows' regrouping by
 tile, which older revisions did inside "composite"; compare totals across revisions.
 
 Slow paths (reference, torch) run only where count x pixels is below ``--slow-limit``; skipped cells
@@ -110,9 +110,10 @@ def baseline_kernels(rev: str):
 
 
 def box_evaluations(prep, bins, box_column=None) -> tuple[int, int]:
-    """(box pixels, box rows): pixel centres inside each binned splat's alpha >= 1/255 box within
-    its tile, and the tile rows those boxes cross, summed over (tile, splat) pairs: the work of a
-    per-pixel compositor, and the row passes of a row-vector one, before any saturation skip."""
+    """(box pixels, box blocks): pixel centres inside each binned splat's alpha >= 1/255 box within
+    its tile, and the 4x4 pixel blocks of the tile those boxes cross, summed over (tile, splat)
+    pairs: the work of a per-pixel compositor, and the block passes of a block-vector one, before
+    any saturation skip."""
     from dwg.runtime.splat import TILE
 
     if isinstance(bins, tuple):  # an older revision's (offsets, ids) over Prepared.params
@@ -130,14 +131,16 @@ def box_evaluations(prep, bins, box_column=None) -> tuple[int, int]:
         top, bottom = np.ceil(v - ey - 0.5), np.floor(v + ey - 0.5)
         left, right = np.ceil(u - ex - 0.5), np.floor(u + ex - 0.5)
     i1, j1 = np.minimum(i0 + TILE, prep.height) - 1, np.minimum(j0 + TILE, prep.width) - 1
-    rows = np.minimum(i1, bottom) - np.maximum(i0, top) + 1
-    cols = np.minimum(j1, right) - np.maximum(j0, left) + 1
-    rows, cols = np.maximum(rows, 0), np.maximum(cols, 0)
-    return int((rows * cols).sum()), int(rows[cols > 0].sum())
+    top, bottom = np.maximum(i0, top), np.minimum(i1, bottom)
+    left, right = np.maximum(j0, left), np.minimum(j1, right)
+    rows, cols = np.maximum(bottom - top + 1, 0), np.maximum(right - left + 1, 0)
+    inside = (rows > 0) & (cols > 0)
+    blocks = (bottom // 4 - top // 4 + 1) * (right // 4 - left // 4 + 1)
+    return int((rows * cols).sum()), int(blocks[inside].sum())
 
 
 def simd_peak():
-    """(lanes, GHz, what): float32 lanes of one vector register the row pass runs in here and the
+    """(lanes, GHz, what): float32 lanes of one vector register the block pass runs in here and the
     clock /proc/cpuinfo reports (None where unknown)."""
     flags, mhz = "", None
     try:
@@ -149,21 +152,24 @@ def simd_peak():
                     mhz = float(line.split(":")[1])
     except OSError:
         pass
-    # The row pass is explicit 16-lane LLVM vectors: one AVX-512 register, two AVX2 ones.
+    # The block pass is explicit 16-lane LLVM vectors: one AVX-512 register, two AVX2 ones.
     lanes = 16 if " avx512f" in flags else (8 if " avx2" in flags else 4)
     what = {16: "AVX-512", 8: "AVX2"}.get(lanes, "SSE")
     return lanes, (mhz / 1000 if mhz else None), what
 
 
-# The row pass (runtime/splat/_kernels.py _row_pass: one splat over a 16-pixel tile row) as numba
-# emits it on this Xeon: 41 vector-ALU and mask instructions per 16-lane register (counted in
-# its disassembly; the loads, broadcasts from memory and 5 stores go to other ports), of which
-# the arithmetic is 44 flops per pixel (a multiply-add counted as 2; compares, selects and
-# integer ops not counted), 25 of them Cephes' expf. Golden Cove issues 512-bit vector-ALU instructions on 2 ports a cycle: at 16 lanes that bounds the row
-# pass at 16 x 2 x GHz / 41 pixel evaluations per second per core (the 2 FMA ports would allow
-# 32 flops x 2 x GHz / 44, about twice that: the bound is instruction issue, not flops).
-ROW_VECTOR_OPS = 41
-ROW_FLOPS = 44
+# The block pass (runtime/splat/_kernels.py _block_pass: one splat over a 4x4 pixel block) as
+# numba emits it on this Xeon: 49 vector-ALU and mask instructions per 16-lane register (counted
+# in its disassembly; the loads, broadcasts from memory and 5 stores go to other ports), of which
+# the arithmetic is 49 flops per pixel (a multiply-add counted as 2; compares, selects and
+# integer ops not counted), 25 of them Cephes' expf. Golden Cove issues 512-bit vector-ALU
+# instructions on 2 ports a cycle: at 16 lanes that bounds the block pass at 16 x 2 x GHz / 49
+# pixel evaluations per second per core (the 2 FMA ports would allow 32 flops x 2 x GHz / 49,
+# about twice that: the bound is instruction issue, not flops). The row pass it replaced (one
+# splat over a 16-pixel tile row) took 41 and 44: 8 more for a pixel's y, but 4.8 of its 16
+# lanes were live on average, against 5.5 of 16 for a block (100k Gaussians at 512).
+BLOCK_VECTOR_OPS = 49
+BLOCK_FLOPS = 49
 VECTOR_PORTS = 2
 
 
@@ -173,12 +179,14 @@ def _composite(kernels, prep, bins):
 
 
 def _fast_frame(scene, viewmat, K, size, k, stages):
-    """One frame of kernels module ``k``: its stage times appended to ``stages``."""
+    """One frame of kernels module ``k``, as ``splat`` runs it (in the thread's reused buffers,
+    where the revision has them): its stage times appended to ``stages``."""
+    reuse = {"scratch": k.thread_scratch()} if hasattr(k, "thread_scratch") else {}
     c0 = time.process_time()
     t0 = time.perf_counter()
-    prep = k.prepare_splats(*scene, viewmat, K, size, size)
+    prep = k.prepare_splats(*scene, viewmat, K, size, size, **reuse)
     t1 = time.perf_counter()
-    bins = k.bin_splats(prep)
+    bins = k.bin_splats(prep, *reuse.values())
     t2 = time.perf_counter()
     _composite(k, prep, bins)
     t3 = time.perf_counter()
@@ -223,10 +231,11 @@ def bench_fast(scene, viewmat, K, size, repeats, kernels=(None,)):
         out["scaling"] = {s: (float(np.min(o[s])), float(np.min(stages[s])))
                           for s in ("project", "bin/sort", "composite", "total")}
         out["evals"] = box_evaluations(prep, bins, getattr(k, "_ROW0", None))
-        if not isinstance(bins, tuple):  # today's compositor counts its row passes
+        if not isinstance(bins, tuple):  # today's compositor counts its block passes
             st = {}
             k.composite_splats(prep, bins, stats=st)
-            out["row_passes"] = st["row_passes"]
+            if "block_passes" in st:  # a baseline revision counted row passes instead
+                out["block_passes"] = st["block_passes"]
         results.append(out)
     return results
 
@@ -335,7 +344,7 @@ def main(argv=None):
                     continue
                 r = fn(scene, viewmat, K, size, args.repeats if name.startswith("fast") else 1)
                 ms = {k: (f"{1e3 * v:.1f}" if v == v else ("in comp." if k == "bin/sort" else "-"))
-                      for k, v in r.items() if k not in ("scaling", "evals", "row_passes")}
+                      for k, v in r.items() if k not in ("scaling", "evals", "block_passes")}
                 print(f"{name:<10} {size:>5} {n:>7} {1 / r['total']:>7.2f} {ms['project']:>9} "
                       f"{ms['bin/sort']:>9} {ms['composite']:>10} {ms['total']:>9} {ms['cpu']:>8} "
                       f"{ms['cpu1']:>8} {r['fps_mt']:>7.2f}", flush=True)
@@ -345,20 +354,20 @@ def main(argv=None):
                         for k, (a, b) in r["scaling"].items()), flush=True)
                 if "evals" in r:
                     lanes, ghz, what = simd_peak()
-                    box, rows = r["evals"]
+                    box, blocks = r["evals"]
                     t1 = r["scaling"]["composite"][0]
                     line = (f"{'':<10} {'':>5} {'':>7} composite (1 thread): {box / 1e6:.1f} M box pixels a frame, "
                             f"{box / t1 / 1e6:.0f} M/s on one core")
-                    if "row_passes" in r:
-                        lanes_s = 16 * r["row_passes"] / t1
-                        line += (f"; {r['row_passes'] / 1e6:.2f} M row passes of 16 lanes ({rows / 1e6:.2f} M box rows, "
-                                 f"the rest skipped as done): {lanes_s / 1e6:.0f} M lane evaluations/s")
+                    if "block_passes" in r:
+                        lanes_s = 16 * r["block_passes"] / t1
+                        line += (f"; {r['block_passes'] / 1e6:.2f} M block passes of 16 lanes ({blocks / 1e6:.2f} M box "
+                                 f"blocks, the rest skipped as done): {lanes_s / 1e6:.0f} M lane evaluations/s")
                         if ghz:
-                            # per register: a narrower unit runs the 16-lane row as 16 / lanes registers
-                            peak = lanes * ghz * 1e9 * VECTOR_PORTS / ROW_VECTOR_OPS
-                            line += (f", {lanes_s / peak:.0%} of the row pass's bound {peak / 1e6:.0f} M/s per core "
+                            # per register: a narrower unit runs the 16-lane block as 16 / lanes registers
+                            peak = lanes * ghz * 1e9 * VECTOR_PORTS / BLOCK_VECTOR_OPS
+                            line += (f", {lanes_s / peak:.0%} of the block pass's bound {peak / 1e6:.0f} M/s per core "
                                      f"({lanes} lanes ({what}) x {ghz:.2f} GHz x {VECTOR_PORTS} vector ops/cycle / "
-                                     f"{ROW_VECTOR_OPS} ops a row register; {ROW_FLOPS} flops a pixel)")
+                                     f"{BLOCK_VECTOR_OPS} ops a block register; {BLOCK_FLOPS} flops a pixel)")
                     print(line, flush=True)
 
 if __name__ == "__main__":

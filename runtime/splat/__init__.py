@@ -50,11 +50,12 @@ def splat(means, quats, scales, opacities, colors, viewmat, K, width, height,
     K (3, 3), background (3,) (default black). Returns float32 RGBA (H, W, 4), plus the
     alpha-weighted depth (H, W) when ``return_depth``. Raises SplatInputError on bad input.
     """
-    from dwg.runtime.splat._kernels import bin_splats, composite_splats, prepare_splats
+    from dwg.runtime.splat._kernels import bin_splats, composite_splats, prepare_splats, thread_scratch
 
+    scratch = thread_scratch()  # the frame's arrays, in the buffers of this thread's last frame
     prep = prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, height,
-                          background, sh_degree)
-    image, depth = composite_splats(prep, bin_splats(prep))
+                          background, sh_degree, scratch=scratch)
+    image, depth = composite_splats(prep, bin_splats(prep, scratch))
     return (image, depth) if return_depth else image
 
 

@@ -302,9 +302,48 @@ def _project_slice(th, n_threads, means, quats, scales, opacities, rgb, log_opac
     return bad
 
 
+class Scratch:
+    """Buffers a thread's frames reuse, so a frame's arrays are not fresh pages to fault in: at
+    100k Gaussians a frame's ~10 MB of new arrays cost ~2700 page faults, 6 ms of kernel time a
+    frame on one core (and the faults of two threads queue on one lock). ``splat`` draws from one
+    per thread; the stage functions allocate afresh unless given one, since what they return
+    lives in it until its next frame."""
+
+    def __init__(self):
+        self._buffers: dict[str, np.ndarray] = {}
+
+    def array(self, name: str, shape, dtype) -> np.ndarray:
+        """An uninitialised ``shape`` array of ``dtype``, in the buffer kept under ``name`` (grown
+        by half again when too small, so a scene that grows a little does not realloc each frame)."""
+        dtype = np.dtype(dtype)
+        shape = tuple(int(d) for d in np.atleast_1d(shape))
+        nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        buf = self._buffers.get(name)
+        if buf is None or buf.size < nbytes:
+            buf = np.empty(max(nbytes, 0 if buf is None else buf.size * 3 // 2), np.uint8)
+            self._buffers[name] = buf
+        return buf[:nbytes].view(dtype).reshape(shape)
+
+
+def _fresh(name, shape, dtype):
+    return np.empty(shape, dtype)
+
+
+_thread_scratch = threading.local()
+
+
+def thread_scratch() -> Scratch:
+    """The calling thread's ``Scratch`` (``splat``'s: its frames never outlive the call)."""
+    scratch = getattr(_thread_scratch, "scratch", None)
+    if scratch is None:
+        scratch = _thread_scratch.scratch = Scratch()
+    return scratch
+
+
 def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, height,
-                   background=None, sh_degree=None) -> Prepared:
-    """Stage 1 of ``splat``: check, project (numba, per Gaussian) and depth-sort once per frame."""
+                   background=None, sh_degree=None, scratch: Scratch | None = None) -> Prepared:
+    """Stage 1 of ``splat``: check, project (numba, per Gaussian) and depth-sort once per frame.
+    With ``scratch`` the arrays it returns live in those buffers (until their next frame)."""
     _join_helper()
     args = (means, quats, scales, opacities, colors, viewmat, K, width, height, background, sh_degree)
     # Shapes here; the values of the per-Gaussian arrays are checked by the projection kernel.
@@ -321,15 +360,18 @@ def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, h
     else:
         rgb = colors
     n = means.shape[0]
-    params = np.empty((n, _NPARAM), np.float32)
-    rects = np.empty((n, 4), np.int32)
-    radii = np.empty(n, np.int32)
-    depth = np.empty(n, np.float64)
-    drawn = np.empty(n, np.bool_)
+    new = _fresh if scratch is None else scratch.array
+    params = new("params", (n, _NPARAM), np.float32)
+    rects = new("rects", (n, 4), np.int32)
+    radii = new("radii", n, np.int32)
+    depth = new("depth", n, np.float64)
+    drawn = new("drawn", n, np.bool_)
     opacities = _c(opacities)
+    log_opacity = new("log_opacity", n, np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):  # NaN opacities are reported below, by name
-        log_opacity = np.log(255.0 * np.maximum(opacities.astype(np.float64), ALPHA_MIN))
-    keys = np.empty(n, np.uint64)
+        np.maximum(opacities, ALPHA_MIN, out=log_opacity, dtype=np.float64)
+        np.log(np.multiply(log_opacity, 255.0, out=log_opacity), out=log_opacity)
+    keys = new("keys", n, np.uint64)
     shift = np.uint64(max(1, int(n - 1).bit_length()))
     bad = _on_threads(_project_slice, _threads(), _flat(means), _flat(quats), _flat(scales), opacities, _flat(rgb),
                       log_opacity, viewmat, K, width, height, params.reshape(-1), rects.reshape(-1), radii,
@@ -337,11 +379,12 @@ def prepare_splats(means, quats, scales, opacities, colors, viewmat, K, width, h
     if sum(bad):
         check_inputs(*args)  # raises, naming the array that holds the NaN or inf
     # Splats whose peak alpha (their opacity) is under 1/255 are not drawn: skipped everywhere.
-    order = _depth_order_fast(keys, depth, int(np.count_nonzero(drawn)), shift)
+    order = _depth_order_fast(keys, depth, int(np.count_nonzero(drawn)), shift, new("order", n, np.int64))
     return Prepared(params, rects, order, radii, background.astype(np.float32), width, height)
 
 
-def _depth_order_fast(keys: np.ndarray, depths: np.ndarray, count: int, shift: np.uint64) -> np.ndarray:
+def _depth_order_fast(keys: np.ndarray, depths: np.ndarray, count: int, shift: np.uint64,
+                      out: np.ndarray) -> np.ndarray:
     """``depth_order`` of the ``count`` drawn splats, by one numpy SIMD sort of packed uint64 keys
     (sorted in place; the projection kernel writes them, ``_NOT_DRAWN`` for the others).
 
@@ -353,7 +396,8 @@ def _depth_order_fast(keys: np.ndarray, depths: np.ndarray, count: int, shift: n
     """
     keys.sort()
     keys = keys[:count]
-    order = (keys & ((np.uint64(1) << shift) - np.uint64(1))).astype(np.int64)
+    order = out[:count]
+    np.bitwise_and(keys, (np.uint64(1) << shift) - np.uint64(1), out=order.view(np.uint64))
     truncated = keys >> shift
     tie = truncated[1:] == truncated[:-1]
     if tie.any():
@@ -436,8 +480,9 @@ def _slice_cursors(counts):
     return offsets, np.ascontiguousarray(cursor)
 
 
-def bin_splats(prep: Prepared) -> Bins:
-    """Stage 2 of ``splat``: the tile lists in front-to-back order, over regrouped rows.
+def bin_splats(prep: Prepared, scratch: Scratch | None = None) -> Bins:
+    """Stage 2 of ``splat``: the tile lists in front-to-back order, over regrouped rows (in
+    ``scratch``'s buffers, if given, until their next frame).
 
     Each thread counts, then fills, the pairs of one contiguous slice of the depth order; a
     slice's entries go after those of the slices before it in every tile (and in every corner
@@ -447,15 +492,16 @@ def bin_splats(prep: Prepared) -> Bins:
     gx = (prep.width + TILE - 1) // TILE
     gy = (prep.height + TILE - 1) // TILE
     n_threads = _threads()
-    r = np.empty((prep.order.size, 4), np.int32)
+    new = _fresh if scratch is None else scratch.array
+    r = new("bin_rects", (prep.order.size, 4), np.int32)
     counts = np.zeros((n_threads, gx * gy), np.int64)
     corners = np.zeros((n_threads, gx * gy), np.int64)
     _on_threads(_bin_count, n_threads, prep.rects, prep.order, r, counts, corners, gx,
                 per_thread=(counts, corners))
     offsets, cursor = _slice_cursors(counts)
     _, corner_cursor = _slice_cursors(corners)
-    ids = np.empty(offsets[-1], np.int32)
-    grouped = np.empty((prep.order.size, _NPARAM), np.float32)
+    ids = new("ids", offsets[-1], np.int32)
+    grouped = new("grouped", (prep.order.size, _NPARAM), np.float32)
     # Copied as int32 bit patterns: a row holds int32 columns too.
     _on_threads(_bin_fill, n_threads, r, prep.order, prep.params.view(np.int32), cursor, corner_cursor, gx, ids,
                 grouped.view(np.int32),
@@ -518,25 +564,34 @@ def _vector_math(builder, module):
     return vec, const, splat_, fma, vmin, exp_neg
 
 
-@intrinsic
-def _row_pass(typingctx, state, base, x0, lanes, u, dy, qa, qb, qc, op, cr, cg, cb, cz):
-    """One splat over the TILE pixels of one tile row, as one vector of TILE float32 lanes.
+# A tile's pixels as 16 blocks of 4x4 (one 16-lane vector each), blocks and the pixels in a
+# block row-major: splats are ~5x7 pixels, so a 4x4 block wastes fewer lanes than a 16-pixel row
+# (100k Gaussians at 512: 0.65 M block passes a frame against 1.12 M row passes, 4.8 live lanes
+# in 16 a row pass).
+_BLOCK = 4
+_LANE_X = [float(lane % _BLOCK) for lane in range(TILE)]
+_LANE_Y = [float(lane // _BLOCK) for lane in range(TILE)]
 
-    state: the tile's pixel planes (5 * TILE * TILE,) float32 (T, r, g, b, depth); base: the row's
-    first pixel; x0: its centre's x; lanes: bits of the pixels to composite (live and in the
-    splat's box). Per lane: power = -(a dx^2 + c dy^2) / 2 - b dx dy; alpha = min(0.99, op
-    exp(power)), 0 where power > 0 or alpha < 1/255 (T, colour and depth then stay exactly as
-    they are; the pixels outside the alpha >= 1/255 ellipse fail the alpha test); a pixel whose T
-    would fall under 1e-4 stops before this splat. Returns the bits of the pixels that stopped
-    (int64).
+
+@intrinsic
+def _block_pass(typingctx, state, base, x0, y0, lanes, u, v, qa, qb, qc, op, cr, cg, cb, cz):
+    """One splat over the 16 pixels of one 4x4 block of a tile, as one vector of 16 float32 lanes.
+
+    state: the tile's pixel planes (5 * 256,) float32 (T, r, g, b, depth); base: the block's first
+    pixel in a plane; (x0, y0): its first pixel's centre; lanes: bits of the pixels to composite
+    (live and in the splat's box). Per lane: power = -(a dx^2 + c dy^2) / 2 - b dx dy; alpha =
+    min(0.99, op exp(power)), 0 where power > 0 or alpha < 1/255 (T, colour and depth then stay
+    exactly as they are; the pixels outside the alpha >= 1/255 ellipse fail the alpha test); a
+    pixel whose T would fall under 1e-4 stops before this splat. Returns the bits of the pixels
+    that stopped (int64).
     """
     f32 = types.float32
     if not (isinstance(state, types.Array) and state.dtype == f32 and state.ndim == 1
-            and all(t == f32 for t in (x0, u, dy, qa, qb, qc, op, cr, cg, cb, cz))):
+            and all(t == f32 for t in (x0, y0, u, v, qa, qb, qc, op, cr, cg, cb, cz))):
         return None
 
     def codegen(context, builder, signature, args):
-        (st, base_, x0_, lanes_, u_, dy_, qa_, qb_, qc_, op_, cr_, cg_, cb_, cz_) = args
+        (st, base_, x0_, y0_, lanes_, u_, v_, qa_, qb_, qc_, op_, cr_, cg_, cb_, cz_) = args
         vec, const, splat_, fma, vmin, exp_neg = _vector_math(builder, builder.module)
         i64 = ir.IntType(64)
         data = context.make_array(signature.args[0])(context, builder, st).data
@@ -546,15 +601,20 @@ def _row_pass(typingctx, state, base, x0, lanes, u, dy, qa, qb, qc, op, cr, cg, 
             ptr = builder.gep(data, [builder.add(base64, ir.Constant(i64, k * _PLANE))])
             return builder.bitcast(ptr, vec.as_pointer())
 
-        x = builder.fadd(splat_(x0_), ir.Constant(vec, [ir.Constant(ir.FloatType(), float(c)) for c in range(TILE)]))
-        dx = builder.fsub(splat_(u_), x)
-        qdy = builder.fmul(builder.fmul(qc_, dy_), dy_)
-        bdy = builder.fmul(qb_, dy_)
-        quad = fma(builder.fmul(splat_(qa_), dx), dx, splat_(qdy))
-        power = fma(const(-0.5), quad, builder.fneg(builder.fmul(splat_(bdy), dx)))
+        def lane_values(values):
+            return ir.Constant(vec, [ir.Constant(ir.FloatType(), c) for c in values])
+
+        # Pixel centres are integers + 0.5, exact in float32: dx, dy and every product below are
+        # those of a pixel-by-pixel evaluation, so the image does not depend on the block shape.
+        dx = builder.fsub(splat_(u_), builder.fadd(splat_(x0_), lane_values(_LANE_X)))
+        dy = builder.fsub(splat_(v_), builder.fadd(splat_(y0_), lane_values(_LANE_Y)))
+        qdy = builder.fmul(builder.fmul(splat_(qc_), dy), dy)
+        bdy = builder.fmul(splat_(qb_), dy)
+        quad = fma(builder.fmul(splat_(qa_), dx), dx, qdy)
+        power = fma(const(-0.5), quad, builder.fneg(builder.fmul(bdy, dx)))
         zero = const(0.0)
         alpha = vmin(const(ALPHA_MAX), builder.fmul(splat_(op_), exp_neg(vmin(power, zero))))
-        bits = builder.trunc(context.cast(builder, lanes_, signature.args[3], types.int64), ir.IntType(TILE))
+        bits = builder.trunc(context.cast(builder, lanes_, signature.args[4], types.int64), ir.IntType(TILE))
         keep = builder.and_(builder.bitcast(bits, ir.VectorType(ir.IntType(1), TILE)),
                             builder.and_(builder.fcmp_ordered("<=", power, zero),
                                          builder.fcmp_ordered(">=", alpha, const(ALPHA_MIN))))
@@ -570,91 +630,99 @@ def _row_pass(typingctx, state, base, x0, lanes, u, dy, qa, qb, qc, op, cr, cg, 
         builder.store(builder.select(stop, t, t_next), t_ptr, align=4)
         return builder.zext(builder.bitcast(stop, ir.IntType(TILE)), i64)
 
-    return types.int64(*([state, base, x0, lanes] + [f32] * 11)), codegen
+    return types.int64(*([state, base, x0, y0, lanes] + [f32] * 11)), codegen
+
+
+@numba.njit(cache=True)
+def _block_rows(lo, hi):
+    """Bits of block pixels whose row (0-3 in the block) is in lo..hi (clamped to the block)."""
+    lo, hi = _max((lo, 0)), _min((hi, _BLOCK - 1))
+    return ((1 << (_BLOCK * (hi + 1))) - 1) & ~((1 << (_BLOCK * lo)) - 1)
+
+
+@numba.njit(cache=True)
+def _block_cols(lo, hi):
+    """Bits of block pixels whose column (0-3 in the block) is in lo..hi (clamped to the block)."""
+    lo, hi = _max((lo, 0)), _min((hi, _BLOCK - 1))
+    return ((((1 << (hi + 1)) - 1) & ~((1 << lo) - 1)) * 0x1111) if hi >= lo else 0
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _composite_tile(t, offsets, ids, params, boxes, grid_x, width, height, background, image, depth, state, rows):
+def _composite_tile(t, offsets, ids, params, boxes, grid_x, width, height, background, image, depth, state, live):
     """Composite one 16x16 tile front to back.
 
-    A splat is evaluated a tile row at a time (``_row_pass``: the row's 16 pixels as one vector),
-    only on the rows of its box that hold a live pixel. One bit per pixel still compositing, per
-    tile row: finished pixels and rows cost nothing later, and a splat that misses the rows and
-    columns still compositing costs one test. Returns the row passes it made. state (5 * 256,)
-    float32 and rows (TILE,) int64 are the calling thread's scratch, overwritten.
+    A splat is evaluated a 4x4 block at a time (``_block_pass``: the block's 16 pixels as one
+    vector), only on the blocks of its box that hold a live pixel. One bit per pixel still
+    compositing, per block, and one per block holding such a pixel: finished pixels and blocks
+    cost nothing later, and a splat whose box misses the live blocks costs one test. Returns the
+    block passes it made. state (5 * 256,) float32 and live (16,) int64 are the calling thread's
+    scratch, overwritten.
     """
-    full = (1 << TILE) - 1
     passes = 0
     i0 = (t // grid_x) * TILE
     j0 = (t % grid_x) * TILE
-    i1 = _min((i0 + TILE, height))
-    j1 = _min((j0 + TILE, width))
+    rows, cols = _min((TILE, height - i0)), _min((TILE, width - j0))
     # Scratch from the caller, reset by loops: np.zeros and slice assignment would each compile
     # numba's generic allocation and fill code, a good part of a fresh install's first frame.
     for p in range(_PLANE):
         state[p] = _F1  # T
     for p in range(_PLANE, 5 * _PLANE):
         state[p] = 0
-    for i in range(TILE):
-        rows[i] = (1 << (j1 - j0)) - 1 if i < i1 - i0 else 0
-    # Bounding bits of what is still live: rows holding a live pixel and the union of live
-    # columns; a splat whose box misses them costs one test (a body's inner tiles fill up early).
-    live_rows = (1 << (i1 - i0)) - 1
-    live_cols = rows[0]
+    live_blocks = 0
+    for b in range(TILE):  # pixels of a block past the image's edge are never live
+        by, bx = b // _BLOCK * _BLOCK, b % _BLOCK * _BLOCK
+        live[b] = _block_rows(0, rows - 1 - by) & _block_cols(0, cols - 1 - bx) if by < rows and bx < cols else 0
+        live_blocks |= (1 if live[b] != 0 else 0) << b
     x0 = np.float32(j0) + _F0_5
+    y0 = np.float32(i0) + _F0_5
     for s in range(offsets[t], offsets[t + 1]):
         k = ids[s]
-        # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, within the tile.
-        ra = _max((i0, np.intp(boxes[k, _ROW0])))
-        rb = _min((i1 - 1, np.intp(boxes[k, _ROW1])))
-        ca = _max((j0, np.intp(boxes[k, _COL0]))) - j0
-        cb = _min((j1 - 1, np.intp(boxes[k, _COL1]))) - j0
+        # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, in the tile.
+        ra = _max((0, np.intp(boxes[k, _ROW0]) - i0))
+        rb = _min((rows - 1, np.intp(boxes[k, _ROW1]) - i0))
+        ca = _max((0, np.intp(boxes[k, _COL0]) - j0))
+        cb = _min((cols - 1, np.intp(boxes[k, _COL1]) - j0))
         if ra > rb or ca > cb:
             continue
-        span = (full >> (TILE - 1 - cb)) & ~((1 << ca) - 1)
-        rspan = live_rows & (full >> (TILE - 1 - (rb - i0))) & ~((1 << (ra - i0)) - 1)
-        if rspan == 0 or (live_cols & span) == 0:
+        # The box's blocks: block rows ra/4..rb/4 and columns ca/4..cb/4 of the 4x4 grid.
+        box_blocks = _block_rows(ra // _BLOCK, rb // _BLOCK) & _block_cols(ca // _BLOCK, cb // _BLOCK)
+        todo = box_blocks & live_blocks
+        if todo == 0:
             continue
         u, v, op = params[k, _U], params[k, _V], params[k, _OP]
         qa, qb, qc = params[k, _CA], params[k, _CB], params[k, _CC]
         cr, cg, cb_, cz = params[k, _R], params[k, _G], params[k, _B], params[k, _Z]
-        stopped = False
-        while rspan != 0:
-            r = trailing_zeros(rspan)
-            rspan &= rspan - 1
-            m = rows[r] & span
+        while todo != 0:
+            b = trailing_zeros(todo)
+            todo &= todo - 1
+            by, bx = b // _BLOCK * _BLOCK, b % _BLOCK * _BLOCK
+            m = live[b] & _block_rows(ra - by, rb - by) & _block_cols(ca - bx, cb - bx)
             if m == 0:
                 continue
-            dy = v - (np.float32(i0 + r) + _F0_5)
-            stop = _row_pass(state, r * TILE, x0, m, u, dy, qa, qb, qc, op, cr, cg, cb_, cz)
+            stop = _block_pass(state, b * TILE, x0 + np.float32(bx), y0 + np.float32(by), m, u, v, qa, qb, qc,
+                               op, cr, cg, cb_, cz)
             passes += 1
             if stop != 0:
-                rows[r] &= ~stop
-                stopped = True
-        if stopped:
-            live_rows = 0
-            live_cols = 0
-            for q in range(i1 - i0):
-                live_cols |= rows[q]
-                if rows[q] != 0:
-                    live_rows |= 1 << q
-            if live_rows == 0:
-                break
-    for i in range(i0, i1):
-        for j in range(j0, j1):
-            p = (i - i0) * TILE + (j - j0)
+                live[b] &= ~stop
+                if live[b] == 0:
+                    live_blocks &= ~(1 << b)
+        if live_blocks == 0:
+            break
+    for i in range(rows):
+        for j in range(cols):
+            p = (i // _BLOCK * _BLOCK + j // _BLOCK) * TILE + i % _BLOCK * _BLOCK + j % _BLOCK
             tr = state[p]
-            image[i, j, 0] = state[_R_PLANE * _PLANE + p] + tr * background[0]
-            image[i, j, 1] = state[_G_PLANE * _PLANE + p] + tr * background[1]
-            image[i, j, 2] = state[_B_PLANE * _PLANE + p] + tr * background[2]
-            image[i, j, 3] = _F1 - tr
-            depth[i, j] = state[_Z_PLANE * _PLANE + p]
+            image[i0 + i, j0 + j, 0] = state[_R_PLANE * _PLANE + p] + tr * background[0]
+            image[i0 + i, j0 + j, 1] = state[_G_PLANE * _PLANE + p] + tr * background[1]
+            image[i0 + i, j0 + j, 2] = state[_B_PLANE * _PLANE + p] + tr * background[2]
+            image[i0 + i, j0 + j, 3] = _F1 - tr
+            depth[i0 + i, j0 + j] = state[_Z_PLANE * _PLANE + p]
     return passes
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
 def _composite_worker(th, n_threads, offsets, ids, params, boxes, tiles, grid_x, width, height, background,
-                      image, depth, counter, state, rows):
+                      image, depth, counter, state, live):
     # Every thread takes the next tile from a shared atomic counter: tile costs differ by orders
     # of magnitude (background vs torso), so a static split would leave one core idle.
     passes = 0
@@ -663,12 +731,12 @@ def _composite_worker(th, n_threads, offsets, ids, params, boxes, tiles, grid_x,
         if q >= tiles.size:
             return passes
         passes += _composite_tile(tiles[q], offsets, ids, params, boxes, grid_x, width, height, background, image,
-                                  depth, state, rows)
+                                  depth, state, live)
 
 
 def composite_splats(prep: Prepared, bins: Bins, stats: dict | None = None):
     """Stage 3 of ``splat``: (rgba (H, W, 4), depth (H, W)) float32. ``stats`` (a dict) gets
-    "row_passes": the 16-pixel row evaluations made (benchmarks/splat.py's throughput)."""
+    "block_passes": the 4x4-block evaluations made (benchmarks/splat.py's throughput)."""
     gx = (prep.width + TILE - 1) // TILE
     image = np.empty((prep.height, prep.width, 4), np.float32)
     depth = np.empty((prep.height, prep.width), np.float32)
@@ -677,13 +745,13 @@ def composite_splats(prep: Prepared, bins: Bins, stats: dict | None = None):
     tiles = np.argsort(-np.diff(bins.offsets), kind="stable")
     n_threads = _threads()
     state = np.empty((n_threads, 5 * _PLANE), np.float32)
-    rows = np.empty((n_threads, TILE), np.int64)
+    live = np.empty((n_threads, TILE), np.int64)
     grouped = _c(bins.params, np.float32)
     passes = _on_threads(_composite_worker, n_threads, _c(bins.offsets, np.int64), _c(bins.ids, np.int32),
                          grouped, grouped.view(np.int32), tiles, gx, prep.width, prep.height, prep.background, image,
-                         depth, np.zeros(1, np.int64), state, rows, per_thread=(state, rows))
+                         depth, np.zeros(1, np.int64), state, live, per_thread=(state, live))
     if stats is not None:
-        stats["row_passes"] = int(sum(passes))
+        stats["block_passes"] = int(sum(passes))
     return image, depth
 
 
