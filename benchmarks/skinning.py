@@ -7,15 +7,19 @@ the free Gaussians' weight blend done two ways.
 The avatar is the template of the built-in free body with ``--free`` free Gaussians (and its
 61k mesh-bound ones). Printed side by side in one run, since this machine's speed drifts:
 
-- ``skinning, as the player runs it``: this tree's ``skinning`` graph, then ``free_skinning`` on each
-  block of free Gaussians (``dwg.runtime.avatar.free_blocks``: the joints a block uses only), one
-  after the other on one session each, ms per frame; then the two parts alone, and the free graph
-  over all Gaussians in one call with all 55 dense weight columns (what the blocks replace);
-- ``Avatar.pose``: the player's own pose of ``--frames`` frames with ``--threads`` workers (skinning
-  graph, then the blocks shared out between one-thread sessions), identity deformation included;
+- ``skinning, as the player runs it``: this tree's ``skinning`` graph, then ``bound_skinning`` on each
+  block of mesh-bound Gaussians (``dwg.runtime.avatar.bound_blocks``: the triangles a block uses
+  only) and ``free_skinning`` on each block of free Gaussians (``free_blocks``: the joints a block
+  uses only), one after the other on one session each, ms per frame; then the three parts alone,
+  and the free graph over all Gaussians in one call with all 55 dense weight columns (what the
+  blocks replace);
+- ``Avatar.pose``: the pose of ``--frames`` frames with ``--threads`` workers (skinning graph, then
+  the blocks shared out between one-thread sessions), identity deformation included; then with
+  ``body=False``, as the player poses (it renders no body mesh, so the graph poses none);
 - ``skinning graph @REV`` (with ``--baseline REV``): git revision REV's ``train/avatar/posing.py``
-  ``Skinning`` exported the same way (one graph; before 3 it also skinned the free Gaussians, fed
-  dense weights), its outputs checked against ours;
+  ``Skinning`` exported the same way (one graph; before interface 4 it also posed the mesh-bound
+  Gaussians, before 3 it also skinned the free Gaussians, fed dense weights), its outputs checked
+  against ours;
 - ``blend: dense matmul`` vs ``blend: top-K gathers``: the step that blends the skinning transforms
   per free Gaussian, as one (12 F, 55) x (55, N) product with the transposed weights (what the graph
   does) or as K gathers of the joints' transforms with their weights (the sparse alternative), each
@@ -112,9 +116,10 @@ def main(argv=None) -> None:
     p.add_argument("--baseline", metavar="REV", help="also time git revision REV's skinning graph (e.g. main)")
     args = p.parse_args(argv)
 
-    from dwg.export.skinning import export_free_skinning, export_skinning, skinning_inputs
+    from dwg.export.skinning import export_bound_skinning, export_free_skinning, export_skinning, skinning_inputs
     from dwg.export.template_avatar import template_avatar
-    from dwg.runtime.avatar import _FREE_BLOCK, Avatar, dense_weights, free_blocks, free_shapedirs
+    from dwg.runtime.avatar import (_BOUND_BLOCK, _FREE_BLOCK, Avatar, bound_blocks, dense_weights, free_blocks,
+                                    free_shapedirs, static_feeds)
     from dwg.runtime.play import sample_paths
     from dwg.train.body import load_body_model
     from dwg.usd import read_avatar
@@ -133,7 +138,12 @@ def main(argv=None) -> None:
     rotations = np.repeat(asset.free.orientations[None].astype(np.float32), F, 0)
     W = dense_weights(asset.free.joint_indices, asset.free.joint_weights, J)
     dirs = free_shapedirs(asset, feeds["betas"].shape[1])
-    transforms = skin.run(None, feeds)[4]
+    table, _, _, transforms = skin.run(None, feeds)
+    bound = _session(export_bound_skinning(), args.threads)
+    static = static_feeds(asset)
+    cuts = bound_blocks(static, _BOUND_BLOCK)
+    bound_feeds = [dict(b.feeds, bound_triangle_frames=np.ascontiguousarray(table[:, b.first:b.last]),
+                        transl=feeds["transl"]) for b in cuts]
 
     def free_feeds(lo, hi, joints, weights, shapedirs):
         return {"skinning_transforms": np.ascontiguousarray(transforms[:, joints]), "transl": feeds["transl"],
@@ -146,8 +156,12 @@ def main(argv=None) -> None:
     def blocks_only():
         return [free.run(None, f) for f in block_feeds]
 
+    def bound_only():
+        return [bound.run(None, f) for f in bound_feeds]
+
     def player():
         skin.run(None, feeds)
+        bound_only()
         return blocks_only()
 
     avatar = Avatar(asset, threads=args.threads)
@@ -156,15 +170,17 @@ def main(argv=None) -> None:
     got = avatar.pose(params, betas=feeds["betas"])
     assert np.abs(got.means[:, :N] - ours[0]).max() < 1e-5  # the player's pose is what is timed here
     runs = {"skinning, as the player runs it": player, "  skinning graph alone": lambda: skin.run(None, feeds),
-            f"  free blocks alone ({len(blocks)})": blocks_only,
+            f"  free blocks alone ({len(blocks)})": blocks_only, f"  bound blocks alone ({len(cuts)})": bound_only,
             "  free: one call, 55 dense columns": lambda: free.run(None, dense_feeds),
-            f"Avatar.pose ({args.threads} workers)": lambda: avatar.pose(params, betas=feeds["betas"])}
+            f"Avatar.pose ({args.threads} workers)": lambda: avatar.pose(params, betas=feeds["betas"]),
+            "  without the body mesh (the player's)": lambda: avatar.pose(params, betas=feeds["betas"], body=False)}
     if args.baseline is not None:
         module = revision_module(args.baseline, "train/avatar/posing.py").Skinning()
         from dwg.export.skinning import skinning_graph
 
         base = _session(skinning_graph(module), args.threads)
-        extra = {"free_positions": positions, "free_rotations": rotations, "free_weights": W, "free_shapedirs": dirs}
+        extra = {"free_positions": positions, "free_rotations": rotations, "free_weights": W, "free_shapedirs": dirs,
+                 **{k: static[k] for k in ("bound_triangle_index", "bound_barycentrics", "bound_local_rotations")}}
         base_feeds = {i.name: dict(feeds, **extra)[i.name] for i in base.get_inputs()}
         outs = base.run(None, base_feeds)
         if "free_weights" in base_feeds:  # it skinned the free Gaussians first: the same numbers

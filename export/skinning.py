@@ -2,17 +2,22 @@
 
 The modules themselves live in ``dwg.train.avatar.posing``, where Stage II trains through them.
 
-Three graphs, all pure functions of their inputs (every per-Gaussian array is a graph *input*: its
+Four graphs, all pure functions of their inputs (every per-Gaussian array is a graph *input*: its
 one home is the USD stage, see ``dwg.usd.schema``):
 
 ``skinning`` (inputs ``dwg.runtime.graphs.SKINNING_INPUTS``, outputs ``SKINNING_OUTPUTS``)
-    F frames of SMPL-X parameters and shape coefficients -> posed mesh-bound Gaussians, 144 joints,
-    posed template body vertices, the joints' skinning transforms. What it computes, and in which
-    precision, is documented with the module it freezes, ``dwg.train.avatar.posing.Skinning``.
+    F frames of SMPL-X parameters and shape coefficients -> the frames of the triangles Gaussians
+    are bound to, 144 joints, posed template body vertices, the joints' skinning transforms. What it
+    computes, and in which precision, is documented with the module it freezes,
+    ``dwg.train.avatar.posing.Skinning``.
 
 ``free_skinning`` (inputs ``FREE_SKINNING_INPUTS``, outputs ``FREE_SKINNING_OUTPUTS``)
     Those transforms (of any subset of joints) and a block of deformed free Gaussians with their
     weights on that subset -> the block's posed free Gaussians (``posing.FreeSkinning``).
+
+``bound_skinning`` (inputs ``BOUND_SKINNING_INPUTS``, outputs ``BOUND_SKINNING_OUTPUTS``)
+    Those triangle frames (of any run of triangles) and a block of mesh-bound Gaussians bound in
+    that run -> the block's posed mesh-bound Gaussians (``posing.BoundSkinning``).
 
 ``nrdeform`` (inputs ``NRDEFORM_INPUTS``, outputs ``NRDEFORM_OUTPUTS``)
     Per-Gaussian static features ``deform_features`` (N, D; a template avatar's runtime feeds its
@@ -34,11 +39,11 @@ import numpy as np
 import torch
 
 from dwg.runtime.graphs import (
-    FREE_SKINNING_INPUTS, FREE_SKINNING_OUTPUTS, GRAPH_INTERFACES, NRDEFORM_INPUTS, NRDEFORM_OUTPUTS, PARAM_SIZES,
-    SKINNING_INPUTS, SKINNING_OUTPUTS,
+    BOUND_SKINNING_INPUTS, BOUND_SKINNING_OUTPUTS, BOUND_STATIC_INPUTS, FREE_SKINNING_INPUTS, FREE_SKINNING_OUTPUTS,
+    GRAPH_INTERFACES, NRDEFORM_INPUTS, NRDEFORM_OUTPUTS, PARAM_SIZES, SKINNING_INPUTS, SKINNING_OUTPUTS,
 )
 from dwg.runtime.smplx_tables import SMPLX_PARENTS
-from dwg.train.avatar.posing import FreeSkinning, IdentityDeform, Skinning
+from dwg.train.avatar.posing import BoundSkinning, FreeSkinning, IdentityDeform, Skinning
 from dwg.usd import GraphRecord
 
 OPSET = 18
@@ -70,12 +75,14 @@ def skinning_inputs(asset, params: dict | None = None, frames: int = 2, betas=No
 
 def pose_torch(asset, params: dict | None = None, frames: int = 2, betas=None) -> tuple:
     """The torch modules' pose of ``asset`` (identity deformation): ``Skinning`` on
-    :func:`skinning_inputs`, then ``FreeSkinning`` on all free Gaussians with their dense weights ->
-    posed free positions, rotations, bound positions, rotations, joints, body vertices, the reference
-    the runtime's graphs are held to."""
-    from dwg.runtime.avatar import dense_weights, free_shapedirs
+    :func:`skinning_inputs`, then ``BoundSkinning`` on all mesh-bound Gaussians and ``FreeSkinning`` on
+    all free Gaussians with their dense weights -> posed free positions, rotations, bound positions,
+    rotations, joints, body vertices, the reference the runtime's graphs are held to."""
+    from dwg.runtime.avatar import dense_weights, free_shapedirs, static_feeds
     x = skinning_inputs(asset, params, frames, betas)
-    bp, bq, joints, body, transforms = Skinning()(*x.values())
+    table, joints, body, transforms = Skinning()(*x.values())
+    bound = static_feeds(asset)
+    bp, bq = BoundSkinning()(table, x["transl"], *(torch.as_tensor(bound[k]) for k in BOUND_STATIC_INPUTS))
     F = transforms.shape[0]
     free = asset.free
     fp, fq = FreeSkinning()(transforms, x["transl"], x["betas"],
@@ -106,8 +113,10 @@ def _export(module, args, input_names, output_names, dynamic_shapes) -> bytes:
 
 
 def _example_inputs(frames=2, m=5, v=11, e=6, sh=4, p=13, vb=9, J=55, names=SKINNING_INPUTS, n=7):
-    """Small random tensors for the inputs ``names``: the skinning graph's, and the free Gaussians'
-    (``free_positions`` ... ``free_shapedirs``, n of them) that graphs before interface 3 also took."""
+    """Small random tensors for the inputs ``names``: the skinning graph's, the bound_skinning graph's
+    (m Gaussians on 8 triangles; skinning graphs before interface 4 took them), and the free
+    Gaussians' (``free_positions`` ... ``free_shapedirs``, n of them) that graphs before interface 3
+    also took."""
     g = torch.Generator().manual_seed(0)
     C = 9 * (J - 1)
     shapes = dict(PARAM_SIZES, expression=e, transl=3, betas=sh)
@@ -116,6 +125,7 @@ def _example_inputs(frames=2, m=5, v=11, e=6, sh=4, p=13, vb=9, J=55, names=SKIN
     w = torch.rand(n, J, generator=g)
     x.update(free_positions=torch.randn(frames, n, 3, generator=g), free_rotations=q / q.norm(dim=-1, keepdim=True),
              free_weights=w / w.sum(1, keepdim=True), free_shapedirs=torch.randn(sh, n, 3, generator=g))
+    x.update(bound_triangle_frames=torch.randn(frames, 8, 13, generator=g))
     x.update(rest_joints=torch.randn(J, 3, generator=g),
              joint_shapedirs=torch.randn(J, 3, sh, generator=g), bind_inverse=torch.eye(4).repeat(J, 1, 1),
              keypoints=torch.randn(p, 3, generator=g), keypoint_weights=torch.full((p, J), 1.0 / J),
@@ -186,6 +196,16 @@ def export_free_skinning() -> bytes:
 
 
 @functools.lru_cache(maxsize=None)
+def export_bound_skinning() -> bytes:
+    """ONNX bytes of :class:`BoundSkinning`, dynamic in frames, triangles and Gaussians."""
+    from torch.export import Dim
+    args = _example_inputs(names=BOUND_SKINNING_INPUTS)
+    f, t, m = Dim("frames", min=1), Dim("triangles", min=2), Dim("bound", min=2)
+    dyn = ({0: f, 1: t}, {0: f}, {0: m}, {0: m}, {0: m})
+    return _export(BoundSkinning(), args, BOUND_SKINNING_INPUTS, BOUND_SKINNING_OUTPUTS, dyn)
+
+
+@functools.lru_cache(maxsize=None)
 def export_identity_deform() -> bytes:
     from torch.export import Dim
     args = (torch.zeros(5, 3), torch.zeros(2, 63))
@@ -197,4 +217,5 @@ def default_graphs() -> dict:
     """The graph records of an avatar Stage II has not trained: skinning and the identity NRDeform."""
     return {"skinning": GraphRecord(export_skinning(), GRAPH_INTERFACES["skinning"]),
             "free_skinning": GraphRecord(export_free_skinning(), GRAPH_INTERFACES["free_skinning"]),
+            "bound_skinning": GraphRecord(export_bound_skinning(), GRAPH_INTERFACES["bound_skinning"]),
             "nrdeform": GraphRecord(export_identity_deform(), GRAPH_INTERFACES["nrdeform"])}

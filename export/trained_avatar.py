@@ -18,7 +18,8 @@
   or PLY viewer shows the trained appearance. Bound Gaussians are stored on the part meshes' points:
   on a body with pose correctives these sit the canonical pose's correctives away from where
   H3GA queried their colours; posed, the graph puts them back.
-- Graphs: ``skinning`` (``dwg.export.skinning``), ``nrdeform`` and ``field`` (``dwg.export.trained_graphs``).
+- Graphs: ``skinning``, ``free_skinning``, ``bound_skinning`` (``dwg.export.skinning``), ``nrdeform`` and
+  ``field`` (``dwg.export.trained_graphs``).
 - The 89 non-kinematic SMPL-X outputs ride along as keypoints skinned like their nearest canonical vertex.
 """
 from __future__ import annotations
@@ -136,13 +137,13 @@ def trained_avatar(model, prompt: str = "", half_field: bool = False, graphs: di
         betas=np.zeros(0, np.float32), shape_names=tuple(f"shape{s:03d}" for s in range(shapedirs.shape[2])))
     assert M == len(asset.bound)
     if not graphs:
-        from dwg.export.skinning import export_free_skinning, export_skinning
+        from dwg.export.skinning import export_bound_skinning, export_free_skinning, export_skinning
         from dwg.export.trained_graphs import export_field, export_nrdeform
         from dwg.runtime.graphs import GRAPH_INTERFACES
         from dwg.usd import GraphRecord
 
         onnx = {"skinning": export_skinning(), "free_skinning": export_free_skinning(),
-                "nrdeform": export_nrdeform(model.nrdeform),
+                "bound_skinning": export_bound_skinning(), "nrdeform": export_nrdeform(model.nrdeform),
                 "field": export_field(model, half=half_field)}
         asset.graphs = {name: GraphRecord(b, GRAPH_INTERFACES[name]) for name, b in onnx.items()}
     return asset

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from dwg.runtime.cameras import Camera, intrinsics, look_at
-from dwg.runtime.graphs import GRAPH_INPUTS, GRAPH_OUTPUTS, PARAM_SIZES, check_graphs
+from dwg.runtime.graphs import (BOUND_STATIC_INPUTS, GRAPH_INPUTS, GRAPH_OUTPUTS, PARAM_SIZES, STATIC_INPUTS,
+                                check_graphs)
 from dwg.runtime.pipeline import at_once
 from dwg.runtime.rotations import quat_from_rotmat, quat_to_rotmat, triangle_frames
 from dwg.runtime.splat import splat, to_rgb8
@@ -85,7 +86,9 @@ def _widths(asset: AvatarAsset) -> tuple[int, int, int]:
 
 
 def static_feeds(asset: AvatarAsset) -> dict:
-    """The skinning graph's per-avatar inputs, derived from the asset's arrays (float32 / int64).
+    """The skinning graph's per-avatar inputs (``STATIC_INPUTS``) and the mesh-bound Gaussians' ones
+    of the bound_skinning graph (``BOUND_STATIC_INPUTS``, all M of them: ``bound_blocks`` cuts them
+    into blocks), derived from the asset's arrays (float32 / int64).
 
     An asset without a Body part gets a stand-in triangle at the origin that nothing is bound to."""
     J, E, S = _widths(asset)
@@ -115,6 +118,20 @@ def static_feeds(asset: AvatarAsset) -> dict:
         "bound_local_rotations": quat_from_rotmat(local).astype(np.float32),
         **{f"body_{k}": v for k, v in bodyf.items()},
     }
+
+
+def _without_body(feeds: dict) -> dict:
+    """``static_feeds`` with a body mesh of no vertices: the skinning graph then poses no body (its
+    other outputs are computed apart from it)."""
+    out = dict(feeds)
+    for k, v in feeds.items():
+        if k in ("body_exprdirs", "body_shapedirs"):  # (E, V, 3)
+            out[k] = v[:, :0]
+        elif k == "body_posedirs":  # (C, 3 (n + 1)): block 0, the zero one, is kept
+            out[k] = v[:, :3]
+        elif k.startswith("body_"):  # points, weights, posedir_index: V first
+            out[k] = v[:0]
+    return out
 
 
 def free_shapedirs(asset: AvatarAsset, S: int | None = None) -> np.ndarray:
@@ -184,6 +201,34 @@ def free_blocks(asset: AvatarAsset, size: int) -> list[FreeBlock]:
     return out
 
 
+@dataclass
+class BoundBlock:
+    """Mesh-bound Gaussians lo..hi as the bound_skinning graph takes them: the run of triangles
+    first..last - 1 that holds theirs, and their ``BOUND_STATIC_INPUTS`` (triangle ids into that run)."""
+
+    lo: int
+    hi: int
+    first: int
+    last: int
+    feeds: dict
+
+
+def bound_blocks(feeds: dict, size: int) -> list[BoundBlock]:
+    """The mesh-bound Gaussians of ``static_feeds`` cut into blocks of ``size`` (the last up to twice
+    that), each with the run of triangles it uses: Gaussians stored triangle by triangle (as the
+    exporters write them) make short runs, so a block gathers from a few hundred frames in cache."""
+    index = feeds["bound_triangle_index"]
+    M = len(index)
+    cuts = list(range(0, M, size))[:max(1, M // size)] + [M]
+    out = []
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        first, last = (int(index[lo:hi].min()), int(index[lo:hi].max()) + 1) if hi > lo else (0, 1)
+        block = {k: feeds[k][lo:hi] for k in BOUND_STATIC_INPUTS}
+        block["bound_triangle_index"] = block["bound_triangle_index"] - first
+        out.append(BoundBlock(lo, hi, first, last, block))
+    return out
+
+
 def hand_mean(asset: AvatarAsset):
     """(left (45,), right (45,)) hand mean that "relative" hand poses are added to: zero on the
     free body; None on an SMPL-X avatar, whose hand mean the asset does not carry."""
@@ -249,6 +294,10 @@ _DEFORM_MIN_BLOCK = 256
 # ms a frame at one frame a call, -> 5.6 at four. Fixed, so that a frame's numbers do not depend on
 # how many frames a call poses.
 _FREE_BLOCK = 8192
+# Mesh-bound Gaussians per call of the bound_skinning graph (bound_blocks), fixed for the same reason.
+# 61k bound Gaussians, one thread, CPU ms a frame, against all in one call: 2.47 -> 2.08 (8192) and
+# 2.16 (4096) at one frame a call; 2.49 -> 1.80 and 1.61 at four.
+_BOUND_BLOCK = 4096
 
 
 def _cores() -> int:
@@ -298,7 +347,9 @@ class Avatar:
         # The skinning graphs' static inputs are built on a worker while the sessions open (300k
         # Gaussians: ~0.3 s each, mostly page faults and onnxruntime's graph setup, which overlap).
         def load():
-            return static_feeds(asset), free_blocks(asset, _FREE_BLOCK)
+            feeds = static_feeds(asset)
+            return ({k: feeds[k] for k in STATIC_INPUTS}, free_blocks(asset, _FREE_BLOCK),
+                    bound_blocks(feeds, _BOUND_BLOCK))
 
         feeds = self._workers().submit(load) if self.frame_workers > 1 else None
         try:
@@ -306,13 +357,14 @@ class Avatar:
             self._canon_free = (asset.free.positions.astype(np.float32), asset.free.orientations.astype(np.float32),
                                 asset.free.scales.astype(np.float32))
             self.deform_features = self._deform_features()  # its second part waits for the feeds' worker
-            self.feeds, self._free_blocks = load() if feeds is None else feeds.result()
+            self.feeds, self._free_blocks, self._bound_blocks = load() if feeds is None else feeds.result()
         except np.linalg.LinAlgError:
             raise AssetError(f"{path}: Skeleton.bindTransforms: a bind matrix is singular; "
                              "re-export the avatar") from None
         finally:
             if feeds is not None and not feeds.cancel():
                 wait([feeds])  # a failed load returns once its worker is idle again
+        self._feeds_without_body = _without_body(self.feeds)
         self.num_expression = int(self.feeds["part_exprdirs"].shape[0])
         self.num_shapes = len(asset.shape_names)
         # (Fb, 3) int32 triangles of the posed body mesh (PosedGaussians.body_vertices), None without one.
@@ -322,8 +374,8 @@ class Avatar:
         self._bound_scales = asset.bound.scales.astype(np.float32)
         # A template's NRDeform returns zero offsets (checked once here), so posing skips it.
         self._identity_deform = not self.trained and self._returns_zeros()
-        # The graphs each block of free Gaussians runs (after the skinning graph).
-        self._block_graphs = ("free_skinning",) + (() if self._identity_deform else ("nrdeform",))
+        # The graphs the blocks of Gaussians run (after the skinning graph).
+        self._block_graphs = ("free_skinning", "bound_skinning") + (() if self._identity_deform else ("nrdeform",))
         # Canonical box of the free Gaussians (lo, hi) (3,) each: the cameras frame it every frame.
         self.bounds = (asset.free.positions.min(0), asset.free.positions.max(0))
         self.timings = {"deformation": 0.0, "skinning": 0.0, "splat": 0.0}
@@ -398,12 +450,15 @@ class Avatar:
                                  f"expected float32 {want}; re-export the avatar")
         return outs
 
-    def pose(self, params: dict, betas=None) -> PosedGaussians:
+    def pose(self, params: dict, betas=None, body: bool = True) -> PosedGaussians:
         """Pose F frames. ``params``: the SMPL-X arrays of :meth:`Motion.params` ((F, n) float32 each;
         missing ones are zeros, expression is padded or cut to ``num_expression``). ``betas``: shape
         coefficients (B,) for every frame or (F, B) per frame, B <= ``num_shapes``, added to the
         avatar's own shape (zeros, the default, change nothing): the body mesh, the mesh-bound and
-        the free Gaussians (through their binding points on the body) and the joints follow it."""
+        the free Gaussians (through their binding points on the body) and the joints follow it.
+        ``body=False``: the posed body mesh is not computed (``body_vertices`` None), and nothing
+        else changes; rendering does not need it (100k free + 61k bound Gaussians, one thread:
+        ~1 ms a frame less)."""
         F = None
         for n, w in PARAM_SIZES + (("transl", 3),):
             if n in params:
@@ -430,11 +485,12 @@ class Avatar:
         groups = np.array_split(np.arange(F), max(1, min(F // 2, self.frame_workers)))
         pool, sessions = ((None, self.sessions) if len(groups) == 1
                           else (self._workers(), self._one_thread_sessions("skinning", *self._block_graphs)))
+        feeds = self.feeds if body else self._feeds_without_body
 
         def group(frames):
             s = slice(int(frames[0]), int(frames[-1]) + 1)
             return self._pose_frames({k: v[s] for k, v in x.items()}, sessions, means[s], quats[s], scales[s],
-                                     spread=len(groups) == 1)
+                                     feeds, spread=len(groups) == 1)
 
         t0 = time.perf_counter()
         calls = [functools.partial(group, g) for g in groups]
@@ -444,10 +500,10 @@ class Avatar:
         deform_s, skin_s = sum(p[2] for p in parts), sum(p[3] for p in parts)
         self.timings["deformation"] += wall * deform_s / max(deform_s + skin_s, 1e-12)
         self.timings["skinning"] += wall * skin_s / max(deform_s + skin_s, 1e-12)
-        joints, body = (np.concatenate([p[k] for p in parts]) for k in (0, 1))
+        joints, body_vertices = (np.concatenate([p[k] for p in parts]) for k in (0, 1))
         return PosedGaussians(means=means, quats=quats, scales=scales, opacities=self.opacities,
                               colors=self.colors, sh_degree=self.asset.sh_degree, joints=joints,
-                              body_vertices=None if self.body_faces is None else body)
+                              body_vertices=None if self.body_faces is None or not body else body_vertices)
 
     def _one_thread_sessions(self, *names) -> dict:
         """One-thread sessions of the per-frame graphs ``names``, for posing frame groups (or one
@@ -482,37 +538,41 @@ class Avatar:
                          ((2, N, 3), (2, N, 3), (2, N, 4)))
         return all(not np.any(o) for o in outs)
 
-    def _pose_frames(self, x: dict, sessions: dict, means, quats, scales, spread: bool = False):
-        """Frames of ``x`` (the graphs' inputs, checked) through ``sessions``' graphs into means, quats,
-        scales (F, N + M, ...); returns (joints, body vertices, deformation seconds, skinning seconds).
+    def _pose_frames(self, x: dict, sessions: dict, means, quats, scales, feeds: dict, spread: bool = False):
+        """Frames of ``x`` (the graphs' inputs, checked) through ``sessions``' graphs, with the static
+        ``feeds``, into means, quats, scales (F, N + M, ...); returns (joints, body vertices,
+        deformation seconds, skinning seconds).
         ``spread``: the free Gaussians' blocks are shared out between the workers (the frames are one
         group)."""
         F = x["body_pose"].shape[0]
         N, M = self.asset.num_free, self.asset.num_bound
         t0 = time.perf_counter()
-        bp, bq, joints, body, transforms = self._run(
-            "skinning", dict(self.feeds, **x), ((F, M, 3), (F, M, 4), (F, None, 3), (F, None, 3), (F, None, 12)),
-            sessions)
-        means[:, N:], quats[:, N:] = bp, bq
+        table, joints, body, transforms = self._run(
+            "skinning", dict(feeds, **x), ((F, None, 13), (F, None, 3), (F, None, 3), (F, None, 12)), sessions)
         scales[:, N:] = self._bound_scales
         skin_s = time.perf_counter() - t0
-        blocks = self._free_blocks
-        run = functools.partial(self._pose_blocks, x=x, transforms=transforms, means=means, quats=quats, scales=scales)
-        if spread and self.frame_workers > 1 and len(blocks) > 1:
+        free, bound = self._free_blocks, self._bound_blocks
+        run = functools.partial(self._pose_blocks, x=x, transforms=transforms, table=table, means=means, quats=quats,
+                                scales=scales)
+        if spread and self.frame_workers > 1 and len(free) + len(bound) > 1:
             one = self._one_thread_sessions(*self._block_graphs)
-            shares = [g for g in np.array_split(np.arange(len(blocks)), self.frame_workers) if len(g)]
-            parts = at_once(self._workers(), [functools.partial(run, [blocks[i] for i in g], sessions=one)
-                                              for g in shares])
+            # Each worker a like share of each kind (a free block costs about twice a bound one).
+            shares = zip(np.array_split(np.arange(len(free)), self.frame_workers),
+                         np.array_split(np.arange(len(bound)), self.frame_workers))
+            parts = at_once(self._workers(), [functools.partial(run, [free[i] for i in f], [bound[i] for i in b],
+                                                                sessions=one) for f, b in shares])
         else:
-            parts = [run(blocks, sessions=sessions)]
+            parts = [run(free, bound, sessions=sessions)]
         return joints, body, sum(p[0] for p in parts), skin_s + sum(p[1] for p in parts)
 
-    def _pose_blocks(self, blocks, sessions: dict, x: dict, transforms, means, quats, scales) -> tuple[float, float]:
-        """Free Gaussians of ``blocks``: deformed (into scales), then skinned (into means and quats);
+    def _pose_blocks(self, free, bound, sessions: dict, x: dict, transforms, table, means, quats,
+                     scales) -> tuple[float, float]:
+        """Free Gaussians of the blocks ``free``: deformed (into scales), then skinned (into means and
+        quats); mesh-bound ones of the blocks ``bound`` placed on their triangles' frames ``table``;
         returns (deformation seconds, skinning seconds)."""
-        F = transforms.shape[0]
+        F, N = transforms.shape[0], self.asset.num_free
         deform_s = skin_s = 0.0
-        for b in blocks:
+        for b in free:
             t0 = time.perf_counter()
             pos, quat = self._deform(b.lo, b.hi, sessions, x["body_pose"], scales)
             t1 = time.perf_counter()
@@ -523,7 +583,14 @@ class Avatar:
                 "free_shapedirs": b.shapedirs}, ((F, n, 3), (F, n, 4)), sessions)
             means[:, b.lo:b.hi], quats[:, b.lo:b.hi] = fp, fq
             deform_s, skin_s = deform_s + t1 - t0, skin_s + time.perf_counter() - t1
-        return deform_s, skin_s
+        t0 = time.perf_counter()
+        for b in bound:
+            m = b.hi - b.lo
+            bp, bq = self._run("bound_skinning", dict(
+                b.feeds, bound_triangle_frames=np.ascontiguousarray(table[:, b.first:b.last]), transl=x["transl"]),
+                ((F, m, 3), (F, m, 4)), sessions)
+            means[:, N + b.lo:N + b.hi], quats[:, N + b.lo:N + b.hi] = bp, bq
+        return deform_s, skin_s + time.perf_counter() - t0
 
     def _deform(self, lo: int, hi: int, sessions: dict, body_pose, scales) -> tuple[np.ndarray, np.ndarray]:
         """Free Gaussians lo..hi deformed by ``sessions``' nrdeform graph: returns their positions (F, n, 3)

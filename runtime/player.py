@@ -257,7 +257,9 @@ def _betas_source(avatar, betas):
 def _posed_chunks(avatar, motion, n, chunk, betas_at):
     for start in range(0, n, chunk):
         stop = min(n, start + chunk)
-        yield start, stop, avatar.pose(avatar.motion_params(motion, start, stop), betas=betas_at(start, stop))
+        # Rendering reads no body mesh: the skinning graph leaves it out.
+        params = avatar.motion_params(motion, start, stop)
+        yield start, stop, avatar.pose(params, betas=betas_at(start, stop), body=False)
 
 
 def _frames(avatar, chunks, n, camera_at, colour, images, rgba=False):

@@ -109,7 +109,7 @@ class Scene:
         m = self.members[index]
         idx = np.minimum(np.asarray(frames), m.num_frames - 1)
         t = time.perf_counter()
-        posed = m.avatar.pose({k: v[idx] for k, v in m.params.items()})
+        posed = m.avatar.pose({k: v[idx] for k, v in m.params.items()}, body=False)  # the scene reads no body mesh
         self.timings["pose"] += time.perf_counter() - t
         return posed
 

@@ -133,7 +133,7 @@ def test_graph_registry_refuses_other_interfaces(written):
         with pytest.raises(AssetError, match=match) as e:
             check_graphs(dict(current, **edit), "a.usdz")
         assert str(e.value).startswith("a.usdz: Graphs/") and "\n" not in str(e.value)
-    for name in ("skinning", "free_skinning", "nrdeform"):  # each required graph, missing
+    for name in ("skinning", "free_skinning", "bound_skinning", "nrdeform"):  # each required graph, missing
         with pytest.raises(AssetError, match=f"Graphs/{name}: the asset carries no such graph"):
             check_graphs({n: g for n, g in current.items() if n != name}, "a.usdz")
 

@@ -154,7 +154,7 @@ def test_frame_groups_pose_the_frames_one_call_poses(sample):
     a, b = one.pose(params, betas), three.pose(params, betas)
     # only the second posed in groups
     # (the sample's NRDeform is the identity, which posing skips)
-    assert not one._group_sessions and set(three._group_sessions) == {"skinning", "free_skinning"}
+    assert not one._group_sessions and set(three._group_sessions) == {"skinning", "free_skinning", "bound_skinning"}
     for field in ("means", "quats", "scales", "joints", "body_vertices"):
         x, y = getattr(a, field), getattr(b, field)
         assert x.shape == y.shape and x.shape[0] == 7, field

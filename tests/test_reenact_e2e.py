@@ -610,7 +610,7 @@ def test_silhouette_matches_a_brute_force_point_in_triangle_reference():
 class _BoxBodyAvatar:
     """An avatar whose asset "carries a body mesh": a box around the posed pelvis big enough for the
     source person (what the template body mesh gives once assets carry one; the POSING contract:
-    ``pose(params, betas=None).body_vertices`` (F, V, 3), ``body_faces`` (Fb, 3))."""
+    ``pose(params, betas=None, body=True).body_vertices`` (F, V, 3), ``body_faces`` (Fb, 3))."""
 
     def __init__(self, avatar):
         self._a = avatar
@@ -623,11 +623,12 @@ class _BoxBodyAvatar:
     def __getattr__(self, name):
         return getattr(self._a, name)
 
-    def pose(self, params, betas=None):
-        posed = self._a.pose(params)
-        self.poses += 1
-        R = np.stack([_rot(v) for v in params["global_orient"]])
-        posed.body_vertices = posed.joints[:, :1] + np.einsum("fij,vj->fvi", R, self._corners)
+    def pose(self, params, betas=None, body=True):
+        posed = self._a.pose(params, body=body)
+        if body:
+            self.poses += 1
+            R = np.stack([_rot(v) for v in params["global_orient"]])
+            posed.body_vertices = posed.joints[:, :1] + np.einsum("fij,vj->fvi", R, self._corners)
         return posed
 
 

@@ -7,12 +7,12 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from dwg.export.skinning import _example_inputs, export_free_skinning, export_skinning
+from dwg.export.skinning import _example_inputs, export_bound_skinning, export_free_skinning, export_skinning
 from dwg.export.template_avatar import template_avatar
 from dwg.runtime.avatar import Avatar
-from dwg.runtime.graphs import (FREE_SKINNING_INPUTS, FREE_SKINNING_OUTPUTS, PARAM_SIZES, SKINNING_INPUTS,
-                                SKINNING_OUTPUTS)
-from dwg.train.avatar.posing import FreeSkinning, Skinning
+from dwg.runtime.graphs import (BOUND_SKINNING_INPUTS, BOUND_SKINNING_OUTPUTS, FREE_SKINNING_INPUTS,
+                                FREE_SKINNING_OUTPUTS, PARAM_SIZES, SKINNING_INPUTS, SKINNING_OUTPUTS)
+from dwg.train.avatar.posing import BoundSkinning, FreeSkinning, Skinning
 from dwg.train.body import load_body_model
 from dwg.usd import write_avatar
 
@@ -60,6 +60,18 @@ def _bound_reference(asset, body, verts):
     vid = np.concatenate([body.parts.vertex_ids[n] for n in PART_NAMES])
     _, tris = asset.part_triangles()
     return np.einsum("mk,fmkc->fmc", asset.bound.barycentrics, verts[:, vid][:, tris[asset.bound.triangles]])
+
+
+def test_a_pose_without_the_body_mesh_changes_no_other_number(shaped):
+    """body=False (the player's pose: it renders no body mesh) leaves the posed body out and every
+    Gaussian and joint bit for bit as with it, on new betas too."""
+    _, avatar = shaped
+    params = _params(4, seed=2, expression=True)
+    betas = np.linspace(-1, 1, 10).astype(np.float32)
+    a, b = avatar.pose(params, betas=betas), avatar.pose(params, betas=betas, body=False)
+    assert b.body_vertices is None and a.body_vertices.shape[1] > 1000
+    for x, y in ((a.means, b.means), (a.quats, b.quats), (a.scales, b.scales), (a.joints, b.joints)):
+        assert np.array_equal(x, y)
 
 
 def test_zero_betas_change_nothing(shaped):
@@ -181,6 +193,59 @@ def test_free_graph_matches_torch_and_a_block_of_used_joints_is_the_dense_sum():
         assert np.abs(g - w).max() < 1e-5 * max(1.0, np.abs(w).max()), name
         assert np.abs(b - g).max() < 1e-5 * max(1.0, np.abs(g).max()), name
     assert np.abs(got[0] - x["free_positions"]).max() > 0.1  # it moved them
+
+
+def test_bound_graph_matches_torch_and_a_block_of_its_triangles_is_the_whole():
+    """bound_skinning on random inputs agrees with BoundSkinning to 1e-5; and a block of Gaussians fed
+    only the run of triangles it uses (ids shifted into the run) gives the same numbers bit for bit."""
+    rng = np.random.default_rng(5)
+    F, T, m = 3, 30, 50
+    q = rng.normal(size=(F, T, 4))
+    table = np.concatenate([q / np.linalg.norm(q, axis=-1, keepdims=True), rng.normal(size=(F, T, 9))], -1)
+    lq = rng.normal(size=(m, 4))
+    x = {"bound_triangle_frames": table.astype(np.float32), "transl": rng.normal(size=(F, 3)).astype(np.float32),
+         "bound_triangle_index": np.sort(rng.integers(0, T, m)),
+         "bound_barycentrics": rng.dirichlet(np.ones(3), m).astype(np.float32),
+         "bound_local_rotations": (lq / np.linalg.norm(lq, axis=-1, keepdims=True)).astype(np.float32)}
+    sess = ort.InferenceSession(export_bound_skinning(), providers=["CPUExecutionProvider"])
+    got = sess.run(None, x)
+    with torch.no_grad():
+        want = [t.numpy() for t in BoundSkinning()(*(torch.as_tensor(x[k]) for k in BOUND_SKINNING_INPUTS))]
+    lo, hi = 10, 37
+    first, last = x["bound_triangle_index"][lo], x["bound_triangle_index"][hi - 1] + 1
+    block = sess.run(None, {"bound_triangle_frames": np.ascontiguousarray(table[:, first:last], np.float32),
+                            "transl": x["transl"], "bound_triangle_index": x["bound_triangle_index"][lo:hi] - first,
+                            "bound_barycentrics": x["bound_barycentrics"][lo:hi],
+                            "bound_local_rotations": x["bound_local_rotations"][lo:hi]})
+    assert 0 < first and last < T  # a run inside the table
+    for name, g, w, b in zip(BOUND_SKINNING_OUTPUTS, got, want, block):
+        assert g.shape == w.shape == ((F, m, 3) if "positions" in name else (F, m, 4))
+        assert np.abs(g - w).max() < 1e-5 * max(1.0, np.abs(w).max()), name
+        np.testing.assert_array_equal(b, g[:, lo:hi], err_msg=name)
+    corners = table[:, x["bound_triangle_index"], 4:].reshape(F, m, 3, 3)
+    on_triangle = np.einsum("mk,fmkc->fmc", x["bound_barycentrics"], corners) + x["transl"][:, None]
+    assert np.abs(got[0] - on_triangle).max() < 1e-5  # at its barycentrics on its triangle, moved by transl
+
+
+def test_bound_blocks_change_no_number(shaped, monkeypatch):
+    """The mesh-bound Gaussians posed in uneven blocks (shared out between workers for one frame, in
+    frame groups for more) are those of one block over all of them, bit for bit."""
+    import dwg.runtime.avatar as avatar_module
+
+    asset, _ = shaped
+    M = asset.num_bound
+    monkeypatch.setattr(avatar_module, "_BOUND_BLOCK", 10 * M)
+    whole = Avatar(asset, threads=2)
+    monkeypatch.setattr(avatar_module, "_BOUND_BLOCK", M // 7 + 5)
+    cut = Avatar(asset, threads=2)
+    assert len(whole._bound_blocks) == 1 and len(cut._bound_blocks) == 6
+    assert all(b.last - b.first < M // 7 for b in cut._bound_blocks)  # each reads a short run of triangles
+    for F in (1, 4):
+        p = _params(F, seed=7, expression=True)
+        a, b = whole.pose(p, betas=np.full(10, 0.5, np.float32)), cut.pose(p, betas=np.full(10, 0.5, np.float32))
+        for name in ("means", "quats", "scales"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        assert np.abs(a.means[:, asset.num_free:] - a.means[:1, asset.num_free:]).max() > 1e-3 or F == 1
 
 
 def test_dwg_play_betas_interpolate_over_the_clip(tmp_path, capsys):

@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dwg.runtime.avatar import Avatar, expression_note
+from dwg.runtime.avatar import Avatar, expression_note, static_feeds
 from dwg.runtime.motion import load_motion
 from dwg.runtime.play import sample_paths
 from dwg.runtime.player import face_camera
@@ -62,7 +62,7 @@ def test_flame_expressions_weight_the_smplx_blend_shapes_and_not_the_free_body(t
     posed = smplx.pose(smplx.motion_params(m, 0, 1))
     assert smplx.motion_params(m, 0, 1)["expression"][0, 0] == 1.0
     # Rest pose: a mesh-bound Gaussian moves by the barycentric blend of its triangle's first blend shape.
-    f = smplx.feeds
+    f = static_feeds(smplx.asset)
     corners = f["bound_triangles"][f["bound_triangle_index"]]
     want = np.einsum("mk,mkc->mc", f["bound_barycentrics"], f["part_exprdirs"][0][corners])
     got = (posed.means - base.means)[0, asset.num_free:]

@@ -154,7 +154,7 @@ def test_smoke_train_export_play(smoke_run, tmp_path, capsys):
     assert export_main(["--run", str(smoke_run), "-o", str(usdz), "--ply", str(ply)]) == 0
     assert ply.stat().st_size > 0
     asset = read_avatar(usdz)
-    assert set(asset.graphs) == {"skinning", "free_skinning", "nrdeform", "field"}
+    assert set(asset.graphs) == {"skinning", "free_skinning", "bound_skinning", "nrdeform", "field"}
     from dwg.runtime.graphs import GRAPH_INTERFACES
     assert {n: g.interface_version for n, g in asset.graphs.items()} == {n: GRAPH_INTERFACES[n] for n in asset.graphs}
     model, _ = load_avatar(smoke_run, load_body_model())

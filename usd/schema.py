@@ -51,7 +51,8 @@ import numpy as np
 
 from dwg.usd.errors import AssetError
 
-FORMAT_VERSION = 4  # 3: optional "field" graph, nrdeform 2; 4: the free Gaussians skinned by a graph of their own
+FORMAT_VERSION = 5  # 3: optional "field" graph, nrdeform 2; 4: the free Gaussians skinned by a graph of their
+# own; 5: the mesh-bound ones too (bound_skinning, skinning 4)
 # Free Gaussians keep their K strongest joint influences, renormalised to sum to one.
 FREE_INFLUENCES = 8
 ROOT_PATH = "/Avatar"

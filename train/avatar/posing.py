@@ -1,14 +1,17 @@
 """The avatar's posing as torch modules: forward kinematics, linear blend skinning of free Gaussians,
 Gaussians bound to triangles, and the graph modules the exporter freezes (``Skinning``,
-``FreeSkinning``, ``IdentityDeform``). Stage II trains through the very same functions, so what is
-exported is what was trained.
+``FreeSkinning``, ``BoundSkinning``, ``IdentityDeform``). Stage II trains through the very same
+functions, so what is exported is what was trained.
 
 ``Skinning`` (inputs ``dwg.runtime.graphs.SKINNING_INPUTS``, outputs ``SKINNING_OUTPUTS``, interface
-version ``GRAPH_INTERFACES["skinning"]``): F frames of SMPL-X parameters and shape coefficients -> posed
-mesh-bound Gaussians, 144 joints, posed template body vertices, and the skinning transforms that
-``FreeSkinning`` (``FREE_SKINNING_INPUTS`` -> ``FREE_SKINNING_OUTPUTS``) applies to the free Gaussians.
-The free Gaussians are a graph of their own so that a player can skin them in blocks that stay in
-cache, each block reading only the weight columns of the joints it uses (see ``FreeSkinning``).
+version ``GRAPH_INTERFACES["skinning"]``): F frames of SMPL-X parameters and shape coefficients -> the
+frames of the part-mesh triangles that Gaussians are bound to, 144 joints, posed template body
+vertices, and the skinning transforms that ``FreeSkinning`` (``FREE_SKINNING_INPUTS`` ->
+``FREE_SKINNING_OUTPUTS``) applies to the free Gaussians. ``BoundSkinning`` (``BOUND_SKINNING_INPUTS``
+-> ``BOUND_SKINNING_OUTPUTS``) places the mesh-bound Gaussians on those triangle frames. Both kinds of
+Gaussians are graphs of their own so that a player can pose them in blocks that stay in cache, a
+free block reading only the weight columns of the joints it uses (see ``FreeSkinning``), a bound
+block only the frames of its triangles.
 
 - Shape (``betas``, S coefficients added to the avatar's own shape): the rest joints move by
   J_regressor @ shapedirs (``joint_shapedirs`` (J, 3, S)), the bind transforms with them; part and
@@ -274,23 +277,36 @@ def pose_correctives(feature: torch.Tensor, posedirs: torch.Tensor, posedir_inde
     return torch.index_select(corr, 1, posedir_index)
 
 
+def triangle_frames_table(verts: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
+    """Part vertices (F, Vp, 3) (float64 for exact frames), triangles (T, 3) -> per triangle its frame's unit
+    quaternion and its corners, (F, T, 13) float32 (``bound_gaussians`` gathers one such record per Gaussian)."""
+    F = verts.shape[0]
+    rows = components(torch.index_select(verts, 1, triangles.reshape(-1)).reshape(F, -1, 9))
+    q, inv = quat_rows_from_matrix(triangle_frame_rows(rows[0:3], rows[3:6], rows[6:9]))
+    return interleave([c * inv for c in q] + list(rows)).to(torch.float32)
+
+
+def bound_gaussians(table: torch.Tensor, triangle_index: torch.Tensor, barycentrics: torch.Tensor,
+                    local_rotations: torch.Tensor, transl: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gaussians bound to triangles: ``triangle_frames_table`` (F, T, 13), per-Gaussian triangle ids (M,),
+    barycentrics (M, 3), local rotations (M, 4), transl (F, 1, 3) -> positions (F, M, 3) and rotations
+    (F, M, 4), float32. One gather of a 52-byte record per Gaussian costs about what a gather of 4-byte
+    ones does."""
+    g = components(torch.index_select(table, 1, triangle_index))
+    b, t = components(barycentrics), components(transl)
+    pos = tuple(t[c] + b[0] * g[4 + c] + b[1] * g[7 + c] + b[2] * g[10 + c] for c in range(3))
+    return interleave(pos), interleave(quat_mul_rows(g[:4], components(local_rotations)))
+
+
 def triangle_gaussians(verts: torch.Tensor, triangles: torch.Tensor, triangle_index: torch.Tensor,
                        barycentrics: torch.Tensor, local_rotations: torch.Tensor,
                        transl: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Gaussians bound to triangles: part vertices (F, Vp, 3) (float64 for exact frames), triangles (T, 3),
     per-Gaussian triangle ids (M,), barycentrics (M, 3), local rotations (M, 4), transl (F, 1, 3) ->
-    positions (F, M, 3) and rotations (F, M, 4), float32."""
-    F = verts.shape[0]
-    # One frame per triangle (6 Gaussians share it), from its corners as nine (F, T) rows.
-    rows = components(torch.index_select(verts, 1, triangles.reshape(-1)).reshape(F, -1, 9))
-    q, inv = quat_rows_from_matrix(triangle_frame_rows(rows[0:3], rows[3:6], rows[6:9]))
-    # Per triangle its unit quaternion and corners (F, T, 13) float32, gathered per Gaussian in one go
-    # (one gather of 52-byte records costs about what a gather of 4-byte ones does).
-    table = interleave([c * inv for c in q] + list(rows)).to(torch.float32)
-    g = components(torch.index_select(table, 1, triangle_index))
-    b, t = components(barycentrics), components(transl)
-    pos = tuple(t[c] + b[0] * g[4 + c] + b[1] * g[7 + c] + b[2] * g[10 + c] for c in range(3))
-    return interleave(pos), interleave(quat_mul_rows(g[:4], components(local_rotations)))
+    positions (F, M, 3) and rotations (F, M, 4), float32: the skinning graph's triangle table, then the
+    bound_skinning graph's step."""
+    return bound_gaussians(triangle_frames_table(verts, triangles), triangle_index, barycentrics, local_rotations,
+                           transl)
 
 
 class Skinning(nn.Module):
@@ -303,8 +319,8 @@ class Skinning(nn.Module):
     def forward(self, global_orient, body_pose, jaw_pose, leye_pose, reye_pose, left_hand_pose, right_hand_pose,
                 expression, transl, betas, rest_joints, joint_shapedirs, bind_inverse, keypoints, keypoint_weights,
                 part_points, part_weights, part_exprdirs, part_shapedirs, part_posedirs, part_posedir_index,
-                bound_triangles, bound_triangle_index, bound_barycentrics, bound_local_rotations, body_points,
-                body_weights, body_exprdirs, body_shapedirs, body_posedirs, body_posedir_index):
+                bound_triangles, body_points, body_weights, body_exprdirs, body_shapedirs, body_posedirs,
+                body_posedir_index):
         F = global_orient.shape[0]
         d = torch.float64  # kinematics and the part meshes in double: see the module docstring
         pose = torch.cat([global_orient, body_pose, jaw_pose, leye_pose, reye_pose, left_hand_pose,
@@ -330,9 +346,21 @@ class Skinning(nn.Module):
                    + pose_correctives(feature, part_posedirs, part_posedir_index))
         verts = components(part_points.to(d) + offsets.to(d))
         verts = interleave(transform_rows(blended_rows(part_weights.to(d), S64), verts))  # (F, Vp, 3), transl last
-        bound_pos, bound_rot = triangle_gaussians(verts, bound_triangles, bound_triangle_index, bound_barycentrics,
-                                                  bound_local_rotations, t)
-        return bound_pos, bound_rot, joints, body, S.reshape(F, -1, 12)
+        return triangle_frames_table(verts, bound_triangles), joints, body, S.reshape(F, -1, 12)
+
+
+class BoundSkinning(nn.Module):
+    """The mesh-bound Gaussians' graph: ``Skinning``'s triangle frames (F, T, 13), transl (F, 3), and for a
+    block of m bound Gaussians their triangle ids into those T (m,), barycentrics (m, 3) and local
+    rotations (m, 4) -> their posed positions (F, m, 3) and rotations (F, m, 4).
+
+    Any block may be passed with any run of triangles that holds all of its ids: a player passes
+    blocks of a few thousand Gaussians (their rows stay in cache) with the triangles each uses."""
+
+    def forward(self, bound_triangle_frames, transl, bound_triangle_index, bound_barycentrics,
+                bound_local_rotations):
+        return bound_gaussians(bound_triangle_frames, bound_triangle_index, bound_barycentrics,
+                               bound_local_rotations, transl[:, None, :])
 
 
 class FreeSkinning(nn.Module):
