@@ -333,6 +333,31 @@ def test_gsplat_backend_requested_without_it_is_a_clear_error():
     assert torch.equal(a, b)
 
 
+def test_reused_buffers_carry_nothing_from_frame_to_frame():
+    """splat() draws a frame's arrays from its thread's reused buffers: a small scene after a large
+    one, and the large one again, are the images of fresh buffers bit for bit, at other sizes too;
+    and the stage functions given no buffers return arrays of their own."""
+    from dwg.runtime.splat import bin_splats, composite_splats, prepare_splats
+
+    big, small = random_scene(400, CAM, seed=21), random_scene(60, CAM, seed=22)
+    small_cam = spherical_camera(2.4, 10.0, 80.0, 55.0, width=20, height=35)
+
+    def fresh(scene, cam):
+        prep = prepare_splats(*scene, cam.viewmat, cam.K, cam.width, cam.height)
+        return composite_splats(prep, bin_splats(prep))[0]
+
+    want = [fresh(big, CAM), fresh(small, small_cam), fresh(big, CAM)]
+    got = [splat(*big, CAM.viewmat, CAM.K, CAM.width, CAM.height),
+           splat(*small, small_cam.viewmat, small_cam.K, small_cam.width, small_cam.height),
+           splat(*big, CAM.viewmat, CAM.K, CAM.width, CAM.height)]
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w)
+    assert want[0][..., 3].max() > 0.5 and want[1][..., 3].max() > 0.5  # real images
+    a = prepare_splats(*big, CAM.viewmat, CAM.K, CAM.width, CAM.height)
+    b = prepare_splats(*small, CAM.viewmat, CAM.K, CAM.width, CAM.height)
+    assert not np.shares_memory(a.params, b.params) and a.params.shape[0] == 400
+
+
 def test_opacity_aware_binning_drops_pairs_not_pixels():
     """The fast path bins a splat only into getRect tiles its alpha >= 1/255 box reaches: fewer
     (tile, splat) pairs than Inria's getRect binning, and bit for bit the same image."""
