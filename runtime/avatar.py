@@ -291,9 +291,12 @@ _DEFORM_ROWS = 4096
 _DEFORM_MIN_BLOCK = 256
 # Free Gaussians per call of the free_skinning graph (free_blocks): their ~40 intermediate rows stay
 # in cache. 100k free Gaussians, one thread, against all in one call with dense weights: 11.8 -> 7.3
-# ms a frame at one frame a call, -> 5.6 at four. Fixed, so that a frame's numbers do not depend on
-# how many frames a call poses.
-_FREE_BLOCK = 8192
+# ms a frame at one frame a call, -> 5.6 at four (blocks of 8192). Blocks of 4096 against 8192
+# (8.0 joints a block against 9.8): free graph alone, four frames a call, one thread, 4.09 / 4.31
+# ms a frame; Avatar.pose with 2 workers, interleaved, 8 frames (dwg-play's chunk) 5.57 / 5.87 and
+# 5.60 / 5.95, one frame 13.65 / 13.34 and 12.98 / 12.05. Fixed, so that a frame's numbers do not
+# depend on how many frames a call poses.
+_FREE_BLOCK = 4096
 # Mesh-bound Gaussians per call of the bound_skinning graph (bound_blocks), fixed for the same reason.
 # 61k bound Gaussians, one thread, CPU ms a frame, against all in one call: 2.47 -> 2.08 (8192) and
 # 2.16 (4096) at one frame a call; 2.49 -> 1.80 and 1.61 at four.
