@@ -120,6 +120,7 @@ def main(argv=None) -> None:
     from dwg.export.template_avatar import template_avatar
     from dwg.runtime.avatar import (_BOUND_BLOCK, _FREE_BLOCK, Avatar, bound_blocks, dense_weights, free_blocks,
                                     free_shapedirs, static_feeds)
+    from dwg.runtime.graphs import BOUND_STATIC_INPUTS
     from dwg.runtime.play import sample_paths
     from dwg.train.body import load_body_model
     from dwg.usd import read_avatar
@@ -180,7 +181,7 @@ def main(argv=None) -> None:
 
         base = _session(skinning_graph(module), args.threads)
         extra = {"free_positions": positions, "free_rotations": rotations, "free_weights": W, "free_shapedirs": dirs,
-                 **{k: static[k] for k in ("bound_triangle_index", "bound_barycentrics", "bound_local_rotations")}}
+                 **{k: static[k] for k in BOUND_STATIC_INPUTS}}
         base_feeds = {i.name: dict(feeds, **extra)[i.name] for i in base.get_inputs()}
         outs = base.run(None, base_feeds)
         if "free_weights" in base_feeds:  # it skinned the free Gaussians first: the same numbers

@@ -180,14 +180,19 @@ class FreeBlock:
     shapedirs: np.ndarray
 
 
+def _block_cuts(n: int, size: int) -> list[tuple[int, int]]:
+    """(lo, hi) of n items in blocks of ``size``, the last up to twice that (none when n is 0)."""
+    cuts = list(range(0, n, size))[:max(1, n // size)] + [n]
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
 def free_blocks(asset: AvatarAsset, size: int) -> list[FreeBlock]:
     """The asset's free Gaussians cut into blocks of ``size`` (the last up to twice that), each with
     only the joints its weights use: a block reads those few weight columns instead of 55."""
     idx, w, dirs = asset.free.joint_indices, asset.free.joint_weights, free_shapedirs(asset)
-    J, N = len(asset.skeleton.joint_names), asset.num_free
-    cuts = list(range(0, N, size))[:max(1, N // size)] + [N]
+    J = len(asset.skeleton.joint_names)
     out = []
-    for lo, hi in zip(cuts[:-1], cuts[1:]):
+    for lo, hi in _block_cuts(asset.num_free, size):
         bi, bw = idx[lo:hi], w[lo:hi]
         used = np.zeros(J, bool)
         used[bi[bw != 0]] = True
@@ -218,11 +223,9 @@ def bound_blocks(feeds: dict, size: int) -> list[BoundBlock]:
     that), each with the run of triangles it uses: Gaussians stored triangle by triangle (as the
     exporters write them) make short runs, so a block gathers from a few hundred frames in cache."""
     index = feeds["bound_triangle_index"]
-    M = len(index)
-    cuts = list(range(0, M, size))[:max(1, M // size)] + [M]
     out = []
-    for lo, hi in zip(cuts[:-1], cuts[1:]):
-        first, last = (int(index[lo:hi].min()), int(index[lo:hi].max()) + 1) if hi > lo else (0, 1)
+    for lo, hi in _block_cuts(len(index), size):
+        first, last = int(index[lo:hi].min()), int(index[lo:hi].max()) + 1
         block = {k: feeds[k][lo:hi] for k in BOUND_STATIC_INPUTS}
         block["bound_triangle_index"] = block["bound_triangle_index"] - first
         out.append(BoundBlock(lo, hi, first, last, block))
@@ -510,7 +513,7 @@ class Avatar:
 
     def _one_thread_sessions(self, *names) -> dict:
         """One-thread sessions of the per-frame graphs ``names``, for posing frame groups (or one
-        frame's blocks of free Gaussians) at once, one per core.
+        frame's blocks of Gaussians) at once, one per core.
 
         Frames are independent, so groups give the numbers of one call; onnxruntime spread one
         call's ~100 small elementwise ops poorly over its threads. 100k free + 61k bound, 8 frames,
@@ -545,10 +548,9 @@ class Avatar:
         """Frames of ``x`` (the graphs' inputs, checked) through ``sessions``' graphs, with the static
         ``feeds``, into means, quats, scales (F, N + M, ...); returns (joints, body vertices,
         deformation seconds, skinning seconds).
-        ``spread``: the free Gaussians' blocks are shared out between the workers (the frames are one
-        group)."""
-        F = x["body_pose"].shape[0]
-        N, M = self.asset.num_free, self.asset.num_bound
+        ``spread``: the blocks of free and of mesh-bound Gaussians are shared out between the workers
+        (the frames are one group)."""
+        F, N = x["body_pose"].shape[0], self.asset.num_free
         t0 = time.perf_counter()
         table, joints, body, transforms = self._run(
             "skinning", dict(feeds, **x), ((F, None, 13), (F, None, 3), (F, None, 3), (F, None, 12)), sessions)

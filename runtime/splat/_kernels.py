@@ -13,9 +13,10 @@ the work, run at once on Python threads (``_on_threads``), not numba ``parallel=
 those compile several times slower, for the same speed. The fast path bins a splat only into the
 getRect tiles that hold a pixel centre of its alpha >= 1/255 box: the tiles it drops are ones
 where every pixel would skip the splat, so the image is the getRect image bit for bit, with fewer
-(tile, splat) pairs. In a tile, a splat is evaluated one tile row (16 pixels) at a time as one
-LLVM vector (``_row_pass``, written as LLVM IR), on the rows of its box that still hold a live
-pixel; a splat that misses the rows and columns still compositing costs one test.
+(tile, splat) pairs. In a tile, a splat is evaluated one 4x4 pixel block at a time as one
+16-lane LLVM vector (``_block_pass``, written as LLVM IR), on the blocks of its box that still
+hold a live pixel; a splat whose box misses the blocks still compositing costs one test. A
+frame's arrays come from the calling thread's reused buffers (``Scratch``).
 """
 from __future__ import annotations
 
@@ -515,7 +516,7 @@ _PLANE = TILE * TILE
 
 
 def _vector_math(builder, module):
-    """Helpers emitting <TILE x float> LLVM IR (a tile row is one vector: one AVX-512 register,
+    """Helpers emitting <TILE x float> LLVM IR (a 4x4 block is one vector: one AVX-512 register,
     or two AVX2 ones, as LLVM legalises it for the CPU)."""
     f32 = ir.FloatType()
     vec = ir.VectorType(f32, TILE)
