@@ -400,6 +400,48 @@ def test_fast_path_finds_inf_in_float32_and_sh_inputs(field):
         splat(viewmat=CAM.viewmat, K=CAM.K, width=CAM.width, height=CAM.height, **args)
 
 
+def test_span_tables_are_the_pixel_sets_of_their_spans():
+    """The compositor's lookup tables for a span of tile rows (or columns) lo..hi hold, block by
+    block, exactly the block pixels in the span, and the blocks of the 4x4 grid it meets: checked
+    against masks cut from a 16x16 boolean tile for every span."""
+    from dwg.runtime.splat import _kernels as k
+
+    spans = k._SPANS.view(np.uint64)
+    for lo in range(16):
+        for hi in range(lo, 16):
+            for axis in (0, 1):  # rows, columns
+                tile = np.zeros((16, 16), bool)
+                if axis == 0:
+                    tile[lo:hi + 1] = True
+                else:
+                    tile[:, lo:hi + 1] = True
+                blocks = tile.reshape(4, 4, 4, 4).transpose(0, 2, 1, 3).reshape(16, 16)  # block, pixel in block
+                pixels = [int(sum(1 << i for i in np.flatnonzero(blocks[b]))) for b in range(16)]
+                grid = int(sum(1 << b for b in range(16) if blocks[b].any()))
+                packed = int(spans[axis, lo * 16 + hi])
+                for b in range(16):
+                    g = b // 4 if axis == 0 else b % 4  # the block row or column holding block b
+                    assert (packed >> (16 * g)) & 0xFFFF == pixels[b], (axis, lo, hi, b)
+                assert int(spans[2 + axis, lo * 16 + hi]) == grid, (axis, lo, hi)
+
+
+def test_tiles_are_taken_in_side_by_side_pairs_heaviest_first():
+    """Every tile is composited once, in pairs of horizontal neighbours (an odd grid's last column
+    alone), the pairs' list lengths non-increasing."""
+    from dwg.runtime.splat import _kernels as k
+
+    rng = np.random.default_rng(3)
+    for gx, gy in ((4, 3), (5, 2), (1, 1), (21, 21)):
+        costs = rng.integers(0, 50, gx * gy)
+        pairs = k._tile_pairs(costs, gx)
+        tiles = pairs[pairs >= 0]
+        np.testing.assert_array_equal(np.sort(tiles), np.arange(gx * gy))
+        for a, b in pairs:
+            assert a % gx % 2 == 0 and (b == a + 1 and b // gx == a // gx or b == -1 and a % gx == gx - 1)
+        weight = [costs[a] + (costs[b] if b >= 0 else 0) for a, b in pairs]
+        assert all(x >= y for x, y in zip(weight, weight[1:]))
+
+
 def test_fast_depth_order_is_the_stable_argsort():
     """The packed-key sort (depth bits with the index in the low bits, written by the projection
     kernel, then a fix-up of runs whose truncated depths tie) gives the stable float64 order:

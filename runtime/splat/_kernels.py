@@ -4,18 +4,19 @@ binning and per-tile compositing. The splatter's only module that imports numba.
 A numba per-Gaussian projection (the same float64 formulas as the reference, written as scalars;
 it also counts NaN and inf inputs), one depth sort per frame (numpy's SIMD sort of packed
 depth|index keys, equal to the stable argsort), numba tile binning (over slices of the depth
-order) and per-tile compositing (each thread takes the next tile, heaviest first, from an atomic
-counter, since tile costs differ by orders of magnitude; it reads the splats' rows regrouped
-by screen tile, not in input order, so they stay in cache; a pixel leaves its row's live bitmask
-when its transmittance is spent, so later splats skip it; JIT cached on disk, so only the first
-run on a machine pays the compile). The kernels are plain ``nogil`` functions over one slice of
+order) and per-tile compositing (each thread takes the next pair of side-by-side tiles,
+heaviest first, from an atomic counter, since tile costs differ by orders of magnitude; it reads
+the splats' rows regrouped by screen tile, not in input order, so they stay in cache; a pixel
+leaves its block's live bitmask when its transmittance is spent, so later splats skip it; JIT
+cached on disk, so only the first run on a machine pays the compile). The kernels are plain ``nogil`` functions over one slice of
 the work, run at once on Python threads (``_on_threads``), not numba ``parallel=True`` loops:
 those compile several times slower, for the same speed. The fast path bins a splat only into the
 getRect tiles that hold a pixel centre of its alpha >= 1/255 box: the tiles it drops are ones
 where every pixel would skip the splat, so the image is the getRect image bit for bit, with fewer
 (tile, splat) pairs. In a tile, a splat is evaluated one 4x4 pixel block at a time as one
 16-lane LLVM vector (``_block_pass``, written as LLVM IR), on the blocks of its box that still
-hold a live pixel; a splat whose box misses the blocks still compositing costs one test. A
+hold a live pixel (the masks of a box's rows and columns come from lookup tables, ``_SPANS``); a
+splat whose box misses the blocks still compositing costs one test. A
 frame's arrays come from the calling thread's reused buffers (``Scratch``).
 """
 from __future__ import annotations
@@ -88,8 +89,11 @@ def _prefetch(typingctx, array, row):
     return types.none(array, row), codegen
 
 
-# How many splats ahead (in depth order) the binning prefetches rows.
+# How many splats ahead (in depth order) the binning prefetches rows, and how many entries of a
+# tile's list ahead the compositor prefetches theirs: a tile's rows lie in a few compact runs,
+# but tiles are taken heaviest pair first, not in screen order, so they are seldom in cache.
 _AHEAD = 16
+_AHEAD_ROWS = 8
 
 
 @intrinsic
@@ -634,18 +638,29 @@ def _block_pass(typingctx, state, base, x0, y0, lanes, u, v, qa, qb, qc, op, cr,
     return types.int64(*([state, base, x0, y0, lanes] + [f32] * 11)), codegen
 
 
-@numba.njit(cache=True)
-def _block_rows(lo, hi):
-    """Bits of block pixels whose row (0-3 in the block) is in lo..hi (clamped to the block)."""
-    lo, hi = _max((lo, 0)), _min((hi, _BLOCK - 1))
-    return ((1 << (_BLOCK * (hi + 1))) - 1) & ~((1 << (_BLOCK * lo)) - 1)
+def _span_masks() -> np.ndarray:
+    """(4, 256) int64 lookup tables, indexed by lo * 16 + hi for a span lo..hi (0 <= lo <= hi < 16)
+    of a tile's pixel rows or columns, so the compositor builds no mask bit by bit: [0] and [1]
+    pack, 16 bits per block row (for rows) or block column (for columns), the block pixels in the
+    span; [2] and [3] are the blocks of the tile's 4x4 grid in the span's block rows or columns."""
+    masks = np.zeros((4, TILE * TILE), np.uint64)
+    for lo in range(TILE):
+        for hi in range(lo, TILE):
+            at = lo * TILE + hi
+            for g in range(TILE // _BLOCK):  # block row or column g
+                a, b = max(lo - g * _BLOCK, 0), min(hi - g * _BLOCK, _BLOCK - 1)
+                if a > b:
+                    continue
+                rows = sum(1 << (r * _BLOCK + c) for r in range(a, b + 1) for c in range(_BLOCK))
+                cols = sum(1 << (r * _BLOCK + c) for r in range(_BLOCK) for c in range(a, b + 1))
+                masks[0, at] |= np.uint64(rows << (TILE * g))
+                masks[1, at] |= np.uint64(cols << (TILE * g))
+                masks[2, at] |= np.uint64(0xF << (_BLOCK * g))
+                masks[3, at] |= np.uint64(0x1111 << g)
+    return masks.view(np.int64)  # (shifted right, the sign bits they may carry are masked off)
 
 
-@numba.njit(cache=True)
-def _block_cols(lo, hi):
-    """Bits of block pixels whose column (0-3 in the block) is in lo..hi (clamped to the block)."""
-    lo, hi = _max((lo, 0)), _min((hi, _BLOCK - 1))
-    return ((((1 << (hi + 1)) - 1) & ~((1 << lo) - 1)) * 0x1111) if hi >= lo else 0
+_SPANS = _span_masks()
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -670,13 +685,16 @@ def _composite_tile(t, offsets, ids, params, boxes, grid_x, width, height, backg
     for p in range(_PLANE, 5 * _PLANE):
         state[p] = 0
     live_blocks = 0
+    tile_rows, tile_cols = _SPANS[0, np.uintp(rows - 1)], _SPANS[1, np.uintp(cols - 1)]
     for b in range(TILE):  # pixels of a block past the image's edge are never live
-        by, bx = b // _BLOCK * _BLOCK, b % _BLOCK * _BLOCK
-        live[b] = _block_rows(0, rows - 1 - by) & _block_cols(0, cols - 1 - bx) if by < rows and bx < cols else 0
+        live[b] = (tile_rows >> (TILE * (b >> 2))) & (tile_cols >> (TILE * (b & 3))) & 0xFFFF
         live_blocks |= (1 if live[b] != 0 else 0) << b
     x0 = np.float32(j0) + _F0_5
     y0 = np.float32(i0) + _F0_5
-    for s in range(offsets[t], offsets[t + 1]):
+    end = offsets[t + 1]
+    for s in range(offsets[t], end):
+        if s + _AHEAD_ROWS < end:
+            _prefetch(params, ids[s + _AHEAD_ROWS])
         k = ids[s]
         # Pixel rows/columns whose centre lies in the splat's alpha >= 1/255 box, in the tile.
         ra = _max((0, np.intp(boxes[k, _ROW0]) - i0))
@@ -685,19 +703,19 @@ def _composite_tile(t, offsets, ids, params, boxes, grid_x, width, height, backg
         cb = _min((cols - 1, np.intp(boxes[k, _COL1]) - j0))
         if ra > rb or ca > cb:
             continue
-        # The box's blocks: block rows ra/4..rb/4 and columns ca/4..cb/4 of the 4x4 grid.
-        box_blocks = _block_rows(ra // _BLOCK, rb // _BLOCK) & _block_cols(ca // _BLOCK, cb // _BLOCK)
-        todo = box_blocks & live_blocks
+        row_span, col_span = np.uintp(ra * TILE + rb), np.uintp(ca * TILE + cb)
+        todo = _SPANS[2, row_span] & _SPANS[3, col_span] & live_blocks  # the box's live blocks
         if todo == 0:
             continue
         u, v, op = params[k, _U], params[k, _V], params[k, _OP]
         qa, qb, qc = params[k, _CA], params[k, _CB], params[k, _CC]
         cr, cg, cb_, cz = params[k, _R], params[k, _G], params[k, _B], params[k, _Z]
+        box_rows, box_cols = _SPANS[0, row_span], _SPANS[1, col_span]
         while todo != 0:
             b = trailing_zeros(todo)
             todo &= todo - 1
             by, bx = b // _BLOCK * _BLOCK, b % _BLOCK * _BLOCK
-            m = live[b] & _block_rows(ra - by, rb - by) & _block_cols(ca - bx, cb - bx)
+            m = live[b] & (box_rows >> (TILE * (b >> 2))) & (box_cols >> (TILE * (b & 3)))
             if m == 0:
                 continue
             stop = _block_pass(state, b * TILE, x0 + np.float32(bx), y0 + np.float32(by), m, u, v, qa, qb, qc,
@@ -722,17 +740,33 @@ def _composite_tile(t, offsets, ids, params, boxes, grid_x, width, height, backg
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
-def _composite_worker(th, n_threads, offsets, ids, params, boxes, tiles, grid_x, width, height, background,
+def _composite_worker(th, n_threads, offsets, ids, params, boxes, pairs, grid_x, width, height, background,
                       image, depth, counter, state, live):
-    # Every thread takes the next tile from a shared atomic counter: tile costs differ by orders
-    # of magnitude (background vs torso), so a static split would leave one core idle.
+    # Every thread takes the next pair of tiles from a shared atomic counter: tile costs differ by
+    # orders of magnitude (background vs torso), so a static split would leave one core idle.
     passes = 0
     while True:
         q = _fetch_add(counter, 0, 1)
-        if q >= tiles.size:
+        if q >= pairs.shape[0]:
             return passes
-        passes += _composite_tile(tiles[q], offsets, ids, params, boxes, grid_x, width, height, background, image,
-                                  depth, state, live)
+        for e in range(2):
+            if pairs[q, e] >= 0:
+                passes += _composite_tile(pairs[q, e], offsets, ids, params, boxes, grid_x, width, height,
+                                          background, image, depth, state, live)
+
+
+def _tile_pairs(costs: np.ndarray, grid_x: int) -> np.ndarray:
+    """The order the compositor takes tiles in: (P, 2) int64 pairs of side-by-side tiles (-1 past
+    the grid's right edge), the heaviest pair first (empty ones last: they only write the
+    background), so the pair a thread takes last is short and both cores finish together. The
+    two tiles of a pair share many splats, whose rows the second finds in cache (100k Gaussians
+    at 512, two threads: composite 12.8 -> 11.9 ms against single tiles heaviest first)."""
+    grid_y = costs.size // grid_x
+    tiles = np.full((grid_y, grid_x + grid_x % 2), -1, np.int64)
+    tiles[:, :grid_x] = np.arange(costs.size).reshape(grid_y, grid_x)
+    pairs = tiles.reshape(-1, 2)
+    pair_costs = np.where(pairs >= 0, costs[pairs], 0).sum(1)
+    return np.ascontiguousarray(pairs[np.argsort(-pair_costs, kind="stable")])
 
 
 def composite_splats(prep: Prepared, bins: Bins, stats: dict | None = None):
@@ -741,15 +775,13 @@ def composite_splats(prep: Prepared, bins: Bins, stats: dict | None = None):
     gx = (prep.width + TILE - 1) // TILE
     image = np.empty((prep.height, prep.width, 4), np.float32)
     depth = np.empty((prep.height, prep.width), np.float32)
-    # Heaviest tiles first (empty ones last: they only write the background), so the tile a
-    # thread takes last is short and both cores finish together.
-    tiles = np.argsort(-np.diff(bins.offsets), kind="stable")
+    pairs = _tile_pairs(np.diff(bins.offsets), gx)
     n_threads = _threads()
     state = np.empty((n_threads, 5 * _PLANE), np.float32)
     live = np.empty((n_threads, TILE), np.int64)
     grouped = _c(bins.params, np.float32)
     passes = _on_threads(_composite_worker, n_threads, _c(bins.offsets, np.int64), _c(bins.ids, np.int32),
-                         grouped, grouped.view(np.int32), tiles, gx, prep.width, prep.height, prep.background, image,
+                         grouped, grouped.view(np.int32), pairs, gx, prep.width, prep.height, prep.background, image,
                          depth, np.zeros(1, np.int64), state, live, per_thread=(state, live))
     if stats is not None:
         stats["block_passes"] = int(sum(passes))
