@@ -574,16 +574,19 @@ def _vector_math(builder, module):
 # (100k Gaussians at 512: 0.65 M block passes a frame against 1.12 M row passes, 4.8 live lanes
 # in 16 a row pass).
 _BLOCK = 4
-_LANE_X = [float(lane % _BLOCK) for lane in range(TILE)]
-_LANE_Y = [float(lane // _BLOCK) for lane in range(TILE)]
+# After the five planes, a tile's state holds its pixel centres: x of the 16 lanes of a block in
+# each of the 4 block columns, then y in each of the 4 block rows (one load per block pass).
+_X_CENTRES = 5 * _PLANE
+_Y_CENTRES = _X_CENTRES + _BLOCK * TILE
+_STATE = _Y_CENTRES + _BLOCK * TILE
 
 
 @intrinsic
-def _block_pass(typingctx, state, base, x0, y0, lanes, u, v, qa, qb, qc, op, cr, cg, cb, cz):
+def _block_pass(typingctx, state, block, lanes, u, v, qa, qb, qc, op, cr, cg, cb, cz):
     """One splat over the 16 pixels of one 4x4 block of a tile, as one vector of 16 float32 lanes.
 
-    state: the tile's pixel planes (5 * 256,) float32 (T, r, g, b, depth); base: the block's first
-    pixel in a plane; (x0, y0): its first pixel's centre; lanes: bits of the pixels to composite
+    state: the tile's pixel planes and pixel centres (``_STATE``,) float32 (``_tile_state``);
+    block: the block's index in the tile's 4x4 grid (row-major); lanes: bits of the pixels to composite
     (live and in the splat's box). Per lane: power = -(a dx^2 + c dy^2) / 2 - b dx dy; alpha =
     min(0.99, op exp(power)), 0 where power > 0 or alpha < 1/255 (T, colour and depth then stay
     exactly as they are; the pixels outside the alpha >= 1/255 ellipse fail the alpha test); a
@@ -592,27 +595,31 @@ def _block_pass(typingctx, state, base, x0, y0, lanes, u, v, qa, qb, qc, op, cr,
     """
     f32 = types.float32
     if not (isinstance(state, types.Array) and state.dtype == f32 and state.ndim == 1
-            and all(t == f32 for t in (x0, y0, u, v, qa, qb, qc, op, cr, cg, cb, cz))):
+            and isinstance(block, types.Integer) and all(t == f32 for t in (u, v, qa, qb, qc, op, cr, cg, cb, cz))):
         return None
 
     def codegen(context, builder, signature, args):
-        (st, base_, x0_, y0_, lanes_, u_, v_, qa_, qb_, qc_, op_, cr_, cg_, cb_, cz_) = args
+        (st, block_, lanes_, u_, v_, qa_, qb_, qc_, op_, cr_, cg_, cb_, cz_) = args
         vec, const, splat_, fma, vmin, exp_neg = _vector_math(builder, builder.module)
         i64 = ir.IntType(64)
         data = context.make_array(signature.args[0])(context, builder, st).data
-        base64 = context.cast(builder, base_, signature.args[1], types.int64)
+        b64 = context.cast(builder, block_, signature.args[1], types.int64)
+
+        def at(offset):
+            return builder.bitcast(builder.gep(data, [offset]), vec.as_pointer())
 
         def plane(k):
-            ptr = builder.gep(data, [builder.add(base64, ir.Constant(i64, k * _PLANE))])
-            return builder.bitcast(ptr, vec.as_pointer())
+            return at(builder.add(builder.mul(b64, ir.Constant(i64, TILE)), ir.Constant(i64, k * _PLANE)))
 
-        def lane_values(values):
-            return ir.Constant(vec, [ir.Constant(ir.FloatType(), c) for c in values])
-
-        # Pixel centres are integers + 0.5, exact in float32: dx, dy and every product below are
-        # those of a pixel-by-pixel evaluation, so the image does not depend on the block shape.
-        dx = builder.fsub(splat_(u_), builder.fadd(splat_(x0_), lane_values(_LANE_X)))
-        dy = builder.fsub(splat_(v_), builder.fadd(splat_(y0_), lane_values(_LANE_Y)))
+        # The centres of the block's pixels, kept per tile (integers + 0.5, exact in float32): dx,
+        # dy and every product below are those of a pixel-by-pixel evaluation, so the image does
+        # not depend on the block shape.
+        column = builder.and_(b64, ir.Constant(i64, _BLOCK - 1))
+        row = builder.lshr(b64, ir.Constant(i64, 2))
+        x = builder.load(at(builder.add(builder.mul(column, ir.Constant(i64, TILE)), ir.Constant(i64, _X_CENTRES))), align=4)
+        y = builder.load(at(builder.add(builder.mul(row, ir.Constant(i64, TILE)), ir.Constant(i64, _Y_CENTRES))), align=4)
+        dx = builder.fsub(splat_(u_), x)
+        dy = builder.fsub(splat_(v_), y)
         qdy = builder.fmul(builder.fmul(splat_(qc_), dy), dy)
         bdy = builder.fmul(splat_(qb_), dy)
         quad = fma(builder.fmul(splat_(qa_), dx), dx, qdy)
@@ -635,7 +642,7 @@ def _block_pass(typingctx, state, base, x0, y0, lanes, u, v, qa, qb, qc, op, cr,
         builder.store(builder.select(stop, t, t_next), t_ptr, align=4)
         return builder.zext(builder.bitcast(stop, ir.IntType(TILE)), i64)
 
-    return types.int64(*([state, base, x0, y0, lanes] + [f32] * 11)), codegen
+    return types.int64(*([state, block, lanes] + [f32] * 10)), codegen
 
 
 def _span_masks() -> np.ndarray:
@@ -671,8 +678,8 @@ def _composite_tile(t, offsets, ids, params, boxes, grid_x, width, height, backg
     vector), only on the blocks of its box that hold a live pixel. One bit per pixel still
     compositing, per block, and one per block holding such a pixel: finished pixels and blocks
     cost nothing later, and a splat whose box misses the live blocks costs one test. Returns the
-    block passes it made. state (5 * 256,) float32 and live (16,) int64 are the calling thread's
-    scratch, overwritten.
+    block passes it made. state (``_STATE``,) float32 and live (16,) int64 are the calling
+    thread's scratch, overwritten.
     """
     passes = 0
     i0 = (t // grid_x) * TILE
@@ -684,13 +691,15 @@ def _composite_tile(t, offsets, ids, params, boxes, grid_x, width, height, backg
         state[p] = _F1  # T
     for p in range(_PLANE, 5 * _PLANE):
         state[p] = 0
+    for g in range(_BLOCK):  # pixel centres: lane % 4 + 0.5 right of, lane // 4 + 0.5 below the block's corner
+        for lane in range(TILE):
+            state[_X_CENTRES + g * TILE + lane] = np.float32(j0 + g * _BLOCK + lane % _BLOCK) + _F0_5
+            state[_Y_CENTRES + g * TILE + lane] = np.float32(i0 + g * _BLOCK + lane // _BLOCK) + _F0_5
     live_blocks = 0
     tile_rows, tile_cols = _SPANS[0, np.uintp(rows - 1)], _SPANS[1, np.uintp(cols - 1)]
     for b in range(TILE):  # pixels of a block past the image's edge are never live
         live[b] = (tile_rows >> (TILE * (b >> 2))) & (tile_cols >> (TILE * (b & 3))) & 0xFFFF
         live_blocks |= (1 if live[b] != 0 else 0) << b
-    x0 = np.float32(j0) + _F0_5
-    y0 = np.float32(i0) + _F0_5
     end = offsets[t + 1]
     for s in range(offsets[t], end):
         if s + _AHEAD_ROWS < end:
@@ -714,12 +723,10 @@ def _composite_tile(t, offsets, ids, params, boxes, grid_x, width, height, backg
         while todo != 0:
             b = trailing_zeros(todo)
             todo &= todo - 1
-            by, bx = b // _BLOCK * _BLOCK, b % _BLOCK * _BLOCK
             m = live[b] & (box_rows >> (TILE * (b >> 2))) & (box_cols >> (TILE * (b & 3)))
             if m == 0:
                 continue
-            stop = _block_pass(state, b * TILE, x0 + np.float32(bx), y0 + np.float32(by), m, u, v, qa, qb, qc,
-                               op, cr, cg, cb_, cz)
+            stop = _block_pass(state, b, m, u, v, qa, qb, qc, op, cr, cg, cb_, cz)
             passes += 1
             if stop != 0:
                 live[b] &= ~stop
@@ -777,7 +784,7 @@ def composite_splats(prep: Prepared, bins: Bins, stats: dict | None = None):
     depth = np.empty((prep.height, prep.width), np.float32)
     pairs = _tile_pairs(np.diff(bins.offsets), gx)
     n_threads = _threads()
-    state = np.empty((n_threads, 5 * _PLANE), np.float32)
+    state = np.empty((n_threads, _STATE), np.float32)
     live = np.empty((n_threads, TILE), np.int64)
     grouped = _c(bins.params, np.float32)
     passes = _on_threads(_composite_worker, n_threads, _c(bins.offsets, np.int64), _c(bins.ids, np.int32),
