@@ -118,6 +118,11 @@ def splat_kernels(module):
         # Revisions before the regrouping binning: bin_splats returned (offsets, ids), which their
         # composite_splats took as two arguments; today's splat() passes the one result on.
         module.composite_splats = lambda prep, bins: old.composite_splats(prep, *bins)
+    if not hasattr(old, "thread_scratch"):
+        # Revisions before the per-thread buffers: the stages took no scratch and allocated afresh.
+        module.thread_scratch = lambda: None
+        module.prepare_splats = lambda *args, scratch=None, **kwargs: old.prepare_splats(*args, **kwargs)
+        module.bin_splats = lambda prep, scratch=None: old.bin_splats(prep)
     if not hasattr(old, "to_rgb8"):
         # Revisions before the numba uint8 conversion: the frame was converted by numpy.
         module.to_rgb8 = lambda rgba, image=None: (np.clip(
