@@ -159,17 +159,18 @@ def simd_peak():
 
 
 # The block pass (runtime/splat/_kernels.py _block_pass: one splat over a 4x4 pixel block) as
-# numba emits it on this Xeon: 49 vector-ALU and mask instructions per 16-lane register (counted
+# numba emits it on this Xeon: 45 vector-ALU and mask instructions per 16-lane register (counted
 # in its disassembly; the loads, broadcasts from memory and 5 stores go to other ports), of which
-# the arithmetic is 49 flops per pixel (a multiply-add counted as 2; compares, selects and
+# the arithmetic is 47 flops per pixel (a multiply-add counted as 2; compares, selects and
 # integer ops not counted), 25 of them Cephes' expf. Golden Cove issues 512-bit vector-ALU
-# instructions on 2 ports a cycle: at 16 lanes that bounds the block pass at 16 x 2 x GHz / 49
-# pixel evaluations per second per core (the 2 FMA ports would allow 32 flops x 2 x GHz / 49,
-# about twice that: the bound is instruction issue, not flops). The row pass it replaced (one
-# splat over a 16-pixel tile row) took 41 and 44: 8 more for a pixel's y, but 4.8 of its 16
-# lanes were live on average, against 5.5 of 16 for a block (100k Gaussians at 512).
-BLOCK_VECTOR_OPS = 49
-BLOCK_FLOPS = 49
+# instructions on 2 ports a cycle: at 16 lanes that bounds the block pass at 16 x 2 x GHz / 45
+# pixel evaluations per second per core (the 2 FMA ports would allow 32 flops x 2 x GHz / 47,
+# about twice that: the bound is instruction issue, not flops). Until the pass loaded its pixel
+# centres from the tile (7049a18) it built them, 49 and 49. The row pass before it (one splat
+# over a 16-pixel tile row) took 41 and 44: fewer for a pixel's y, but 4.8 of its 16 lanes were
+# live on average, against 5.5 of 16 for a block (100k Gaussians at 512).
+BLOCK_VECTOR_OPS = 45
+BLOCK_FLOPS = 47
 VECTOR_PORTS = 2
 
 

@@ -8,9 +8,9 @@ order) and per-tile compositing (each thread takes the next pair of side-by-side
 heaviest first, from an atomic counter, since tile costs differ by orders of magnitude; it reads
 the splats' rows regrouped by screen tile, not in input order, so they stay in cache; a pixel
 leaves its block's live bitmask when its transmittance is spent, so later splats skip it; JIT
-cached on disk, so only the first run on a machine pays the compile). The kernels are plain ``nogil`` functions over one slice of
-the work, run at once on Python threads (``_on_threads``), not numba ``parallel=True`` loops:
-those compile several times slower, for the same speed. The fast path bins a splat only into the
+cached on disk, so only the first run on a machine pays the compile). The kernels are plain
+``nogil`` functions over one slice of the work, run at once on Python threads (``_on_threads``),
+not numba ``parallel=True`` loops: those compile several times slower, for the same speed. The fast path bins a splat only into the
 getRect tiles that hold a pixel centre of its alpha >= 1/255 box: the tiles it drops are ones
 where every pixel would skip the splat, so the image is the getRect image bit for bit, with fewer
 (tile, splat) pairs. In a tile, a splat is evaluated one 4x4 pixel block at a time as one
@@ -585,8 +585,9 @@ _STATE = _Y_CENTRES + _BLOCK * TILE
 def _block_pass(typingctx, state, block, lanes, u, v, qa, qb, qc, op, cr, cg, cb, cz):
     """One splat over the 16 pixels of one 4x4 block of a tile, as one vector of 16 float32 lanes.
 
-    state: the tile's pixel planes and pixel centres (``_STATE``,) float32 (``_tile_state``);
-    block: the block's index in the tile's 4x4 grid (row-major); lanes: bits of the pixels to composite
+    state: the tile's pixel planes, then its pixel centres (``_STATE``,) float32 (``_X_CENTRES``,
+    ``_Y_CENTRES``); block: the block's index in the tile's 4x4 grid (row-major); lanes: bits of
+    the pixels to composite
     (live and in the splat's box). Per lane: power = -(a dx^2 + c dy^2) / 2 - b dx dy; alpha =
     min(0.99, op exp(power)), 0 where power > 0 or alpha < 1/255 (T, colour and depth then stay
     exactly as they are; the pixels outside the alpha >= 1/255 ellipse fail the alpha test); a
@@ -616,8 +617,11 @@ def _block_pass(typingctx, state, block, lanes, u, v, qa, qb, qc, op, cr, cg, cb
         # not depend on the block shape.
         column = builder.and_(b64, ir.Constant(i64, _BLOCK - 1))
         row = builder.lshr(b64, ir.Constant(i64, 2))
-        x = builder.load(at(builder.add(builder.mul(column, ir.Constant(i64, TILE)), ir.Constant(i64, _X_CENTRES))), align=4)
-        y = builder.load(at(builder.add(builder.mul(row, ir.Constant(i64, TILE)), ir.Constant(i64, _Y_CENTRES))), align=4)
+        def centres(index, first):
+            return builder.load(at(builder.add(builder.mul(index, ir.Constant(i64, TILE)), ir.Constant(i64, first))),
+                                align=4)
+
+        x, y = centres(column, _X_CENTRES), centres(row, _Y_CENTRES)
         dx = builder.fsub(splat_(u_), x)
         dy = builder.fsub(splat_(v_), y)
         qdy = builder.fmul(builder.fmul(splat_(qc_), dy), dy)
