@@ -18,16 +18,7 @@ import time
 
 import numpy as np
 
-from skinning import revision_module  # benchmarks/skinning.py (this folder is on the path when run as a script)
-
-
-def _session(onnx: bytes, threads: int):
-    import onnxruntime as ort
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.log_severity_level = 3
-    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # as dwg.runtime.avatar
-    return ort.InferenceSession(onnx, opts, providers=["CPUExecutionProvider"])
+from skinning import _session, revision_module  # benchmarks/skinning.py (this folder is on the path as a script)
 
 
 def main(argv=None) -> None:

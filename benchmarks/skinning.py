@@ -40,11 +40,13 @@ import numpy as np
 
 
 def _session(onnx: bytes, threads: int):
+    """A session of the graph ``onnx`` as the player opens one (no spinning pool threads: three
+    sessions that spin, run one after the other, took each other's cores: 19 ms a frame for the
+    row of the three, whose parts alone summed to 9.5)."""
     import onnxruntime as ort
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.log_severity_level = 3
-    return ort.InferenceSession(onnx, opts, providers=["CPUExecutionProvider"])
+
+    from dwg.runtime.avatar import session_options
+    return ort.InferenceSession(onnx, session_options(ort, threads), providers=["CPUExecutionProvider"])
 
 
 def _ms(fn, repeats) -> tuple[float, float]:
@@ -143,8 +145,7 @@ def main(argv=None) -> None:
     bound = _session(export_bound_skinning(), args.threads)
     static = static_feeds(asset)
     cuts = bound_blocks(static, _BOUND_BLOCK)
-    bound_feeds = [dict(b.feeds, bound_triangle_frames=np.ascontiguousarray(table[:, b.first:b.last]),
-                        transl=feeds["transl"]) for b in cuts]
+    bound_feeds = [b.inputs(table, feeds["transl"]) for b in cuts]
 
     def free_feeds(lo, hi, joints, weights, shapedirs):
         return {"skinning_transforms": np.ascontiguousarray(transforms[:, joints]), "transl": feeds["transl"],

@@ -217,6 +217,12 @@ class BoundBlock:
     last: int
     feeds: dict
 
+    def inputs(self, table: np.ndarray, transl: np.ndarray) -> dict:
+        """The bound_skinning graph's inputs for this block: the skinning graph's triangle frames
+        ``table`` (F, T, 13), of which it takes its run, and ``transl`` (F, 3)."""
+        return dict(self.feeds, bound_triangle_frames=np.ascontiguousarray(table[:, self.first:self.last]),
+                    transl=transl)
+
 
 def bound_blocks(feeds: dict, size: int) -> list[BoundBlock]:
     """The mesh-bound Gaussians of ``static_feeds`` cut into blocks of ``size`` (the last up to twice
@@ -311,6 +317,20 @@ def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+def session_options(ort, threads: int | None = None):
+    """Session options of the avatar's graphs: ``threads`` intra-op threads (onnxruntime's default,
+    one per core, when None), pool threads that do not spin."""
+    opts = ort.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads = int(threads)
+    opts.log_severity_level = 3
+    # onnxruntime's pool threads spin after each run by default: on a 2-core machine they took
+    # the core the splatter's threads (and the encoder) needed next. benchmarks/play.py-style
+    # runs, spinning vs not interleaved in one process: 7 of 8 pairs faster without, up to 1.4x.
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return opts
+
+
 def _one_thread(ort):
     """Session options of a one-thread session: onnxruntime computes on the calling thread."""
     one = ort.SessionOptions()
@@ -335,14 +355,7 @@ class Avatar:
 
         self.asset = asset
         self.path = path
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = int(threads)
-        opts.log_severity_level = 3
-        # onnxruntime's pool threads spin after each run by default: on a 2-core machine they took
-        # the core the splatter's threads (and the encoder) needed next. benchmarks/play.py-style
-        # runs, spinning vs not interleaved in one process: 7 of 8 pairs faster without, up to 1.4x.
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        opts = session_options(ort, threads)
         self.sessions = {}
         check_graphs(asset.graphs, path)
         self.trained = "field" in asset.graphs  # Stage II trained its NRDeform (else the identity)
@@ -591,9 +604,7 @@ class Avatar:
         t0 = time.perf_counter()
         for b in bound:
             m = b.hi - b.lo
-            bp, bq = self._run("bound_skinning", dict(
-                b.feeds, bound_triangle_frames=np.ascontiguousarray(table[:, b.first:b.last]), transl=x["transl"]),
-                ((F, m, 3), (F, m, 4)), sessions)
+            bp, bq = self._run("bound_skinning", b.inputs(table, x["transl"]), ((F, m, 3), (F, m, 4)), sessions)
             means[:, N + b.lo:N + b.hi], quats[:, N + b.lo:N + b.hi] = bp, bq
         return deform_s, skin_s + time.perf_counter() - t0
 

@@ -10,14 +10,16 @@ the splats' rows regrouped by screen tile, not in input order, so they stay in c
 leaves its block's live bitmask when its transmittance is spent, so later splats skip it; JIT
 cached on disk, so only the first run on a machine pays the compile). The kernels are plain
 ``nogil`` functions over one slice of the work, run at once on Python threads (``_on_threads``),
-not numba ``parallel=True`` loops: those compile several times slower, for the same speed. The fast path bins a splat only into the
-getRect tiles that hold a pixel centre of its alpha >= 1/255 box: the tiles it drops are ones
-where every pixel would skip the splat, so the image is the getRect image bit for bit, with fewer
-(tile, splat) pairs. In a tile, a splat is evaluated one 4x4 pixel block at a time as one
-16-lane LLVM vector (``_block_pass``, written as LLVM IR), on the blocks of its box that still
-hold a live pixel (the masks of a box's rows and columns come from lookup tables, ``_SPANS``); a
-splat whose box misses the blocks still compositing costs one test. A
-frame's arrays come from the calling thread's reused buffers (``Scratch``).
+not numba ``parallel=True`` loops: those compile several times slower, for the same speed.
+
+The fast path bins a splat only into the getRect tiles that hold a pixel centre of its
+alpha >= 1/255 box: the tiles it drops are ones where every pixel would skip the splat, so the
+image is the getRect image bit for bit, with fewer (tile, splat) pairs. In a tile, a splat is
+evaluated one 4x4 pixel block at a time as one 16-lane LLVM vector (``_block_pass``, written as
+LLVM IR), on the blocks of its box that still hold a live pixel (the masks of a box's rows and
+columns come from lookup tables, ``_SPANS``); a splat whose box misses the blocks still
+compositing costs one test. A frame's arrays come from the calling thread's reused buffers
+(``Scratch``).
 """
 from __future__ import annotations
 
